@@ -1,0 +1,19 @@
+"""Exceptions the zoo raises for problems a user can fix; the CLI prints them as one line."""
+
+from __future__ import annotations
+
+
+class RspZooError(Exception):
+    """Base class: a problem with a clear fix, reported without a traceback by the CLI."""
+
+
+class WeightsUnavailableError(RspZooError, RuntimeError):
+    """The weights are not cached and cannot be fetched (offline, or no hosted copy yet)."""
+
+
+class ChecksumError(RspZooError, RuntimeError):
+    """A weights file does not have the sha256 (or size) the manifest records."""
+
+
+class CheckpointError(RspZooError, ValueError):
+    """A checkpoint file is unsafe, malformed, or does not fit the architecture."""

@@ -1,0 +1,173 @@
+"""The model registry: ``weights_manifest.json`` read, validated and queried.
+
+The manifest is data (as open_clip's pretrained table is): one entry per model naming its timm
+architecture, preprocessing, weight source, sha256, licence and the paper's numbers. Nothing
+here touches the network or the cache; ``hub.py`` resolves weights.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import json
+import os
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
+
+_SHA256_CHARS = set("0123456789abcdef")
+
+# field -> (allowed types, required). Checked by validate_entry; kept beside the loader so the
+# schema and the code that reads it cannot drift apart.
+ENTRY_SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
+    "description": ((str,), True),
+    "aliases": ((list,), False),
+    "architecture": ((str,), True),
+    "model_kwargs": ((dict,), True),
+    "input_size": ((list,), True),
+    "patch_size": ((int,), True),
+    "mean": ((list,), True),
+    "std": ((list,), True),
+    "interpolation": ((str,), True),
+    "crop_pct": ((float, int), True),
+    "crop_mode": ((str,), True),
+    "source": ((dict,), True),
+    "sha256": ((str, type(None)), True),
+    "size_bytes": ((int, type(None)), True),
+    "license": ((str,), True),
+    "paper": ((dict, type(None)), True),
+    "recipe": ((str,), True),
+    "golden": ((dict, type(None)), True),
+}
+SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {
+    "hf_hub": (dict, type(None)),
+    "package_file": (str, type(None)),
+    "release_url": (str, type(None)),
+    "release_note": (str, type(None)),
+}
+HF_HUB_KEYS = ("repo_id", "filename", "revision")
+
+
+class ManifestError(ValueError):
+    """The manifest (or one entry of it) does not follow the schema."""
+
+
+def validate_entry(name: str, entry: dict[str, Any]) -> None:
+    """Raise ManifestError naming the first problem with one manifest entry."""
+    if not isinstance(entry, dict):
+        raise ManifestError(f"manifest entry {name!r} must be an object, got {type(entry).__name__}")
+    for field, (types, required) in ENTRY_SCHEMA.items():
+        if field not in entry:
+            if required:
+                raise ManifestError(f"manifest entry {name!r} lacks the required field {field!r}")
+            continue
+        if not isinstance(entry[field], types) or isinstance(entry[field], bool):
+            allowed = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise ManifestError(f"manifest entry {name!r}: {field!r} must be {allowed}, got {entry[field]!r}")
+    unknown = set(entry) - set(ENTRY_SCHEMA)
+    if unknown:
+        raise ManifestError(f"manifest entry {name!r} has unknown fields {sorted(unknown)}")
+    if len(entry["input_size"]) != 3 or not all(isinstance(v, int) and v > 0 for v in entry["input_size"]):
+        raise ManifestError(f"manifest entry {name!r}: input_size must be [C, H, W] of positive ints")
+    for field in ("mean", "std"):
+        values = entry[field]
+        if len(values) != entry["input_size"][0] or not all(isinstance(v, (int, float)) for v in values):
+            raise ManifestError(f"manifest entry {name!r}: {field} must hold one number per channel")
+    if any(v <= 0 for v in entry["std"]):
+        raise ManifestError(f"manifest entry {name!r}: std must be positive")
+    if entry["patch_size"] <= 0 or any(v % entry["patch_size"] for v in entry["input_size"][1:]):
+        raise ManifestError(f"manifest entry {name!r}: input size must be a multiple of patch_size")
+    sha = entry["sha256"]
+    if sha is not None and (len(sha) != 64 or not set(sha) <= _SHA256_CHARS):
+        raise ManifestError(f"manifest entry {name!r}: sha256 must be 64 lower-case hex digits, got {sha!r}")
+    if (sha is None) != (entry["size_bytes"] is None):
+        raise ManifestError(f"manifest entry {name!r}: sha256 and size_bytes are known together or not at all")
+    source = entry["source"]
+    for field, types in SOURCE_SCHEMA.items():
+        if field not in source:
+            raise ManifestError(f"manifest entry {name!r}: source lacks {field!r} (use null when there is none)")
+        if not isinstance(source[field], types):
+            raise ManifestError(f"manifest entry {name!r}: source.{field} has the wrong type")
+    if set(source) - set(SOURCE_SCHEMA):
+        raise ManifestError(f"manifest entry {name!r}: unknown source fields {sorted(set(source) - set(SOURCE_SCHEMA))}")
+    hub = source["hf_hub"]
+    if hub is not None:
+        missing = [k for k in HF_HUB_KEYS if not isinstance(hub.get(k), str) or not hub.get(k)]
+        if missing:
+            raise ManifestError(f"manifest entry {name!r}: source.hf_hub needs {missing} (a pinned revision)")
+    if (hub is not None or source["package_file"] is not None) and sha is None:
+        raise ManifestError(f"manifest entry {name!r}: a hosted or shipped file needs its sha256 and size_bytes")
+
+
+def validate_manifest(manifest: dict[str, Any]) -> None:
+    """Validate a whole manifest: its version, every entry, and that names and aliases are unique."""
+    if not isinstance(manifest, dict) or manifest.get("schema_version") != 1 or not isinstance(
+        manifest.get("models"), dict
+    ):
+        raise ManifestError("manifest must be an object with schema_version 1 and a 'models' object")
+    seen: dict[str, str] = {}
+    for name, entry in manifest["models"].items():
+        validate_entry(name, entry)
+        for key in [name, *entry.get("aliases", [])]:
+            if key in seen:
+                raise ManifestError(f"model name or alias {key!r} is used by both {seen[key]!r} and {name!r}")
+            seen[key] = name
+
+
+def manifest_path() -> Path:
+    """The manifest in use: ``$RSP_ZOO_MANIFEST`` if set, else the one shipped in the package."""
+    override = os.environ.get(MANIFEST_ENV)
+    if override:
+        return Path(override)
+    return Path(str(resources.files("rsp_zoo").joinpath("weights_manifest.json")))
+
+
+@lru_cache(maxsize=4)
+def _load_manifest(path: str) -> dict[str, Any]:
+    try:
+        manifest = json.loads(Path(path).read_text())
+    except FileNotFoundError as err:
+        raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
+    except json.JSONDecodeError as err:
+        raise ManifestError(f"manifest {path} is not valid JSON: {err}") from err
+    validate_manifest(manifest)
+    return manifest
+
+
+def manifest() -> dict[str, Any]:
+    """The validated manifest (a copy: callers may modify it)."""
+    return copy.deepcopy(_load_manifest(str(manifest_path())))
+
+
+def _models() -> dict[str, Any]:
+    return _load_manifest(str(manifest_path()))["models"]
+
+
+def list_models() -> list[str]:
+    """Names of every model in the registry, sorted."""
+    return sorted(_models())
+
+
+def resolve_name(name: str) -> str:
+    """Map a model name or alias to its registry name; ValueError with close matches otherwise."""
+    models = _models()
+    if name in models:
+        return name
+    for canonical, entry in models.items():
+        if name in entry.get("aliases", []):
+            return canonical
+    candidates = list(models) + [a for e in models.values() for a in e.get("aliases", [])]
+    close = difflib.get_close_matches(name, candidates, n=3, cutoff=0.5)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise ValueError(
+        f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`)."
+    )
+
+
+def model_info(name: str) -> dict[str, Any]:
+    """The manifest entry of a model (by name or alias), with its registry ``name`` added."""
+    canonical = resolve_name(name)
+    return {"name": canonical, **copy.deepcopy(_models()[canonical])}
