@@ -1,10 +1,29 @@
 """rsp_zoo: pre-trained RSP encoders as timm ViTs, their preprocessing, and label propagation."""
 
+from . import hub
+from .errors import CheckpointError, ChecksumError, RspZooError, WeightsUnavailableError
 from .factory import load
 from .features import Features, extract_features
-from .registry import list_models, model_info
+from .preprocess import Preprocess, preprocess
+from .registry import list_models, model_info, resolve_name
+
+__version__ = "0.1.0"
 
 DEFAULT_MODEL = "vit_t16_skvideo"
 
-__all__ = ["DEFAULT_MODEL", "Features", "extract_features", "list_models", "load", "model_info"]
-__version__ = "0.1.0"
+__all__ = [
+    "DEFAULT_MODEL",
+    "CheckpointError",
+    "ChecksumError",
+    "Features",
+    "Preprocess",
+    "RspZooError",
+    "WeightsUnavailableError",
+    "extract_features",
+    "hub",
+    "list_models",
+    "load",
+    "model_info",
+    "preprocess",
+    "resolve_name",
+]

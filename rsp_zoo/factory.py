@@ -1,27 +1,51 @@
-"""``load()``: a registry entry (or a local file) becomes a timm VisionTransformer.
+"""``load()``: a registry entry (or a local file, or a Hub repo) becomes a timm VisionTransformer.
 
-The entry's preprocessing travels with the model as ``model.pretrained_cfg`` (timm's way), so
-``timm.data.resolve_model_data_config(model)`` and :func:`rsp_zoo.preprocess` agree.
-Weight files are resolved by ``hub.py`` alone.
+The weights come from ``hub.py`` (verified) or from a file the caller names; the entry's
+preprocessing travels with the model as ``model.pretrained_cfg`` (timm's way), so
+``timm.data.resolve_model_data_config(model)`` + ``timm.data.create_transform(**cfg)`` and
+:func:`rsp_zoo.preprocess` agree. The cfg describes our weights only: ``file`` is the verified
+path (or none), never timm's own URL or Hub id for that architecture.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import timm
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
+from . import hub
+from .errors import CheckpointError
 from .pos_embed import sincos_2d
-from .registry import model_info
+from .registry import DEFAULT_PREPROCESSING, model_info
+
+_CHECKPOINT_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
 
 
-def pretrained_cfg_from_entry(entry: dict[str, Any]) -> dict[str, Any]:
-    """The timm ``pretrained_cfg`` fields that carry an entry's preprocessing."""
+def pretrained_cfg_from_entry(
+    entry: dict[str, Any], *, file: str | Path | None = None, state_dict: dict[str, torch.Tensor] | None = None
+) -> dict[str, Any]:
+    """A complete timm ``pretrained_cfg`` for an entry: its preprocessing, licence, and weights location.
+
+    Args:
+        entry: a manifest entry (``model_info(name)``) or a pseudo-entry built for a local file.
+        file: the verified weights file timm should load (``pretrained=True``).
+        state_dict: in-memory weights instead of a file.
+    """
+    source = entry.get("source") or {}
+    hf = source.get("hf_hub")
+    origin = source.get("release_url") or (f"https://huggingface.co/{hf['repo_id']}" if hf else None)
+    paper = entry.get("paper") or {}
     return {
         "architecture": entry["architecture"],
         "tag": entry.get("name"),
+        "file": str(file) if file is not None else None,
+        "state_dict": state_dict,
+        "source": "file" if file is not None else None,
         "input_size": tuple(entry["input_size"]),
         "mean": tuple(entry["mean"]),
         "std": tuple(entry["std"]),
@@ -29,7 +53,13 @@ def pretrained_cfg_from_entry(entry: dict[str, Any]) -> dict[str, Any]:
         "crop_pct": float(entry["crop_pct"]),
         "crop_mode": entry["crop_mode"],
         "num_classes": 0,
-        "license": entry["license"],
+        # Named so that load(..., num_classes=N) drops nothing else and gives a fresh head to fine-tune.
+        "classifier": "head",
+        "first_conv": "patch_embed.proj",
+        "license": entry.get("license"),
+        "description": entry.get("description"),
+        "origin_url": origin,
+        "paper_name": paper.get("title"),
     }
 
 
@@ -41,20 +71,113 @@ def fixed_sincos_pos_embed_(model: VisionTransformer) -> None:
         model.pos_embed.copy_(table.to(model.pos_embed.dtype))
 
 
-def create_encoder(entry: dict[str, Any], **timm_kwargs: Any) -> VisionTransformer:
-    """Build the entry's timm ViT with random weights and the fixed sin-cos position table."""
+def _create(
+    entry: dict[str, Any], cfg: dict[str, Any], pretrained: bool, timm_kwargs: dict[str, Any]
+) -> VisionTransformer:
     kwargs = {"num_classes": 0, "dynamic_img_size": True, **entry["model_kwargs"], **timm_kwargs}
-    model = timm.create_model(
-        entry["architecture"], pretrained=False, pretrained_cfg_overlay=pretrained_cfg_from_entry(entry), **kwargs
-    )
+    try:
+        model = timm.create_model(entry["architecture"], pretrained=pretrained, pretrained_cfg=cfg, **kwargs)
+    except RuntimeError as err:  # timm's strict load_state_dict: missing/unexpected keys or shapes
+        raise CheckpointError(f"the weights do not fit {entry['architecture']} {kwargs}: {err}") from err
     if not isinstance(model, VisionTransformer):
         raise ValueError(f"architecture {entry['architecture']!r} is not a timm VisionTransformer")
+    # The cfg must not keep a second reference to in-memory weights once they are loaded.
+    model.pretrained_cfg.pop("state_dict", None)
+    # SPEC: the position embedding is fixed, never trained.
+    model.pos_embed.requires_grad_(False)
+    return model
+
+
+def create_encoder(entry: dict[str, Any], **timm_kwargs: Any) -> VisionTransformer:
+    """Build the entry's timm ViT with random weights and the fixed sin-cos position table."""
+    model = _create(entry, pretrained_cfg_from_entry(entry), False, timm_kwargs)
     fixed_sincos_pos_embed_(model)
     return model
 
 
+def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str | None = None) -> dict[str, Any]:
+    """A pseudo manifest entry for weights that have none (a local file), read from tensor shapes.
+
+    Args:
+        shapes: tensors, or their shapes, keyed by timm names.
+        name: what to call the model (its ``pretrained_cfg`` tag).
+        architecture: the timm architecture when the file names it.
+    """
+    from .release import infer_architecture
+
+    arch, kwargs = infer_architecture(shapes, architecture)
+    img_size = kwargs.get("img_size", 224)
+    proj = shapes["patch_embed.proj.weight"]  # (D, 3, patch, patch); present, infer_architecture checked
+    patch = int((proj if isinstance(proj, (list, tuple)) else proj.shape)[-1])
+    return {
+        "name": name,
+        "architecture": arch,
+        "model_kwargs": kwargs,
+        "input_size": [3, img_size, img_size],
+        "patch_size": patch,
+        **DEFAULT_PREPROCESSING,
+        "source": {},
+        "license": None,
+    }
+
+
+def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
+    from . import release
+
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file {path} does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors import safe_open
+
+        try:
+            with safe_open(path, "pt") as handle:
+                meta = handle.metadata() or {}
+                shapes = {k: handle.get_slice(k).get_shape() for k in handle.keys()}  # noqa: SIM118
+        except Exception as err:  # safetensors raises its own error types for a bad header
+            raise CheckpointError(f"{path} is not a readable safetensors file ({err})") from err
+        entry = entry_for_weights(shapes, name=path.stem, architecture=meta.get("architecture"))
+        cfg = pretrained_cfg_from_entry(entry, file=path)
+    elif path.suffix in _CHECKPOINT_SUFFIXES:
+        checkpoint = release.read_release(path)
+        state_dict = release.encoder_state_dict(checkpoint["model"])
+        arch = release.architecture_from_args(checkpoint.get("args"))
+        entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
+        cfg = pretrained_cfg_from_entry(entry, state_dict=state_dict)
+    else:
+        raise ValueError(
+            f"cannot load {path}: expected a .safetensors file or an authors' release checkpoint "
+            f"({', '.join(_CHECKPOINT_SUFFIXES)})"
+        )
+    return _create(entry, cfg, pretrained, timm_kwargs) if pretrained else create_encoder(entry, **timm_kwargs)
+
+
+def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
+    weights, config = hub.resolve_hf_repo(spec)
+    hub_cfg = config.get("pretrained_cfg", {})
+    entry = {
+        "name": spec,
+        "architecture": config.get("architecture") or hub_cfg.get("architecture"),
+        "model_kwargs": dict(config.get("model_args", {})),
+        "input_size": list(hub_cfg.get("input_size", (3, 224, 224))),
+        **{k: hub_cfg.get(k, v) for k, v in DEFAULT_PREPROCESSING.items()},
+        "license": hub_cfg.get("license"),
+        "source": {},
+    }
+    if not entry["architecture"]:
+        raise ValueError(f"{spec}: config.json names no architecture")
+    if not pretrained:
+        return create_encoder(entry, **timm_kwargs)
+    return _create(entry, pretrained_cfg_from_entry(entry, file=weights), True, timm_kwargs)
+
+
+def _is_path(name_or_path: str | os.PathLike[str]) -> bool:
+    if isinstance(name_or_path, os.PathLike):
+        return True
+    return name_or_path.endswith((".safetensors", *_CHECKPOINT_SUFFIXES)) or os.sep in name_or_path
+
+
 def load(
-    name_or_path: str,
+    name_or_path: str | os.PathLike[str],
     *,
     pretrained: bool = True,
     device: str | torch.device | None = None,
@@ -63,14 +186,38 @@ def load(
     """Load an RSP encoder as a timm ``VisionTransformer`` in eval mode.
 
     Args:
-        name_or_path: a registry name or alias (``rsp_zoo.list_models()``).
-        pretrained: load the verified weights; False gives the architecture with random weights
-            and the fixed sin-cos position embedding.
+        name_or_path: a registry name or alias (``rsp_zoo.list_models()``); a local ``.safetensors``
+            file; an authors' release checkpoint (``.pth``, read safely; the architecture comes from
+            its ``args.model`` or its tensor shapes); or ``hf-hub:ORG/REPO[@REVISION]`` (a timm-layout
+            Hub repo, or the hosted copy of a registry model).
+        pretrained: load the weights (verified against the manifest's sha256 for registry models);
+            False gives the architecture with random weights and the fixed sin-cos position embedding.
         device: where to put the model (default: CPU).
-        **timm_kwargs: passed to ``timm.create_model`` (e.g. ``img_size``).
+        **timm_kwargs: passed to ``timm.create_model`` (e.g. ``img_size=448``: the position table is
+            resampled bicubically).
+
+    Returns:
+        The encoder in eval mode; ``model(x)`` gives the [CLS] embedding after the final norm, and
+        ``model.pretrained_cfg`` its preprocessing (see :func:`rsp_zoo.preprocess`).
+
+    Raises:
+        ValueError: unknown model name (with close matches) or unsupported file.
+        FileNotFoundError: a named file does not exist.
+        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.release``.
     """
-    entry = model_info(name_or_path)
-    model = create_encoder(entry, **timm_kwargs)
-    if pretrained:
-        raise NotImplementedError("pretrained weights: see hub.py (in progress)")
+    if isinstance(name_or_path, str) and name_or_path.startswith(hub.HF_PREFIX):
+        registered = hub.registry_name_for_hf(name_or_path)
+        if registered is None:
+            model = _load_hf_repo(name_or_path, pretrained, timm_kwargs)
+            return model.to(device or "cpu").eval()
+        name_or_path = registered
+    if _is_path(name_or_path):
+        model = _load_local(Path(name_or_path).expanduser(), pretrained, timm_kwargs)
+    else:
+        entry = model_info(str(name_or_path))
+        if pretrained:
+            cfg = pretrained_cfg_from_entry(entry, file=hub.resolve_weights(entry))
+            model = _create(entry, cfg, True, timm_kwargs)
+        else:
+            model = create_encoder(entry, **timm_kwargs)
     return model.to(device or "cpu").eval()

@@ -49,6 +49,17 @@ SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {
     "release_note": (str, type(None)),
 }
 HF_HUB_KEYS = ("repo_id", "filename", "revision")
+# The "golden" field: [CLS] statistics of rsp_zoo.verify's fixed synthetic image (see verify.golden_stats).
+GOLDEN_KEYS = ("image", "cls_mean", "cls_std", "cls_norm", "cls_head", "atol")
+
+# Preprocessing of the RSP recipe (SPEC: Inputs), used for weight files that carry no manifest entry.
+DEFAULT_PREPROCESSING: dict[str, Any] = {
+    "mean": [0.485, 0.456, 0.406],
+    "std": [0.229, 0.224, 0.225],
+    "interpolation": "bicubic",
+    "crop_pct": 0.875,
+    "crop_mode": "center",
+}
 
 
 class ManifestError(ValueError):
@@ -67,6 +78,8 @@ def validate_entry(name: str, entry: dict[str, Any]) -> None:
         if not isinstance(entry[field], types) or isinstance(entry[field], bool):
             allowed = " or ".join("null" if t is type(None) else t.__name__ for t in types)
             raise ManifestError(f"manifest entry {name!r}: {field!r} must be {allowed}, got {entry[field]!r}")
+    if not all(isinstance(a, str) and a for a in entry.get("aliases", [])):
+        raise ManifestError(f"manifest entry {name!r}: aliases must be non-empty strings")
     unknown = set(entry) - set(ENTRY_SCHEMA)
     if unknown:
         raise ManifestError(f"manifest entry {name!r} has unknown fields {sorted(unknown)}")
@@ -92,7 +105,9 @@ def validate_entry(name: str, entry: dict[str, Any]) -> None:
         if not isinstance(source[field], types):
             raise ManifestError(f"manifest entry {name!r}: source.{field} has the wrong type")
     if set(source) - set(SOURCE_SCHEMA):
-        raise ManifestError(f"manifest entry {name!r}: unknown source fields {sorted(set(source) - set(SOURCE_SCHEMA))}")
+        raise ManifestError(
+            f"manifest entry {name!r}: unknown source fields {sorted(set(source) - set(SOURCE_SCHEMA))}"
+        )
     hub = source["hf_hub"]
     if hub is not None:
         missing = [k for k in HF_HUB_KEYS if not isinstance(hub.get(k), str) or not hub.get(k)]
@@ -100,12 +115,28 @@ def validate_entry(name: str, entry: dict[str, Any]) -> None:
             raise ManifestError(f"manifest entry {name!r}: source.hf_hub needs {missing} (a pinned revision)")
     if (hub is not None or source["package_file"] is not None) and sha is None:
         raise ManifestError(f"manifest entry {name!r}: a hosted or shipped file needs its sha256 and size_bytes")
+    _validate_golden(name, entry["golden"])
+
+
+def _validate_golden(name: str, golden: dict[str, Any] | None) -> None:
+    if golden is None:
+        return
+    missing = [k for k in GOLDEN_KEYS if k not in golden]
+    if missing or set(golden) - set(GOLDEN_KEYS):
+        raise ManifestError(f"manifest entry {name!r}: golden needs exactly the fields {list(GOLDEN_KEYS)}")
+    numbers = [golden[k] for k in ("cls_mean", "cls_std", "cls_norm", "atol")] + list(golden["cls_head"])
+    if not isinstance(golden["image"], str) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers
+    ):
+        raise ManifestError(f"manifest entry {name!r}: golden.image is a string, the other golden fields numbers")
 
 
 def validate_manifest(manifest: dict[str, Any]) -> None:
     """Validate a whole manifest: its version, every entry, and that names and aliases are unique."""
-    if not isinstance(manifest, dict) or manifest.get("schema_version") != 1 or not isinstance(
-        manifest.get("models"), dict
+    if (
+        not isinstance(manifest, dict)
+        or manifest.get("schema_version") != 1
+        or not isinstance(manifest.get("models"), dict)
     ):
         raise ManifestError("manifest must be an object with schema_version 1 and a 'models' object")
     seen: dict[str, str] = {}
@@ -125,8 +156,17 @@ def manifest_path() -> Path:
     return Path(str(resources.files("rsp_zoo").joinpath("weights_manifest.json")))
 
 
-@lru_cache(maxsize=4)
 def _load_manifest(path: str) -> dict[str, Any]:
+    # Keyed on the file's size and mtime too, so an edited manifest is re-read (tests, `rsp-zoo import`).
+    try:
+        stat = os.stat(path)
+    except FileNotFoundError as err:
+        raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
+    return _load_manifest_cached(path, stat.st_mtime_ns, stat.st_size)
+
+
+@lru_cache(maxsize=8)
+def _load_manifest_cached(path: str, mtime_ns: int, size: int) -> dict[str, Any]:
     try:
         manifest = json.loads(Path(path).read_text())
     except FileNotFoundError as err:
@@ -162,9 +202,7 @@ def resolve_name(name: str) -> str:
     candidates = list(models) + [a for e in models.values() for a in e.get("aliases", [])]
     close = difflib.get_close_matches(name, candidates, n=3, cutoff=0.5)
     hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    raise ValueError(
-        f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`)."
-    )
+    raise ValueError(f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`).")
 
 
 def model_info(name: str) -> dict[str, Any]:

@@ -1,0 +1,178 @@
+"""Training-step speed and peak memory of the RSP trainer, each row beside the release-style baseline.
+
+A step is forward + backward + AdamW on ``--batch`` frame pairs (synthetic inputs: the data
+loader is not timed). Rows, all measured in this run, each in a fresh process (so peak memory
+is the row's own):
+
+* ``release``: the trainer configured the way the authors' release computes a step: two
+  encoder calls for x_t and the noisy x_t+k, the prior sample decoded every step, unfused
+  attention, fp32.
+* ``ours fp32``: one batched encoder call, fused SDPA attention, the prior decoded only on
+  logging steps (1 in ``--log_every``), fp32.
+* ``ours bf16``: the same under bf16 autocast.
+
+    python benchmarks/train_step.py              # rsp_vit_small_patch16, 224 px, batch 8, 5 timed steps
+    python benchmarks/train_step.py --quick      # 2 timed steps (a smoke run on a shared CPU)
+    python benchmarks/train_step.py --device cuda
+
+It prints the CPU's ISA (AVX2 / AVX-512 / AVX512-BF16 / AMX): bf16 is only fast where the
+CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and slower.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from training.config import model_config  # noqa: E402
+from training.engine import autocast  # noqa: E402
+from training.model import RSP, Draws, param_groups  # noqa: E402
+
+ROWS = {
+    "release": {"fused_attn": False, "batched_encoder": False, "prior_every_step": True, "precision": "fp32"},
+    "ours fp32": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "fp32"},
+    "ours bf16": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "bf16"},
+}
+
+
+def cpu_isa() -> dict[str, object]:
+    """What the matmul kernels can use on this CPU (oneDNN picks AMX / AVX512-BF16 for bf16 when present)."""
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    cpu = getattr(torch._C, "_cpu", None)
+    model = next((ln.split(":", 1)[1].strip() for ln in _cpuinfo_lines() if ln.startswith("model name")), "?")
+    return {
+        "cpu": model or platform.processor(),
+        "cores": os.cpu_count(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "avx2": "avx2" in flags,
+        "avx512f": "avx512f" in flags,
+        "avx512_bf16": "avx512_bf16" in flags,
+        "amx_bf16": "amx_bf16" in flags,
+        "amx_tile_usable": bool(cpu._is_amx_tile_supported())
+        if cpu and hasattr(cpu, "_is_amx_tile_supported")
+        else None,
+        "mkldnn": torch.backends.mkldnn.is_available(),
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _cpuinfo_lines() -> list[str]:
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return []
+
+
+def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
+    """Time ``args.steps`` training steps of one row (after ``args.warmup``), in this process."""
+    row = ROWS[name]
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    cfg = model_config(
+        args.model, img_size=args.input_size, fused_attn=row["fused_attn"], batched_encoder=row["batched_encoder"]
+    )
+    model = RSP(cfg).to(device).train()
+    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95))
+    b, s = args.batch, cfg.img_size
+    x_t, x_tk = torch.randn(b, 3, s, s, device=device), torch.randn(b, 3, s, s, device=device)
+    draws = Draws(
+        perturb_eps=torch.randn(b, 3, s, s, device=device),
+        post_index=torch.randint(0, cfg.discrete, (b, cfg.stoch), device=device),
+        prior_index=torch.randint(0, cfg.discrete, (b, cfg.stoch), device=device),
+        mask_noise=torch.rand(b, cfg.num_patches, device=device),
+    )
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    first_loss = None
+    times = []
+    for i in range(args.warmup + args.steps):
+        decode_prior = row["prior_every_step"] or (i % args.log_every == 0)
+        start = time.perf_counter()
+        with autocast(row["precision"], device):
+            out = model(x_t, x_tk, draws, decode_prior=decode_prior)
+        out.loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i == 0:
+            first_loss = float(out.loss)
+        if i >= args.warmup:
+            times.append(time.perf_counter() - start)
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated() / 2**30
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
+    mean = sum(times) / len(times)
+    return {"row": name, "pairs_per_s": b / mean, "step_s": mean, "peak_gib": peak, "first_loss": first_loss}
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, object]]:
+    p = argparse.ArgumentParser(description="RSP training-step benchmark (see the module docstring).")
+    p.add_argument("--model", default="rsp_vit_small_patch16")
+    p.add_argument("--input_size", type=int, default=224)
+    p.add_argument("--batch", type=int, default=8, help="frame pairs per step")
+    p.add_argument("--steps", type=int, default=5, help="timed steps per row")
+    p.add_argument("--warmup", type=int, default=1, help="untimed steps per row")
+    p.add_argument("--log_every", type=int, default=20, help="the trainer decodes the prior 1 step in this many")
+    p.add_argument("--quick", action="store_true", help="2 timed steps per row")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--rows", nargs="*", default=list(ROWS), choices=list(ROWS))
+    p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--_one_row", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.steps = 2
+    if args._one_row:  # child process: one row, JSON on stdout
+        print(json.dumps(measure_row(args._one_row, args)))
+        return []
+
+    isa = cpu_isa()
+    print("CPU:", json.dumps(isa))
+    if not (isa["amx_bf16"] or isa["avx512_bf16"]):
+        print("note: no AMX / AVX512-BF16 here: bf16 matmuls are emulated, expect bf16 to be slower than fp32")
+    results = []
+    for name in args.rows:
+        cmd = [sys.executable, __file__, "--_one_row", name, "--model", args.model, "--input_size",
+               str(args.input_size), "--batch", str(args.batch), "--steps", str(args.steps), "--warmup",
+               str(args.warmup), "--log_every", str(args.log_every), "--device", args.device]  # fmt: skip
+        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(f"  measured {name}", flush=True)
+    base = next((r for r in results if r["row"] == "release"), None)
+    print(f"\n{args.model}, {args.input_size} px, batch {args.batch} pairs, {args.device}, {args.steps} timed steps")
+    print(f"{'row':<12} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}")
+    for r in results:
+        speed = r["pairs_per_s"] / base["pairs_per_s"] if base else float("nan")
+        mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
+        print(f"{r['row']:<12} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
+              f"{mem:>14.2f}x")  # fmt: skip
+    losses = {r["row"]: r["first_loss"] for r in results}
+    print("first-step loss (same weights and draws):", json.dumps(losses))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"isa": isa, "results": results}, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    main()

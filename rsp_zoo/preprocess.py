@@ -1,0 +1,298 @@
+"""The preprocessing that matches a loaded model, built from its ``pretrained_cfg``.
+
+:func:`preprocess` reads the model's data config exactly as timm does
+(``timm.data.resolve_model_data_config``) and reuses the transforms of
+``timm.data.create_transform``: PIL images and NumPy uint8 arrays go through that very pipeline,
+so they are bit-for-bit what timm gives. Tensors (on any device) go through the same steps on
+tensors; the resize re-implements PIL's bicubic/bilinear resampling (its filter, support and
+8-bit fixed-point rounding), so uint8 tensors match the PIL path to within one grey level
+(torch's own bicubic uses another kernel and differs by several).
+
+The input range is explicit and never guessed from the values: uint8 is read as 0-255, float as
+0-1, and a float outside [0, 1] is an error unless ``input_range`` states its range.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import timm.data
+import torch
+from PIL import Image
+from torchvision import transforms
+
+_FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+_PRECISION_BITS = 22  # PIL's fixed-point precision for 8-bit resampling (32 - 8 - 2)
+_UINT8_RANGE = (0.0, 255.0)
+
+
+def _bicubic(x: torch.Tensor) -> torch.Tensor:
+    # PIL's cubic convolution kernel, a = -0.5 (torch's bicubic uses a = -0.75).
+    a, x = -0.5, x.abs()
+    near = ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+    far = (((x - 5.0) * x + 8.0) * x - 4.0) * a
+    return torch.where(x < 1.0, near, torch.where(x < 2.0, far, torch.zeros_like(x)))
+
+
+def _bilinear(x: torch.Tensor) -> torch.Tensor:
+    return (1.0 - x.abs()).clamp_(min=0.0)
+
+
+# interpolation mode -> (kernel, support), as PIL defines them.
+_PIL_FILTERS = {
+    transforms.InterpolationMode.BICUBIC: (_bicubic, 2.0),
+    transforms.InterpolationMode.BILINEAR: (_bilinear, 1.0),
+}
+
+
+def _pil_taps(
+    in_size: int, out_size: int, mode: transforms.InterpolationMode, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """PIL's resampling taps (Resample.c precompute_coeffs): (out, K) input indices and float64 weights."""
+    kernel, support = _PIL_FILTERS[mode]
+    scale = in_size / out_size
+    filterscale = max(scale, 1.0)  # downsampling widens the kernel: that is PIL's antialiasing
+    support = support * filterscale
+    taps = int(math.ceil(support)) * 2 + 1
+    centers = (torch.arange(out_size, dtype=torch.float64, device=device) + 0.5) * scale
+    xmin = torch.trunc(centers - support + 0.5).clamp(min=0)
+    xmax = torch.trunc(centers + support + 0.5).clamp(max=in_size)
+    index = xmin[:, None] + torch.arange(taps, dtype=torch.float64, device=device)[None]
+    weights = kernel((index - centers[:, None] + 0.5) * (1.0 / filterscale)) * (index < xmax[:, None])
+    weights = weights / weights.sum(dim=1, keepdim=True)
+    return index.clamp(max=in_size - 1).long(), weights
+
+
+def _resample(
+    batch: torch.Tensor,
+    size: tuple[int, int],
+    mode: transforms.InterpolationMode,
+    crop: tuple[int, int, int, int] | None = None,
+) -> torch.Tensor:
+    """PIL's separable resize of a (B, 3, H, W) batch: width first, then height, as Image.resize does.
+
+    A uint8 batch is computed in PIL's own 32-bit fixed-point arithmetic (22-bit weights, rounded
+    to 8 bits after each pass), so the result is PIL's; a float batch (in [0, 1]) is resampled in
+    float32 with the same filter. ``crop`` = (top, left, height, width) computes only that window
+    of the resized image (a centre crop that follows), which is the same numbers for less work.
+    """
+    exact = batch.dtype == torch.uint8
+    out = batch.to(torch.int32 if exact else torch.float32)
+    top, left, crop_h, crop_w = crop or (0, 0, *size)
+    for axis, new, start, count in ((3, size[1], left, crop_w), (2, size[0], top, crop_h)):
+        if out.shape[axis] == new and (start, count) == (0, new):
+            continue  # PIL skips a pass whose size does not change
+        index, weights = _pil_taps(out.shape[axis], new, mode, batch.device)
+        index, weights = index[start : start + count], weights[start : start + count]
+        if exact:  # PIL's (int)(k * 2**22 +- 0.5): truncation toward zero
+            weights = torch.trunc(weights * (1 << _PRECISION_BITS) + torch.where(weights < 0, -0.5, 0.5))
+        weights = weights.to(out.dtype)
+        # The resampled axis first and contiguous, so each tap gathers whole rows.
+        src = out.movedim(axis, 0).contiguous()
+        view = (count,) + (1,) * (src.ndim - 1)
+        acc = torch.full((count, *src.shape[1:]), 1 << (_PRECISION_BITS - 1) if exact else 0, dtype=out.dtype)
+        acc = acc.to(out.device)
+        for k in range(index.shape[1]):  # a few taps per output pixel: gather, multiply, add
+            acc += src.index_select(0, index[:, k]) * weights[:, k].reshape(view)
+        # Each pass clips its overshoot, as PIL's 8-bit passes do (PIL's clip8: >> 22, then clamp).
+        acc = (acc >> _PRECISION_BITS).clamp_(0, 255) if exact else acc.clamp_(0.0, 1.0)
+        out = acc.movedim(0, axis)
+    return out.to(torch.uint8) if exact else out
+
+
+def _resize_output_size(height: int, width: int, size: int | Sequence[int]) -> tuple[int, int]:
+    """torchvision's Resize output size: an int (or [int]) sets the short side, (h, w) both."""
+    if isinstance(size, int) or len(size) == 1:
+        short = size if isinstance(size, int) else size[0]
+        if width <= height:
+            return int(short * height / width), short
+        return short, int(short * width / height)
+    return int(size[0]), int(size[1])
+
+
+class Preprocess:
+    """Callable images -> normalised float batch (B, 3, H, W); see :func:`preprocess`."""
+
+    def __init__(
+        self, data_config: dict[str, Any], patch_size: int, input_range: tuple[float, float] | None, resize: bool
+    ) -> None:
+        self.data_config = data_config
+        self.patch_size = patch_size
+        self.input_range = _check_range(input_range)
+        self.resize = resize
+        self.timm_transform = timm.data.create_transform(**data_config, is_training=False)
+        steps = getattr(self.timm_transform, "transforms", [self.timm_transform])
+        norms = [t for t in steps if isinstance(t, transforms.Normalize)]
+        if len(norms) != 1:
+            raise ValueError(f"unexpected timm eval transform {self.timm_transform}: expected one Normalize")
+        self.normalize = norms[0]
+        # The spatial steps (resize, crop) without tensor conversion and normalisation.
+        self.spatial = [t for t in steps if not isinstance(t, (transforms.ToTensor, transforms.Normalize))]
+
+    def __repr__(self) -> str:
+        spatial = self.spatial if self.resize else "no resize"
+        return f"Preprocess({spatial}, {self.normalize}, input_range={self.input_range})"
+
+    def __call__(self, images: Any) -> torch.Tensor:
+        """Convert images to a normalised float32 batch (B, 3, H, W).
+
+        Args:
+            images: a PIL image; an HxWx3 or TxHxWx3 array; a (3, H, W), (B, 3, H, W), (H, W, 3) or
+                (T, H, W, 3) tensor; or a list/tuple of these (concatenated in order).
+        """
+        if isinstance(images, (list, tuple)):
+            if not images:
+                raise ValueError("got an empty list of images")
+            parts = [self(item) for item in images]
+            sizes = {tuple(p.shape[-2:]) for p in parts}
+            if len(sizes) > 1:
+                raise ValueError(f"images of different sizes {sorted(sizes)} cannot form one batch; use resize=True")
+            devices = {p.device for p in parts}
+            if len(devices) > 1:
+                raise ValueError(f"images on different devices {sorted(map(str, devices))} cannot form one batch")
+            return torch.cat(parts)
+        if isinstance(images, Image.Image):
+            return self._pil(images)
+        if isinstance(images, np.ndarray):
+            return self._array(images)
+        if isinstance(images, torch.Tensor):
+            return self._tensor(images)
+        raise ValueError(
+            f"cannot preprocess a {type(images).__name__}: expected a PIL image, a NumPy array, a tensor or a list"
+        )
+
+    # -- PIL and NumPy: timm's own pipeline -------------------------------------------------------
+
+    def _pil(self, image: Image.Image) -> torch.Tensor:
+        if image.mode != "RGB":
+            raise ValueError(f"expected an RGB image, got PIL mode {image.mode!r}: use image.convert('RGB')")
+        self._check_size(image.height, image.width)
+        if self.input_range not in (None, _UINT8_RANGE):
+            raise ValueError(f"a PIL image is 0-255; input_range={self.input_range} does not apply")
+        if self.resize:
+            return self.timm_transform(image).unsqueeze(0)
+        return self.normalize(transforms.functional.to_tensor(image)).unsqueeze(0)
+
+    def _array(self, array: np.ndarray) -> torch.Tensor:
+        if array.ndim not in (3, 4) or array.shape[-1] != 3:
+            raise ValueError(
+                f"expected an HxWx3 or TxHxWx3 RGB array, got shape {array.shape} "
+                f"({array.shape[-1] if array.ndim else 0} channels in the last axis)"
+            )
+        if array.dtype == np.uint8 and self.input_range in (None, _UINT8_RANGE):
+            frames = array[None] if array.ndim == 3 else array
+            return torch.cat([self._pil(Image.fromarray(np.ascontiguousarray(f))) for f in frames])
+        if array.dtype.kind not in "uf":
+            raise ValueError(f"unsupported array dtype {array.dtype}: use uint8 (0-255) or float (0-1)")
+        return self._tensor(torch.from_numpy(np.ascontiguousarray(array)), channels_last=True)
+
+    # -- tensors: the same steps on tensors, on the tensor's device -------------------------------
+
+    def _tensor(self, tensor: torch.Tensor, channels_last: bool | None = None) -> torch.Tensor:
+        if tensor.ndim not in (3, 4):
+            raise ValueError(
+                f"expected a (3, H, W), (B, 3, H, W), (H, W, 3) or (T, H, W, 3) tensor, got {tuple(tensor.shape)}"
+            )
+        batch = tensor if tensor.ndim == 4 else tensor[None]
+        if channels_last is None:
+            # Channels-first is torch's convention; a trailing 3 with no 3 in front means HxWx3 frames.
+            channels_last = batch.shape[1] != 3 and batch.shape[-1] == 3
+        if channels_last:
+            batch = batch.permute(0, 3, 1, 2)
+        if batch.shape[1] != 3:
+            shape = tuple(tensor.shape)
+            raise ValueError(f"expected 3 (RGB) channels, got {batch.shape[1]} in a tensor of shape {shape}")
+        self._check_size(batch.shape[-2], batch.shape[-1])
+        low, high = self._value_range(batch)
+        if batch.dtype == torch.uint8 and (low, high) == _UINT8_RANGE:
+            # Resample in 8 bits as PIL does, then scale: the PIL path's numbers.
+            return self.normalize(self._spatial(batch).float().div_(255.0))
+        unit = (batch.to(torch.float32) - low) / (high - low)
+        return self.normalize(self._spatial(unit).contiguous())
+
+    def _spatial(self, batch: torch.Tensor) -> torch.Tensor:
+        if not self.resize:
+            return batch
+        steps = list(self.spatial)
+        while steps:
+            step = steps.pop(0)
+            if isinstance(step, transforms.Resize) and step.interpolation in _PIL_FILTERS and step.max_size is None:
+                size = _resize_output_size(batch.shape[-2], batch.shape[-1], step.size)
+                crop = None
+                if steps and isinstance(steps[0], transforms.CenterCrop):
+                    crop_h, crop_w = steps[0].size
+                    if crop_h <= size[0] and crop_w <= size[1]:  # torchvision's centre-crop offsets
+                        crop = (
+                            int(round((size[0] - crop_h) / 2.0)),
+                            int(round((size[1] - crop_w) / 2.0)),
+                            crop_h,
+                            crop_w,
+                        )
+                        steps.pop(0)
+                batch = _resample(batch, size, step.interpolation, crop)
+            else:  # other crops, and resize filters PIL and torch share
+                batch = step(batch)
+        return batch
+
+    def _value_range(self, batch: torch.Tensor) -> tuple[float, float]:
+        """The (low, high) range the batch is read in, after checking its dtype and values."""
+        if batch.dtype == torch.uint8:
+            low, high = self.input_range or _UINT8_RANGE
+        elif batch.dtype in _FLOAT_DTYPES:
+            low, high = self.input_range or (0.0, 1.0)
+        else:
+            raise ValueError(f"unsupported tensor dtype {batch.dtype}: use uint8 (0-255) or a float dtype (0-1)")
+        if batch.is_floating_point() and not torch.isfinite(batch).all():
+            raise ValueError("the images contain NaN or infinite values")
+        lo, hi = float(batch.min()), float(batch.max())
+        if lo < low or hi > high:
+            stated = f"the stated input_range {self.input_range}" if self.input_range else f"[{low:g}, {high:g}]"
+            raise ValueError(
+                f"image values span [{lo:g}, {hi:g}], outside {stated}; "
+                "pass input_range=(low, high) with the range your images use, e.g. (0, 255)"
+            )
+        return low, high
+
+    def _check_size(self, height: int, width: int) -> None:
+        p = self.patch_size
+        if height < p or width < p:
+            raise ValueError(f"image of {height}x{width} is smaller than one {p}x{p} patch")
+        if not self.resize and (height % p or width % p):
+            raise ValueError(
+                f"image size {height}x{width} is not a multiple of the patch size {p}: "
+                f"crop or resize it (e.g. to {height // p * p}x{width // p * p}), or use resize=True"
+            )
+
+
+def _check_range(input_range: Sequence[float] | None) -> tuple[float, float] | None:
+    if input_range is None:
+        return None
+    low, high = (float(v) for v in input_range)
+    if not high > low:
+        raise ValueError(f"input_range must be (low, high) with low < high, got {tuple(input_range)}")
+    return low, high
+
+
+def preprocess(
+    model: torch.nn.Module, *, input_range: tuple[float, float] | None = None, resize: bool = True
+) -> Preprocess:
+    """The preprocessing matching ``model`` (from its ``pretrained_cfg``, as timm resolves it).
+
+    Args:
+        model: a model from :func:`rsp_zoo.load` (any timm model with a ``pretrained_cfg`` works).
+        input_range: the (low, high) range of the input values when it is not the default
+            (uint8: 0-255, float: 0-1), e.g. ``(0, 255)`` for float tensors holding 0-255 values.
+        resize: resize the short side to ``input / crop_pct`` and centre-crop to the input size
+            (timm's eval transform). False keeps the size (dense tasks at full resolution): the
+            image sides must then be multiples of the patch size.
+
+    Returns:
+        A callable taking PIL images, HxWx3 / TxHxWx3 arrays, tensors or lists of them and returning
+        a normalised float32 (B, 3, H, W) batch (on the input tensor's device, else the CPU).
+    """
+    data_config = timm.data.resolve_model_data_config(model)
+    patch = model.patch_embed.patch_size[0] if hasattr(model, "patch_embed") else 1
+    return Preprocess(data_config, patch, input_range, resize)

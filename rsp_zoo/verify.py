@@ -1,0 +1,122 @@
+"""``verify(name)``: re-hash a model's local weights and check its golden [CLS] statistics.
+
+The golden record (manifest field ``golden``) holds statistics of the [CLS] embedding of one
+fixed synthetic image that goes through the model's full preprocessing (a non-square image, so
+the resize and crop are exercised too). Wrong weights, a wrong position table or wrong
+preprocessing all move these numbers; :func:`golden_stats` computes the record.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import hub
+from .errors import RspZooError
+from .registry import model_info
+
+GOLDEN_IMAGE_ID = "rsp_zoo.verify.golden_image/v1 240x320"
+GOLDEN_HEAD = 8  # how many leading [CLS] values the record keeps
+GOLDEN_ATOL = 2e-3  # float32 differences across CPUs / BLAS builds stay far below this
+
+
+def golden_image() -> np.ndarray:
+    """The fixed synthetic RGB image (240x320 uint8): smooth waves plus a sharp xor texture."""
+    y, x = np.mgrid[0:240, 0:320].astype(np.float64)
+    red = 127.5 + 127.5 * np.sin(x / 9.0 + y / 23.0)
+    green = 127.5 + 127.5 * np.cos(y / 7.0 - x / 31.0)
+    blue = (x.astype(np.int64) ^ y.astype(np.int64)) & 255
+    return np.stack([red, green, blue], axis=-1).round().clip(0, 255).astype(np.uint8)
+
+
+def golden_stats(model: torch.nn.Module) -> dict[str, Any]:
+    """The manifest's ``golden`` record for a model: [CLS] statistics of :func:`golden_image`."""
+    from .preprocess import preprocess
+
+    batch = preprocess(model)(golden_image())
+    param = next(model.parameters())
+    with torch.inference_mode():
+        cls = model.eval().forward_features(batch.to(param.device, param.dtype))[0, 0].double().cpu()
+    return {
+        "image": GOLDEN_IMAGE_ID,
+        "cls_mean": round(float(cls.mean()), 6),
+        "cls_std": round(float(cls.std()), 6),
+        "cls_norm": round(float(cls.norm()), 6),
+        "cls_head": [round(float(v), 6) for v in cls[:GOLDEN_HEAD]],
+        "atol": GOLDEN_ATOL,
+    }
+
+
+def compare_golden(stats: dict[str, Any], golden: dict[str, Any]) -> list[str]:
+    """Differences between computed stats and a golden record beyond its ``atol`` (empty: they agree)."""
+    if stats["image"] != golden["image"]:
+        return [f"golden record is for image {golden['image']!r}, this version computes {stats['image']!r}"]
+    atol = float(golden["atol"])
+    problems = []
+    for key in ("cls_mean", "cls_std", "cls_norm"):
+        if abs(stats[key] - golden[key]) > atol:
+            problems.append(f"{key} {stats[key]:.6f} != {golden[key]:.6f}")
+    head = np.abs(np.array(stats["cls_head"]) - np.array(golden["cls_head"]))
+    if head.shape != (len(golden["cls_head"]),) or (head > atol).any():
+        problems.append(f"cls_head {stats['cls_head']} != {golden['cls_head']}")
+    return problems
+
+
+@dataclass
+class VerifyReport:
+    """Outcome of :func:`verify`: ``ok`` and one (check, passed, detail) row per check."""
+
+    name: str
+    ok: bool
+    path: Path | None = None
+    checks: list[tuple[str, bool, str]] = field(default_factory=list)
+
+    @property
+    def summary(self) -> str:
+        """A human-readable report, one line per check."""
+        lines = [f"{self.name}: {'OK' if self.ok else 'FAILED'}" + (f" ({self.path})" if self.path else "")]
+        lines += [f"  [{'ok' if passed else 'FAIL'}] {check}: {detail}" for check, passed, detail in self.checks]
+        return "\n".join(lines)
+
+
+def verify(name: str) -> VerifyReport:
+    """Re-hash a model's local weights and compare its golden [CLS] statistics with the manifest.
+
+    Nothing is downloaded. Unknown names raise ValueError; every other problem is a failed check.
+    """
+    from .factory import load
+
+    entry = model_info(name)
+    report = VerifyReport(name=entry["name"], ok=False)
+    try:
+        path = hub.cached_path(entry["name"])
+    except RspZooError as err:  # a bad copy was found (and removed)
+        report.checks.append(("weights", False, str(err)))
+        return report
+    if path is None:
+        report.checks.append(("weights", False, f"not available locally: {hub.how_to_get(entry)}"))
+        return report
+    report.path = path
+    actual = hub.sha256_file(path, use_memo=False)  # re-read the bytes now, not a remembered hash
+    expected = entry["sha256"] or path.stem
+    origin = "manifest" if entry["sha256"] else "recorded at import (the manifest has none yet)"
+    report.checks.append(("sha256", actual == expected, f"{actual} ({origin}: {expected})"))
+    if actual != expected:
+        return report
+    try:
+        stats = golden_stats(load(entry["name"]))
+    except RspZooError as err:  # e.g. a file that no longer fits the architecture
+        report.checks.append(("load", False, str(err)))
+        return report
+    if entry["golden"] is None:
+        report.checks.append(("golden", True, f"none recorded in the manifest (hash check only); computed {stats}"))
+    else:
+        problems = compare_golden(stats, entry["golden"])
+        detail = "; ".join(problems) if problems else f"[CLS] statistics match within {entry['golden']['atol']}"
+        report.checks.append(("golden", not problems, detail))
+    report.ok = all(passed for _, passed, _ in report.checks)
+    return report

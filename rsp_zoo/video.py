@@ -1,0 +1,183 @@
+"""A small PyAV video reader: probe a file, read chosen frames by seeking, or iterate frames.
+
+Shared by the ``rsp-zoo embed`` CLI and the trainer's frame-pair loader. :func:`read_frames`
+seeks to the keyframe before each wanted frame and decodes forward from there, so reading two
+frames of a long video costs two short decodes, not the whole file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+# Decoding forward is cheaper than a seek (which restarts at a keyframe) for short gaps.
+_SEEK_MIN_GAP = 24
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What :func:`probe` learns about a video's first video stream."""
+
+    num_frames: int
+    fps: float
+    width: int
+    height: int
+
+
+def _import_av():  # noqa: ANN202 - PyAV is optional for the zoo, required for video input
+    try:
+        import av
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("reading video needs PyAV: `pip install av` (or `pip install rsp-zoo[video]`)") from err
+    return av
+
+
+def _open(path: str | Path):  # noqa: ANN202
+    av = _import_av()
+    try:
+        container = av.open(str(path))
+    except (av.FFmpegError, OSError) as err:
+        raise ValueError(f"cannot open video {str(path)!r}: {err}") from err
+    if not container.streams.video:
+        container.close()
+        raise ValueError(f"video {str(path)!r} has no video stream")
+    return container
+
+
+def _stream_fps(stream) -> Fraction:  # noqa: ANN001
+    rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+    if not rate:
+        raise ValueError("the video stream reports no frame rate")
+    return Fraction(rate)
+
+
+def _frame_index(frame, stream, fps: Fraction) -> int:  # noqa: ANN001
+    """The frame's index, from its timestamp (robust to seeking, unlike counting decoded frames)."""
+    start = stream.start_time or 0
+    if frame.pts is None or stream.time_base is None:
+        raise ValueError("a decoded frame has no timestamp")
+    return int(round(float((frame.pts - start) * stream.time_base * fps)))
+
+
+def probe(path: str | Path) -> VideoInfo:
+    """Frame count, frame rate and size of a video's first video stream.
+
+    The frame count comes from the container header when it has one; otherwise (webm, some mkv)
+    the packets are counted by demuxing, without decoding.
+
+    Raises:
+        ValueError: naming the file, when it cannot be opened, has no video stream or no frames.
+    """
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        try:
+            fps = _stream_fps(stream)
+        except ValueError as err:
+            raise ValueError(f"video {str(path)!r}: {err}") from err
+        num_frames = int(stream.frames or 0)
+        if num_frames <= 0:
+            num_frames = sum(1 for packet in container.demux(stream) if packet.size > 0)
+        width, height = int(stream.codec_context.width), int(stream.codec_context.height)
+    except ValueError:
+        raise
+    except Exception as err:  # PyAV raises its own error types for corrupt streams
+        raise ValueError(f"cannot read video {str(path)!r}: {err}") from err
+    finally:
+        container.close()
+    if num_frames <= 0 or width <= 0 or height <= 0:
+        raise ValueError(f"video {str(path)!r} is empty (frames={num_frames}, size={width}x{height})")
+    return VideoInfo(num_frames=num_frames, fps=float(fps), width=width, height=height)
+
+
+def read_frames(path: str | Path, indices: Sequence[int]) -> np.ndarray:
+    """Decode the frames at ``indices`` (any order, repeats allowed) as a (T, H, W, 3) uint8 RGB array.
+
+    Seeks to the keyframe before each wanted frame when it is far from the decoder's position,
+    so only a short run of frames around each index is decoded.
+
+    Raises:
+        ValueError: naming the file, for an unreadable video, a negative index, or an index past
+            the last decodable frame.
+    """
+    wanted = sorted(set(int(i) for i in indices))
+    if not wanted:
+        raise ValueError(f"read_frames({str(path)!r}): no frame indices given")
+    if wanted[0] < 0:
+        raise ValueError(f"read_frames({str(path)!r}): frame indices must be >= 0, got {wanted[0]}")
+    container = _open(path)
+    found: dict[int, np.ndarray] = {}
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        fps = _stream_fps(stream)
+        start = stream.start_time or 0
+        position = -1  # index of the last decoded frame; -1 before the first decode
+        pending = list(wanted)
+        frames = None
+        while pending:
+            target = pending[0]
+            if frames is None or target < position or target - position > _SEEK_MIN_GAP:
+                # Seek to the keyframe at or before the target's timestamp (this also resets the decoder).
+                pts = start + int(Fraction(target) / fps / stream.time_base)
+                container.seek(pts, stream=stream, backward=True, any_frame=False)
+                frames = container.decode(stream)
+            # Otherwise keep decoding forward with the same generator: a new one after the
+            # decoder was drained at the end of the file would fail.
+            reached = False
+            for frame in frames:
+                position = _frame_index(frame, stream, fps)
+                while pending and pending[0] <= position:
+                    # A timestamp gap (dropped frame) can skip an index: the next frame stands in.
+                    found[pending.pop(0)] = frame.to_ndarray(format="rgb24")
+                    reached = True
+                if reached:
+                    break
+            if not reached:
+                raise ValueError(f"video {str(path)!r} has no frame {target} (it ends at frame {position})")
+    except ValueError as err:
+        if str(path) in str(err):
+            raise
+        raise ValueError(f"video {str(path)!r}: {err}") from err
+    except Exception as err:  # PyAV's decode errors for corrupt data
+        raise ValueError(f"cannot decode video {str(path)!r}: {err}") from err
+    finally:
+        container.close()
+    return np.stack([found[int(i)] for i in indices])
+
+
+def iter_frames(path: str | Path, *, step: int = 1, max_frames: int | None = None) -> Iterator[np.ndarray]:
+    """Yield every ``step``-th frame of a video as an (H, W, 3) uint8 RGB array, up to ``max_frames``.
+
+    Raises:
+        ValueError: naming the file, for a bad ``step``/``max_frames``, or a video that cannot be
+            opened or yields no frames.
+    """
+    if step < 1:
+        raise ValueError(f"iter_frames: step must be >= 1, got {step}")
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"iter_frames: max_frames must be >= 1 or None, got {max_frames}")
+    container = _open(path)
+    yielded = 0
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for i, frame in enumerate(container.decode(stream)):
+            if i % step:
+                continue
+            yield frame.to_ndarray(format="rgb24")
+            yielded += 1
+            if max_frames is not None and yielded >= max_frames:
+                return
+    except ValueError:
+        raise
+    except Exception as err:
+        raise ValueError(f"cannot decode video {str(path)!r}: {err}") from err
+    finally:
+        container.close()
+    if yielded == 0:
+        raise ValueError(f"video {str(path)!r} yielded no frames")

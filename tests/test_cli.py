@@ -1,0 +1,137 @@
+"""The rsp-zoo command line: the real console script in subprocesses, plus in-process main() for cheap cases."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import rsp_zoo
+from rsp_zoo.cli import build_parser, main
+from rsp_zoo.embed import load_embeddings
+
+
+def rsp_zoo_command() -> list[str]:
+    """The installed console script beside this Python, else ``python -m rsp_zoo``."""
+    script = Path(sys.executable).parent / "rsp-zoo"
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "rsp_zoo"]
+
+
+def run_cli(*args: str, module: bool = False) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "rsp_zoo"] if module else rsp_zoo_command()
+    return subprocess.run([*command, *args], capture_output=True, text=True, timeout=300)
+
+
+def assert_one_line_error(stderr: str, *needles: str) -> None:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("rsp-zoo: error: "), stderr
+    assert "Traceback" not in stderr
+    for needle in needles:
+        assert needle in lines[0], stderr
+
+
+def test_list_json_from_console_script():
+    result = run_cli("list", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)
+    assert [r["name"] for r in rows] == rsp_zoo.list_models()
+    tiny = next(r for r in rows if r["name"] == "vit_t16_skvideo")
+    assert tiny["architecture"] == "vit_tiny_patch16_224"
+    assert 5e6 < tiny["params"] < 6e6  # ViT-Ti/16 without a head: 5.5M
+    assert set(tiny) >= {"cached", "source", "path"}
+
+
+def test_embed_from_console_script_records_input_order(tmp_path, skvideo_clips):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("b.png", "a.jpg"):
+        Image.fromarray(rng.integers(0, 255, (40, 56, 3), dtype=np.uint8)).save(folder / name)
+    clip = skvideo_clips["bikes"]
+    out = tmp_path / "emb.safetensors"
+    result = run_cli(
+        "embed", "vit_t16_skvideo", str(clip), str(folder), "--out", str(out), "--random-init",
+        "--img-size", "32", "--max-frames", "3", "--frame-step", "2", "--batch-size", "2", "--output", "grid",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    array, header = load_embeddings(out)
+    assert array.shape == (5, 2, 2, 192)
+    assert [(Path(r["source"]).name, r["frame"]) for r in header["inputs"]] == [
+        ("bikes.mp4", 0), ("bikes.mp4", 2), ("bikes.mp4", 4), ("a.jpg", None), ("b.png", None)
+    ]  # fmt: skip
+    assert header["model"] == "vit_t16_skvideo" and header["output"] == "grid"
+    assert np.isfinite(array).all()
+
+
+def test_user_mistakes_print_one_line_through_python_m(tmp_path):
+    result = run_cli("embed", "vit_t16_skvideo", str(tmp_path / "missing.mp4"), "--out", "x.npy", module=True)
+    assert result.returncode == 1
+    assert_one_line_error(result.stderr, "missing.mp4", "does not exist")
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles", "status"),
+    [
+        (["info", "vit_s16_k4OO"], ["unknown model", "vit_s16_k400"], 1),
+        (["frobnicate"], ["invalid choice"], 2),
+        (["embed", "vit_t16_skvideo"], ["required"], 2),
+        (["embed", "vit_t16_skvideo", "x.png", "--out", "x.npy", "--batch-size", "0"], ["positive integer"], 2),
+        (["export", "vit_t16_skvideo", "--onnx", "x.onnx", "--random-init", "--img-size", "30"], ["patch size"], 1),
+        (["download", "vit_b16_k400", "--no-progress"], ["vit_b16_k400", "rsp-zoo import"], 1),
+        (["import", "vit_s16_k400", "missing.pth"], ["missing.pth", "does not exist"], 1),
+    ],
+)
+def test_errors_are_one_line_and_nonzero(argv, needles, status, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "x.png").write_bytes(b"")
+    with pytest.raises(SystemExit) as exit_info:
+        raise SystemExit(main(argv))
+    assert exit_info.value.code == status
+    assert_one_line_error(capsys.readouterr().err, *needles)
+
+
+def test_unreadable_inputs_are_user_errors(tmp_path, capsys):
+    bad_video = tmp_path / "broken.mp4"
+    bad_video.write_bytes(b"not a video at all")
+    args = ["embed", "vit_t16_skvideo", str(bad_video), "--out", str(tmp_path / "o.npy"), "--random-init"]
+    assert main([*args, "--img-size", "32", "--no-progress"]) == 1
+    assert_one_line_error(capsys.readouterr().err, "broken.mp4")
+    assert main(["embed", "vit_t16_skvideo", str(bad_video), "--out", str(tmp_path / "o.txt")]) == 1
+    assert_one_line_error(capsys.readouterr().err, ".npy or .safetensors")
+
+
+def test_every_command_has_help(capsys):
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices  # noqa: SLF001 - the registered subcommands
+    assert {"list", "info", "download", "import", "verify", "embed", "export"} <= set(commands)
+    for command in commands:
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--help"])
+        assert exit_info.value.code == 0
+        assert "usage: rsp-zoo " + command in capsys.readouterr().out
+
+
+def test_info_json_and_table(capsys):
+    assert main(["info", "vit_small_patch16_224.rsp_k400", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["name"] == "vit_s16_k400" and info["cache"] == {"state": "not cached", "path": None}
+    assert info["architecture"] == "vit_small_patch16_224" and "sha256" in info
+    assert main(["list"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split() == ["NAME", "ARCHITECTURE", "PARAMS", "CACHED", "SOURCE"]
+    assert any(line.startswith("vit_s16_k400 ") and "21.7M" in line for line in table)
+
+
+def test_verify_reports_a_missing_model_as_a_failed_check(capsys):
+    # The authors' models are never in the test's private cache (the embedded one may ship weights).
+    assert main(["verify", "vit_s16_k400"]) == 1
+    assert "FAIL" in capsys.readouterr().out
+    assert main(["verify", "vit_s16_k400", "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] is False and report["checks"][0]["check"] == "weights"

@@ -1,0 +1,147 @@
+"""Embedding images, folders and videos: order, shapes, batching, precision choice, files on disk."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+import rsp_zoo
+from rsp_zoo import embed as embed_module
+from rsp_zoo.embed import (
+    Embeddings,
+    collect_inputs,
+    embed,
+    load_embeddings,
+    resolve_backend,
+    resolve_precision,
+    save_embeddings,
+)
+from rsp_zoo.video import read_frames
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    model.set_input_size(img_size=(32, 32))
+    model.pretrained_cfg = {**model.pretrained_cfg, "input_size": (3, 32, 32)}
+    return model
+
+
+@pytest.fixture
+def image_folder(tmp_path):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for name in ("02.png", "01.jpg", "10.png"):
+        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(folder / name)
+    (folder / "notes.txt").write_text("ignored: not an image")
+    return folder
+
+
+def test_collect_inputs_keeps_argument_order_and_sorts_folders(image_folder, skvideo_clips):
+    clip = skvideo_clips["bikes"]
+    found = collect_inputs([image_folder, clip, image_folder / "10.png"])
+    assert [(f.path.name, f.kind) for f in found] == [
+        ("01.jpg", "image"), ("02.png", "image"), ("10.png", "image"), ("bikes.mp4", "video"), ("10.png", "image")
+    ]  # fmt: skip
+
+
+def test_collect_inputs_errors_name_the_input(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing.png"):
+        collect_inputs([tmp_path / "nothing.png"])
+    (tmp_path / "a.txt").write_text("x")
+    with pytest.raises(ValueError, match="neither an image nor a video"):
+        collect_inputs([tmp_path / "a.txt"])
+    with pytest.raises(ValueError, match="holds no images"):
+        collect_inputs([tmp_path])
+
+
+def test_embed_video_frames_match_single_frame_features(tiny, skvideo_clips):
+    clip = skvideo_clips["bikes"]
+    result = embed(tiny, [clip], frame_step=3, max_frames=4, batch_size=3, precision="fp32", progress=False)
+    assert result.array.shape == (4, 192) and result.precision == "fp32"
+    assert [r["frame"] for r in result.records] == [0, 3, 6, 9]
+    # Frame 6 alone, through the public API: the batched row must be the same vector.
+    frame = read_frames(clip, [6])
+    with torch.no_grad():
+        alone = rsp_zoo.extract_features(tiny, rsp_zoo.preprocess(tiny)(frame)).cls[0].numpy()
+    np.testing.assert_allclose(result.array[2], alone, atol=1e-5)
+
+
+@pytest.mark.parametrize(("output", "shape"), [("cls", (3, 192)), ("patch", (3, 4, 192)), ("grid", (3, 2, 2, 192))])
+def test_outputs_and_batch_size_invariance(tiny, image_folder, output, shape):
+    one = embed(tiny, [image_folder], output=output, batch_size=1, precision="fp32", progress=False)
+    many = embed(tiny, [image_folder], output=output, batch_size=8, precision="fp32", progress=False)
+    assert one.array.shape == shape and one.array.dtype == np.float32
+    np.testing.assert_allclose(one.array, many.array, atol=1e-5)
+    assert [r["source"].rsplit("/", 1)[-1] for r in one.records] == ["01.jpg", "02.png", "10.png"]
+
+
+def test_bf16_is_close_to_fp32(tiny, image_folder):
+    fp32 = embed(tiny, [image_folder], precision="fp32", progress=False).array
+    bf16 = embed(tiny, [image_folder], precision="bf16", progress=False)
+    assert bf16.precision == "bf16"
+    cosine = (fp32 * bf16.array).sum(1) / np.linalg.norm(fp32, axis=1) / np.linalg.norm(bf16.array, axis=1)
+    assert cosine.min() > 0.99
+
+
+def test_resolve_precision(monkeypatch):
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    monkeypatch.setattr(embed_module, "_cpu_has_bf16_units", lambda: True)
+    assert resolve_precision("auto", cpu) == "bf16"
+    monkeypatch.setattr(embed_module, "_cpu_has_bf16_units", lambda: False)
+    assert resolve_precision("auto", cpu) == "fp32"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("fp8", cpu)
+
+
+def test_onnxruntime_backend_matches_pytorch(tiny, image_folder):
+    eager = embed(tiny, [image_folder], output="grid", backend="torch", precision="fp32", progress=False)
+    onnx = embed(tiny, [image_folder], output="grid", backend="onnxruntime", batch_size=2, progress=False)
+    assert (eager.backend, onnx.backend) == ("torch", "onnxruntime")
+    np.testing.assert_allclose(onnx.array, eager.array, atol=1e-4)
+    assert onnx.records == eager.records
+
+
+def test_resolve_backend():
+    cpu = torch.device("cpu")
+    many = embed_module.ONNX_MIN_IMAGES
+    assert resolve_backend("auto", "fp32", cpu, many) == "onnxruntime"
+    assert resolve_backend("auto", "fp32", cpu, many - 1) == "torch"  # export would cost more than it saves
+    assert resolve_backend("auto", "bf16", cpu, many) == "torch"
+    assert resolve_backend("torch", "fp32", cpu, many) == "torch"
+    with pytest.raises(ValueError, match="runs fp32 on the CPU"):
+        resolve_backend("onnxruntime", "bf16", cpu, many)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        resolve_backend("tensorrt", "fp32", cpu, many)
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".safetensors"])
+def test_save_and_load_round_trip(tmp_path, suffix):
+    array = np.arange(24, dtype=np.float32).reshape(3, 8)
+    records = [{"source": "a.mp4", "frame": 0}, {"source": "a.mp4", "frame": 5}, {"source": "b.png", "frame": None}]
+    result = Embeddings(array, records, "cls", "fp32", metadata={"model": "vit_t16_skvideo"})
+    written = save_embeddings(result, tmp_path / f"sub/emb{suffix}")
+    assert written[0].is_file() and len(written) == (2 if suffix == ".npy" else 1)
+    loaded, header = load_embeddings(written[0])
+    np.testing.assert_array_equal(loaded, array)
+    assert header["inputs"] == records and header["model"] == "vit_t16_skvideo" and header["shape"] == [3, 8]
+    with pytest.raises(ValueError, match=r"\.npy or \.safetensors"):
+        save_embeddings(result, tmp_path / "emb.pt")
+
+
+def test_bad_options(tiny, image_folder):
+    with pytest.raises(ValueError, match="output must be one of"):
+        embed(tiny, [image_folder], output="tokens", progress=False)
+    with pytest.raises(ValueError, match="batch size"):
+        embed(tiny, [image_folder], batch_size=0, progress=False)
+    with pytest.raises(ValueError, match="frame_step"):
+        embed(tiny, [image_folder], frame_step=0, progress=False)
+    broken = image_folder / "broken.png"
+    broken.write_bytes(b"\x89PNG not really")
+    with pytest.raises(ValueError, match="broken.png"):
+        embed(tiny, [broken], progress=False)

@@ -1,0 +1,293 @@
+"""Frame pairs from a folder tree of videos (SPEC: Inputs and augmentation).
+
+* :func:`build_index` finds the videos (mp4, webm, avi, mkv, mov; any tree, Kinetics-400's
+  ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
+  that cannot be read, are empty or too short are reported, counted and left out.
+* :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
+  applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
+  times per video. Its randomness is a pure function of (seed, epoch, index), so a resumed run
+  sees exactly the batches an uninterrupted one would, whatever the number of workers.
+* :class:`ResumableDistributedSampler`: ``DistributedSampler`` that can skip the part of an
+  epoch a checkpoint already consumed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset, DistributedSampler
+
+from rsp_zoo.video import probe, read_frames
+
+log = logging.getLogger(__name__)
+
+VIDEO_EXTENSIONS = (".mp4", ".webm", ".avi", ".mkv", ".mov")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+INDEX_VERSION = 1
+_MAX_READ_ATTEMPTS = 10
+
+
+# ----------------------------------------------------------------------------------------------
+# The index
+
+
+def find_videos(root: str | Path) -> list[Path]:
+    """Every video file under ``root`` (recursively, by extension), sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"--data_path {str(root)!r} is not a directory")
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTENSIONS and p.is_file())
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def build_index(
+    root: str | Path, index_path: str | Path | None = None, min_frames: int = 2, progress: bool = False
+) -> dict[str, Any]:
+    """Probe every video under ``root`` once; reuse ``index_path`` (JSON) for unchanged files.
+
+    Args:
+        root: the folder tree of videos.
+        index_path: where the JSON index lives (read if present, rewritten if anything changed).
+        min_frames: videos with fewer frames are skipped (two frames are needed for a pair).
+        progress: show a progress bar while probing.
+
+    Returns:
+        ``{"version", "root", "videos": [{"path", "num_frames", "fps", "width", "height", "size",
+        "mtime"}], "skipped": [{"path", "reason", ...}]}`` with paths relative to ``root``.
+
+    Raises:
+        ValueError: when ``root`` holds no usable video.
+    """
+    root = Path(root)
+    files = find_videos(root)
+    cached: dict[str, dict[str, Any]] = {}
+    if index_path is not None and Path(index_path).is_file():
+        try:
+            old = json.loads(Path(index_path).read_text())
+            if old.get("version") == INDEX_VERSION:
+                for e in old.get("videos", []) + old.get("skipped", []):
+                    if "num_frames" in e:  # probed fine: a too-short reason depends on min_frames, recompute it
+                        e.pop("reason", None)
+                    cached[e["path"]] = e
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            log.warning("ignoring unreadable video index %s; rebuilding it", index_path)
+    videos, skipped, changed = [], [], False
+    iterator: Any = files
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(files, desc="indexing videos", unit="video")
+    for path in iterator:
+        rel = path.relative_to(root).as_posix()
+        stat = path.stat()
+        entry = cached.get(rel)
+        if entry is None or entry.get("size") != stat.st_size or entry.get("mtime") != stat.st_mtime:
+            changed = True
+            entry = {"path": rel, "size": stat.st_size, "mtime": stat.st_mtime}
+            try:
+                info = probe(path)
+                entry.update(num_frames=info.num_frames, fps=info.fps, width=info.width, height=info.height)
+            except ValueError as err:
+                entry["reason"] = str(err)
+        if "reason" not in entry and entry["num_frames"] < min_frames:
+            entry = {**entry, "reason": f"only {entry['num_frames']} frames (need at least {min_frames})"}
+        (skipped if "reason" in entry else videos).append(entry)
+    index = {"version": INDEX_VERSION, "root": str(root.resolve()), "videos": videos, "skipped": skipped}
+    if index_path is not None and (changed or len(cached) != len(files)):
+        _atomic_write_text(Path(index_path), json.dumps(index, indent=1))
+    for entry in skipped:
+        log.warning("skipping video %s: %s", entry["path"], entry["reason"])
+    if not videos:
+        raise ValueError(
+            f"no usable video under {str(root)!r} ({len(files)} files with extensions "
+            f"{', '.join(VIDEO_EXTENSIONS)}, {len(skipped)} skipped)"
+        )
+    return index
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampling and augmentation
+
+
+def sample_pair_indices(num_frames: int, rng: np.random.Generator, gap: tuple[int, int] = (4, 48)) -> tuple[int, int]:
+    """Frame indices (t, t + k) with k uniform in [gap[0], gap[1]].
+
+    A video too short for the largest gap gives two distinct random frames, in order (SPEC).
+    """
+    lo, hi = gap
+    if num_frames > hi:
+        k = int(rng.integers(lo, hi + 1))
+        t = int(rng.integers(0, num_frames - k))
+        return t, t + k
+    a, b = sorted(int(i) for i in rng.choice(num_frames, size=2, replace=False))
+    return a, b
+
+
+def random_resized_crop_params(
+    height: int,
+    width: int,
+    rng: np.random.Generator,
+    scale: tuple[float, float] = (0.5, 1.0),
+    ratio: tuple[float, float] = (3 / 4, 4 / 3),
+) -> tuple[int, int, int, int]:
+    """(top, left, crop_h, crop_w) drawn as torchvision's ``RandomResizedCrop.get_params`` does."""
+    area = height * width
+    log_ratio = (math.log(ratio[0]), math.log(ratio[1]))
+    for _ in range(10):
+        target = area * rng.uniform(*scale)
+        aspect = math.exp(rng.uniform(*log_ratio))
+        w = int(round(math.sqrt(target * aspect)))
+        h = int(round(math.sqrt(target / aspect)))
+        if 0 < w <= width and 0 < h <= height:
+            return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
+    # Fallback: the largest centre crop within the ratio range.
+    in_ratio = width / height
+    if in_ratio < ratio[0]:
+        w, h = width, int(round(width / ratio[0]))
+    elif in_ratio > ratio[1]:
+        h, w = height, int(round(height * ratio[1]))
+    else:
+        w, h = width, height
+    return (height - h) // 2, (width - w) // 2, h, w
+
+
+def crop_resize_normalize(
+    frames: np.ndarray,
+    crop: tuple[int, int, int, int],
+    size: int,
+    flip: bool,
+    mean: Sequence[float],
+    std: Sequence[float],
+) -> torch.Tensor:
+    """(T, H, W, 3) uint8 -> (T, 3, size, size) normalised float, one crop and flip for all T frames.
+
+    Bicubic with antialiasing and clamping to [0, 1], as PIL's bicubic resize of a uint8 image.
+    """
+    top, left, h, w = crop
+    x = torch.from_numpy(np.ascontiguousarray(frames[:, top : top + h, left : left + w]))
+    x = x.permute(0, 3, 1, 2).float().div_(255.0)
+    x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
+    if flip:
+        x = x.flip(-1)
+    mean_t = torch.tensor(mean).view(1, 3, 1, 1)
+    std_t = torch.tensor(std).view(1, 3, 1, 1)
+    return (x - mean_t) / std_t
+
+
+class FramePairDataset(Dataset):
+    """Pairs (x_t, x_tk) from indexed videos; item i is ``repeated_sampling`` pairs of video i.
+
+    An index ``epoch * len(self) + i`` draws epoch ``epoch``'s augmentation of video i.
+
+    ``__getitem__`` returns ``(src, tgt, failed)``: two (R, 3, S, S) tensors and the number of
+    videos that could not be read and were replaced by another (reported by the trainer).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        videos: Sequence[dict[str, Any]],
+        input_size: int = 224,
+        repeated_sampling: int = 2,
+        gap: tuple[int, int] = (4, 48),
+        scale: tuple[float, float] = (0.5, 1.0),
+        independent_aug: bool = False,
+        seed: int = 0,
+    ) -> None:
+        if repeated_sampling < 1:
+            raise ValueError(f"repeated_sampling must be >= 1, got {repeated_sampling}")
+        if not 1 <= gap[0] <= gap[1]:
+            raise ValueError(f"the frame gap range must satisfy 1 <= min <= max, got {gap}")
+        self.root = Path(root)
+        self.videos = list(videos)
+        self.input_size = input_size
+        self.repeated_sampling = repeated_sampling
+        self.gap = gap
+        self.scale = scale
+        self.independent_aug = independent_aug
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.videos)
+
+    def _pairs(self, entry: dict[str, Any], rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        pairs = [sample_pair_indices(entry["num_frames"], rng, self.gap) for _ in range(self.repeated_sampling)]
+        frames = read_frames(self.root / entry["path"], [i for pair in pairs for i in pair])  # (2R, H, W, 3)
+        src, tgt = [], []
+        for r in range(self.repeated_sampling):
+            two = frames[2 * r : 2 * r + 2]
+            height, width = two.shape[1:3]
+            if self.independent_aug:  # ablation: a different crop and flip per frame
+                out = [
+                    crop_resize_normalize(
+                        two[j : j + 1],
+                        random_resized_crop_params(height, width, rng, self.scale),
+                        self.input_size,
+                        bool(rng.random() < 0.5),
+                        IMAGENET_MEAN,
+                        IMAGENET_STD,
+                    )[0]
+                    for j in range(2)
+                ]
+            else:
+                crop = random_resized_crop_params(height, width, rng, self.scale)
+                out = crop_resize_normalize(
+                    two, crop, self.input_size, bool(rng.random() < 0.5), IMAGENET_MEAN, IMAGENET_STD
+                )
+            src.append(out[0])
+            tgt.append(out[1])
+        return torch.stack(src), torch.stack(tgt)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """Pairs of video ``index % len(self)`` for epoch ``index // len(self)`` (see the sampler)."""
+        epoch, index = divmod(int(index), len(self.videos))
+        for attempt in range(_MAX_READ_ATTEMPTS):
+            # Replacement videos are a deterministic function of (index, attempt) too.
+            i = index if attempt == 0 else (index + attempt * 7919) % len(self.videos)
+            rng = np.random.default_rng([self.seed, epoch, i, attempt])
+            entry = self.videos[i]
+            try:
+                src, tgt = self._pairs(entry, rng)
+                return src, tgt, attempt
+            except ValueError as err:
+                log.warning("skipping unreadable video %s: %s", entry["path"], err)
+        raise RuntimeError(f"{_MAX_READ_ATTEMPTS} videos in a row could not be read near index {index} of {self.root}")
+
+
+class ResumableDistributedSampler(DistributedSampler):
+    """``DistributedSampler`` that tags each index with its epoch and can skip an epoch's start.
+
+    It yields ``epoch * len(dataset) + i``: :class:`FramePairDataset` decodes the epoch from the
+    index, so persistent workers (which hold their own copy of the dataset) still draw this
+    epoch's augmentations. ``skip`` drops the first samples of this rank's epoch (on resume).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.skip = 0
+
+    def __iter__(self) -> Iterator[int]:
+        n = len(self.dataset)
+        indices = list(super().__iter__())[self.skip :]
+        return iter([self.epoch * n + i for i in indices])
+
+    def __len__(self) -> int:
+        return max(0, self.num_samples - self.skip)

@@ -1,0 +1,211 @@
+"""Export a training checkpoint's encoder into the zoo: timm-keyed safetensors + a manifest entry.
+
+    python training/export.py out/checkpoint-00002000.pth --name vit_t16_skvideo \\
+        --out rsp_zoo/weights/vit_t16_skvideo.safetensors --manifest weights_manifest.json
+
+The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
+``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only (STYLE.md). The
+file is checked by building the entry's encoder with ``rsp_zoo.factory.create_encoder`` and
+loading it strictly; the entry follows ``rsp_zoo.registry.ENTRY_SCHEMA``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from safetensors.torch import save_file  # noqa: E402
+
+import rsp_zoo  # noqa: E402
+from rsp_zoo.factory import create_encoder  # noqa: E402
+from rsp_zoo.registry import validate_entry, validate_manifest  # noqa: E402
+from training.checkpoint import load_checkpoint  # noqa: E402
+from training.config import ARCHS, ModelConfig  # noqa: E402
+from training.data import IMAGENET_MEAN, IMAGENET_STD  # noqa: E402
+from training.model import encoder_state_dict  # noqa: E402
+
+# Entry fields a re-export keeps from an existing manifest entry of the same name.
+_KEPT_FIELDS = ("description", "aliases", "license", "paper")
+_ABLATION_FIELDS = (
+    "latent",
+    "mae",
+    "mae_decoder",
+    "mae_projection",
+    "latent_concat",
+    "future_mask_ratio",
+    "noise_scale",
+    "kl_scale",
+    "norm_pix_loss",
+)
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def encoder_kwargs(cfg: ModelConfig) -> dict[str, Any]:
+    """timm kwargs that differ from ``cfg.timm_arch``'s defaults (the entry's ``model_kwargs``)."""
+    defaults = {"img_size": 224, "patch_size": 16, "mlp_ratio": 4.0, **ARCHS[cfg.arch][1]}
+    kwargs = {k: getattr(cfg, k) for k in defaults if getattr(cfg, k) != defaults[k]}
+    if "mlp_ratio" in kwargs:
+        kwargs["mlp_ratio"] = float(kwargs["mlp_ratio"])
+    return kwargs
+
+
+def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
+    """One line describing how the weights were trained (the manifest's ``recipe``)."""
+    defaults = ModelConfig()
+    ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
+    total = args.get("batch_size", 0) * args.get("accum_iter", 1) * args.get("_world_size", 1)
+    return (
+        f"RSP ({cfg.arch}: encoder {cfg.embed_dim}x{cfg.depth}, {cfg.num_heads} heads, patch {cfg.patch_size}, "
+        f"{cfg.img_size}px; decoder {cfg.decoder_embed_dim}x{cfg.decoder_depth}, {cfg.decoder_num_heads} heads; "
+        f"{cfg.stoch}x{cfg.discrete} latent, KL scale {cfg.kl_scale}, noise {cfg.noise_scale}, mask {cfg.mask_ratio}"
+        f"{'; ablations: ' + ', '.join(ablations) if ablations else ''}) trained by rsp-zoo training/pretrain.py "
+        f"for {step} steps on {Path(str(args.get('data_path', '?'))).name}: batch {total} x repeated sampling "
+        f"{args.get('repeated_sampling')}, AdamW blr {args.get('blr')}, wd {args.get('weight_decay')}, "
+        f"precision {args.get('precision')}, seed {args.get('seed')}."
+    )
+
+
+def _package_relative(path: Path) -> str | None:
+    """The path relative to the installed rsp_zoo package when the file lies inside it."""
+    package = Path(rsp_zoo.__file__).resolve().parent
+    try:
+        return path.resolve().relative_to(package).as_posix()
+    except ValueError:
+        return None
+
+
+def export_encoder(checkpoint: str | Path, out: str | Path) -> tuple[Path, ModelConfig, dict[str, Any]]:
+    """Write the checkpoint's encoder as safetensors (atomically) and check ``rsp_zoo`` can build it.
+
+    Returns:
+        (the file, the model config, the checkpoint's args dict plus its ``step``).
+    """
+    state = load_checkpoint(checkpoint)
+    if "model_config" not in state:
+        raise ValueError(
+            f"{checkpoint} has no 'model_config': it was not written by training/pretrain.py "
+            "(import the authors' release with `rsp-zoo import NAME FILE` instead)"
+        )
+    cfg = ModelConfig.from_dict(state["model_config"])
+    tensors = {k: v.detach().float().contiguous().clone() for k, v in encoder_state_dict(state["model"]).items()}
+    # Check against the architecture the zoo will build (strict: no missing or extra key).
+    entry = {"architecture": cfg.timm_arch, "model_kwargs": encoder_kwargs(cfg)}
+    probe_entry = {
+        **entry,
+        "name": "export-check",
+        "input_size": [3, cfg.img_size, cfg.img_size],
+        "mean": list(IMAGENET_MEAN),
+        "std": list(IMAGENET_STD),
+        "interpolation": "bicubic",
+        "crop_pct": 0.875,
+        "crop_mode": "center",
+        "license": "MIT",
+    }
+    encoder = create_encoder(probe_entry)
+    encoder.load_state_dict(tensors, strict=True)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    metadata = {"format": "pt", "architecture": cfg.timm_arch, "model_kwargs": json.dumps(entry["model_kwargs"])}
+    save_file(tensors, str(tmp), metadata=metadata)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, out)
+    args = dict(state.get("args") or {})
+    args["_world_size"] = int(state.get("world_size", 1))
+    args["_step"] = int(state.get("step", 0))
+    return out, cfg, args
+
+
+def make_entry(
+    path: Path, cfg: ModelConfig, args: dict[str, Any], description: str | None = None, license: str = "MIT"
+) -> dict[str, Any]:
+    """The manifest entry for an exported file (validated against the registry's schema)."""
+    package_file = _package_relative(path)
+    entry = {
+        "description": description
+        or f"RSP {cfg.arch} encoder trained with rsp-zoo's training/pretrain.py ({args['_step']} steps).",
+        "aliases": [],
+        "architecture": cfg.timm_arch,
+        "model_kwargs": encoder_kwargs(cfg),
+        "input_size": [3, cfg.img_size, cfg.img_size],
+        "patch_size": cfg.patch_size,
+        "mean": list(IMAGENET_MEAN),
+        "std": list(IMAGENET_STD),
+        "interpolation": "bicubic",
+        "crop_pct": 0.875,
+        "crop_mode": "center",
+        "source": {
+            "hf_hub": None,
+            "package_file": package_file,
+            "release_url": None,
+            "release_note": None if package_file else f"Exported locally to {path}; host it or ship it to serve it.",
+        },
+        "sha256": sha256_of(path),
+        "size_bytes": path.stat().st_size,
+        "license": license,
+        "paper": None,
+        "recipe": recipe(cfg, args, args["_step"]),
+        "golden": None,  # golden outputs belong to the old weights; regenerate them
+    }
+    validate_entry("exported", entry)
+    return entry
+
+
+def merge_into_manifest(manifest_path: str | Path, name: str, entry: dict[str, Any]) -> dict[str, Any]:
+    """Set ``models[name]`` in the manifest file (keeping description, aliases, licence, paper of an
+    existing entry unless the new one sets them), validate the whole manifest, write it atomically."""
+    path = Path(manifest_path)
+    manifest = json.loads(path.read_text()) if path.is_file() else {"schema_version": 1, "models": {}}
+    old = manifest["models"].get(name, {})
+    merged = dict(entry)
+    for field in _KEPT_FIELDS:
+        if field in old and (field != "description" or entry.get("_default_description")):
+            merged[field] = old[field]
+    merged.pop("_default_description", None)
+    manifest["models"][name] = merged
+    validate_manifest(manifest)
+    target = path.resolve()  # write through a symlink (rsp_zoo/weights_manifest.json is one)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, target)
+    return merged
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Export a checkpoint; prints the manifest entry as JSON and returns it."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoint", help="a checkpoint-*.pth written by training/pretrain.py")
+    p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_skvideo)")
+    p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
+    p.add_argument("--manifest", default=None, help="merge the entry into this manifest JSON")
+    p.add_argument("--description", default=None, help="the entry's description")
+    p.add_argument("--license", default="MIT", help="the entry's licence")
+    a = p.parse_args(argv)
+    out = Path(a.out) if a.out else Path(a.checkpoint).with_name(f"{a.name}.safetensors")
+    path, cfg, args = export_encoder(a.checkpoint, out)
+    entry = make_entry(path, cfg, args, a.description, a.license)
+    if a.manifest:
+        entry["_default_description"] = a.description is None
+        entry = merge_into_manifest(a.manifest, a.name, entry)
+    print(json.dumps({a.name: entry}, indent=2))
+    return entry
+
+
+if __name__ == "__main__":
+    main()

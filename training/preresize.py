@@ -1,0 +1,123 @@
+"""Pre-resize a video tree to a short side of 256 px (as the authors did), for faster loading.
+
+    python training/preresize.py K400/train K400/train_256 [--short_side 256]
+
+The output mirrors the input tree (every file as .mp4, H.264 when PyAV's FFmpeg has it). It is
+resumable: a finished output is skipped, and each file is written under a temporary name and
+renamed when complete, so an interrupted run never leaves a truncated video under a final name.
+Unreadable inputs are reported and counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import av  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from rsp_zoo.video import probe  # noqa: E402
+from training.data import find_videos  # noqa: E402
+
+
+def target_size(width: int, height: int, short_side: int) -> tuple[int, int]:
+    """(width, height) with the short side ``short_side`` (never upscaled), both even (yuv420p)."""
+    scale = min(1.0, short_side / min(width, height))
+    return max(2, int(round(width * scale / 2)) * 2), max(2, int(round(height * scale / 2)) * 2)
+
+
+def _codec() -> str:
+    try:
+        av.codec.Codec("libx264", "w")
+        return "libx264"
+    except Exception:  # FFmpeg built without x264
+        return "mpeg4"
+
+
+def resize_video(
+    src: Path, dst: Path, short_side: int = 256, crf: int = 23, gop: int = 16, frames: range | None = None
+) -> None:
+    """Re-encode ``src`` to ``dst`` at the target size and the same frame rate (atomic).
+
+    ``frames`` keeps only those source frame indices (e.g. to hold the end of a clip out).
+    """
+    tmp = dst.with_name(f".{dst.stem}.{os.getpid()}.tmp.mp4")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with av.open(str(src)) as inp, av.open(str(tmp), "w", format="mp4") as out:
+            stream = inp.streams.video[0]
+            stream.thread_type = "AUTO"
+            rate = Fraction(stream.average_rate or stream.guessed_rate or 25)
+            width, height = target_size(stream.codec_context.width, stream.codec_context.height, short_side)
+            codec = _codec()
+            enc = out.add_stream(codec, rate=rate)
+            enc.width, enc.height, enc.pix_fmt = width, height, "yuv420p"
+            # A keyframe every `gop` frames keeps seeking to a random frame cheap for the loader.
+            enc.options = {"g": str(gop)}
+            if codec == "libx264":
+                enc.options = {"crf": str(crf), "preset": "veryfast", "g": str(gop)}
+            kept = 0
+            for i, frame in enumerate(inp.decode(stream)):
+                if frames is not None and i not in frames:
+                    continue
+                small = frame.reformat(width=width, height=height, format="yuv420p", interpolation="BICUBIC")
+                small.pts, small.time_base = kept, 1 / rate  # consecutive frames at the source's rate
+                kept += 1
+                for packet in enc.encode(small):
+                    out.mux(packet)
+            for packet in enc.encode():
+                out.mux(packet)
+        os.replace(tmp, dst)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def preresize(
+    src_root: str | Path, dst_root: str | Path, short_side: int = 256, crf: int = 23, gop: int = 16
+) -> dict[str, int]:
+    """Resize every video under ``src_root`` into ``dst_root``; returns counts done/skipped/failed."""
+    src_root, dst_root = Path(src_root), Path(dst_root)
+    counts = {"done": 0, "skipped": 0, "failed": 0}
+    files = find_videos(src_root)
+    bar = tqdm(files, unit="video", desc="pre-resizing")
+    for src in bar:
+        dst = (dst_root / src.relative_to(src_root)).with_suffix(".mp4")
+        if dst.is_file():
+            try:
+                probe(dst)
+                counts["skipped"] += 1
+                continue
+            except ValueError:
+                dst.unlink()  # a broken earlier output: redo it
+        try:
+            resize_video(src, dst, short_side, crf, gop)
+            counts["done"] += 1
+        except (av.FFmpegError, ValueError, OSError) as err:
+            counts["failed"] += 1
+            tqdm.write(f"failed: {src}: {err}")
+        bar.set_postfix(counts)
+    return counts
+
+
+def main(argv: list[str] | None = None) -> dict[str, int]:
+    p = argparse.ArgumentParser(description="Pre-resize a video tree (short side 256) for faster RSP training.")
+    p.add_argument("src", help="input folder tree of videos")
+    p.add_argument("dst", help="output folder (same tree, .mp4 files)")
+    p.add_argument("--short_side", type=int, default=256, help="short side in pixels (never upscaled)")
+    p.add_argument("--crf", type=int, default=23, help="H.264 quality (lower is better)")
+    p.add_argument("--gop", type=int, default=16, help="keyframe interval (short: cheap seeks to random frames)")
+    a = p.parse_args(argv)
+    counts = preresize(a.src, a.dst, a.short_side, a.crf, a.gop)
+    print(f"done {counts['done']}, skipped (already there) {counts['skipped']}, failed {counts['failed']}")
+    return counts
+
+
+if __name__ == "__main__":
+    main()
