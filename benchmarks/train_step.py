@@ -14,6 +14,7 @@ is the row's own):
     python benchmarks/train_step.py              # rsp_vit_small_patch16, 224 px, batch 8, 5 timed steps
     python benchmarks/train_step.py --quick      # 2 timed steps (a smoke run on a shared CPU)
     python benchmarks/train_step.py --device cuda
+    python benchmarks/train_step.py --steps 20   # a longer loss curve for the bf16 check
 
 It prints the CPU's ISA (AVX2 / AVX-512 / AVX512-BF16 / AMX): bf16 is only fast where the
 CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and slower.
@@ -103,8 +104,7 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
     )
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    first_loss = None
-    times = []
+    losses, times = [], []
     for i in range(args.warmup + args.steps):
         decode_prior = row["prior_every_step"] or (i % args.log_every == 0)
         start = time.perf_counter()
@@ -115,8 +115,7 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
         opt.zero_grad(set_to_none=True)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        if i == 0:
-            first_loss = float(out.loss)
+        losses.append(float(out.loss.detach()))
         if i >= args.warmup:
             times.append(time.perf_counter() - start)
     if device.type == "cuda":
@@ -124,7 +123,7 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
     mean = sum(times) / len(times)
-    return {"row": name, "pairs_per_s": b / mean, "step_s": mean, "peak_gib": peak, "first_loss": first_loss}
+    return {"row": name, "pairs_per_s": b / mean, "step_s": mean, "peak_gib": peak, "losses": losses}
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
@@ -167,8 +166,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
         print(f"{r['row']:<12} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
               f"{mem:>14.2f}x")  # fmt: skip
-    losses = {r["row"]: r["first_loss"] for r in results}
-    print("first-step loss (same weights and draws):", json.dumps(losses))
+    # Same weights, inputs and draws in every row: the loss curves must agree (bf16 within rounding).
+    print("loss per step (same weights, inputs and draws):")
+    for r in results:
+        worst = max(abs(a - b) / abs(b) for a, b in zip(r["losses"], base["losses"], strict=True)) if base else 0.0
+        print(f"  {r['row']:<12} {' '.join(f'{v:.4f}' for v in r['losses'])}   max rel. diff vs release {worst:.1e}")
     if args.json:
         Path(args.json).write_text(json.dumps({"isa": isa, "results": results}, indent=1))
     return results

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from _common import load_model, sample_clip
+from _common import sample_clip
 from PIL import Image, ImageDraw
 
 import rsp_zoo
@@ -69,7 +69,7 @@ def main() -> None:
     parser.add_argument("--out", default="out/correspondence.png")
     args = parser.parse_args()
 
-    model = load_model(args.model)
+    model = rsp_zoo.load(args.model)
     patch = model.patch_embed.patch_size[0]
     height, width = (v // patch * patch for v in args.size)  # the grid needs multiples of the patch size
     frames = read_frames(sample_clip(args.clip), list(args.frames))

@@ -17,9 +17,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import load_model, sample_clip
+from _common import sample_clip
 from label_propagation import overlay, propagate_sequence
 
+import rsp_zoo
 from rsp_zoo import DEFAULT_MODEL
 from rsp_zoo.embed import embed, save_embeddings
 from rsp_zoo.metrics import region_similarity
@@ -36,7 +37,7 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = load_model(DEFAULT_MODEL)
+    model = rsp_zoo.load(DEFAULT_MODEL)
 
     start = time.perf_counter()
     result = embed(

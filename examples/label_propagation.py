@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import load_model, sample_clip
+from _common import sample_clip
 from PIL import Image
 
 import rsp_zoo
@@ -26,10 +26,14 @@ from rsp_zoo.synthetic import make_davis_sequence
 
 
 def overlay(frames: np.ndarray, masks: np.ndarray, alpha: float = 0.5) -> Image.Image:
-    """Frames (T, H, W, 3) with their id masks (T, H, W) blended in DAVIS colours, in one row."""
+    """Frames (T, H, W, 3) with their id masks (T, H, W) blended in DAVIS colours and outlined in white, in one row."""
     palette = np.array(davis_palette(), dtype=np.float32).reshape(256, 3)
-    colours = palette[masks]
-    blend = np.where(masks[..., None] > 0, (1 - alpha) * frames + alpha * colours, frames)
+    blend = np.where(masks[..., None] > 0, (1 - alpha) * frames + alpha * palette[masks], frames)
+    # Mask outlines: a pixel whose id differs from the one above or to the left.
+    edges = np.zeros(masks.shape, dtype=bool)
+    edges[:, 1:] |= masks[:, 1:] != masks[:, :-1]
+    edges[:, :, 1:] |= masks[:, :, 1:] != masks[:, :, :-1]
+    blend[edges] = 255
     return Image.fromarray(np.concatenate(list(blend.round().astype(np.uint8)), axis=1))
 
 
@@ -60,7 +64,7 @@ def main() -> None:
     out = Path(args.out)
     root = make_davis_sequence(out / "davis", sample_clip(args.clip), num_frames=args.frames, size=tuple(args.size))
     name = f"{args.clip}-0"
-    frames, truth, predicted = propagate_sequence(load_model(args.model), root, name)
+    frames, truth, predicted = propagate_sequence(rsp_zoo.load(args.model), root, name)
     objects = [i for i in np.unique(truth) if i > 0]
     jaccard = np.mean([region_similarity(truth[1:] == i, predicted[1:] == i).mean() for i in objects])
     image = overlay(frames, predicted)

@@ -14,7 +14,7 @@ import argparse
 import numpy as np
 import onnxruntime as ort
 import torch
-from _common import load_model, sample_clip
+from _common import sample_clip
 from PIL import Image
 
 import rsp_zoo
@@ -29,7 +29,7 @@ def main() -> None:
     parser.add_argument("--out", default="out/encoder.onnx")
     args = parser.parse_args()
 
-    model = load_model(args.model)
+    model = rsp_zoo.load(args.model)
     size = (args.img_size, args.img_size)
     # The same command as `rsp-zoo export NAME --onnx OUT --preprocess-in-graph`.
     report = export_onnx(model, args.out, img_size=size, preprocess_in_graph=True)

@@ -13,7 +13,7 @@ import argparse
 
 import numpy as np
 import torch
-from _common import load_model, sample_clip
+from _common import sample_clip
 
 import rsp_zoo
 from rsp_zoo.embed import autocast_context, resolve_precision
@@ -33,7 +33,7 @@ def main() -> None:
     indices = np.linspace(0, total - 1, args.frames).round().astype(int).tolist()
     frames = read_frames(clip, indices)  # (T, H, W, 3) uint8, as a camera delivers them
 
-    model = load_model(args.model)
+    model = rsp_zoo.load(args.model)
     device = torch.device("cpu")
     precision = resolve_precision("auto", device)
     with torch.inference_mode(), autocast_context(precision, device):

@@ -112,12 +112,14 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print a model's manifest entry with its cache path and state."""
+    """Print a model's manifest entry with its cache path, state and the local file's sha256."""
+    from .hub import sha256_file
     from .registry import model_info
 
     entry = model_info(args.name)
     path, state = _cache_state(entry["name"])
-    info = {**entry, "params": _param_count(entry), "cache": {"state": state, "path": path}}
+    cache = {"state": state, "path": path, "sha256": sha256_file(path) if path else None}
+    info = {**entry, "params": _param_count(entry), "cache": cache}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0

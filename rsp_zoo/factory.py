@@ -9,6 +9,7 @@ path (or none), never timm's own URL or Hub id for that architecture.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -121,6 +122,19 @@ def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str
     }
 
 
+def _metadata_kwargs(meta: Mapping[str, str], path: Path) -> dict[str, Any]:
+    """The ``model_kwargs`` JSON a safetensors header may carry (written by training/export.py)."""
+    if "model_kwargs" not in meta:
+        return {}
+    try:
+        kwargs = json.loads(meta["model_kwargs"])
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: its 'model_kwargs' metadata is not JSON ({err})") from err
+    if not isinstance(kwargs, dict):
+        raise CheckpointError(f"{path}: its 'model_kwargs' metadata must be a JSON object, got {kwargs!r}")
+    return kwargs
+
+
 def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
     from . import release
 
@@ -136,6 +150,8 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
         except Exception as err:  # safetensors raises its own error types for a bad header
             raise CheckpointError(f"{path} is not a readable safetensors file ({err})") from err
         entry = entry_for_weights(shapes, name=path.stem, architecture=meta.get("architecture"))
+        # training/export.py records the timm kwargs that shapes cannot tell (e.g. the number of heads).
+        entry["model_kwargs"].update(_metadata_kwargs(meta, path))
         cfg = pretrained_cfg_from_entry(entry, file=path)
     elif path.suffix in _CHECKPOINT_SUFFIXES:
         checkpoint = release.read_release(path)

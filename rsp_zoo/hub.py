@@ -212,7 +212,8 @@ def how_to_get(entry: dict[str, Any]) -> str:
             f"download the authors' release file from {source['release_url']} and run `rsp-zoo import {name} FILE`"
         )
     if not ways:
-        return source["release_note"] or f"no hosted copy of {name} exists yet"
+        # Callers end the sentence themselves.
+        return (source["release_note"] or f"no hosted copy of {name} exists yet").rstrip(".")
     return "; or ".join(ways)
 
 
@@ -258,7 +259,13 @@ def download(name: str, *, progress: bool = True) -> Path:
 # Writing into the zoo cache.
 
 
-def _atomic_write(folder: Path, final_name: str, write: Any) -> Path:
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(folder: Path, final_name: str, write: Any) -> Path:
     """Call ``write(handle)`` on a temporary file in ``folder``, fsync, and rename it to ``final_name``."""
     folder.mkdir(parents=True, exist_ok=True)
     handle = tempfile.NamedTemporaryFile(dir=folder, prefix=f".{final_name}.", suffix=".partial", delete=False)
@@ -267,6 +274,7 @@ def _atomic_write(folder: Path, final_name: str, write: Any) -> Path:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(handle.name, 0o666 & ~_umask())  # NamedTemporaryFile is owner-only; give the usual mode
         os.replace(handle.name, folder / final_name)
     except BaseException:
         Path(handle.name).unlink(missing_ok=True)
@@ -284,6 +292,14 @@ def _canonical_header(blob: bytes) -> bytes:
     header = json.dumps(json.loads(blob[8 : 8 + length]), sort_keys=True, separators=(",", ":")).encode()
     header += b" " * (-len(header) % 8)  # keep the tensor data 8-byte aligned, as safetensors does
     return len(header).to_bytes(8, "little") + header + blob[8 + length :]
+
+
+def safetensors_bytes(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str] | None = None) -> bytes:
+    """A safetensors file's bytes, header in canonical form: equal weights and metadata give an equal sha256."""
+    from safetensors.torch import save
+
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in sorted(tensors.items())}
+    return _canonical_header(save(tensors, metadata=dict(metadata or {"format": "pt"})))
 
 
 def _require_safetensors(path: Path, *, shown_as: Path) -> None:
@@ -320,15 +336,12 @@ def store_weights(
     Raises:
         ChecksumError: the weights are not the ones the manifest records (nothing is kept).
     """
-    from safetensors.torch import save
-
     entry = model_info(name)
     folder = cache_dir() / "weights" / entry["name"]
     if isinstance(weights, Mapping):
-        tensors = {k: v.detach().to("cpu").contiguous() for k, v in sorted(weights.items())}
-        blob = _canonical_header(save(tensors, metadata=dict(metadata or {"format": "pt"})))
+        blob = safetensors_bytes(weights, metadata)
         sha, size = hashlib.sha256(blob).hexdigest(), len(blob)
-        path = _atomic_write(folder, f"{sha}.safetensors", lambda h: h.write(blob))
+        path = atomic_write(folder, f"{sha}.safetensors", lambda h: h.write(blob))
     else:
         digest = hashlib.sha256()
 
@@ -338,7 +351,7 @@ def store_weights(
                     digest.update(chunk)
                     handle.write(chunk)
 
-        tmp = _atomic_write(folder, f".incoming-{os.getpid()}-{time.monotonic_ns()}", copy)
+        tmp = atomic_write(folder, f".incoming-{os.getpid()}-{time.monotonic_ns()}", copy)
         _require_safetensors(tmp, shown_as=Path(weights))
         sha, size = digest.hexdigest(), tmp.stat().st_size
         path = folder / f"{sha}.safetensors"
@@ -350,7 +363,7 @@ def store_weights(
             f"they are not the published weights ({how_to_get(entry)}). Nothing was kept."
         )
     record = {"name": entry["name"], "sha256": sha, "size_bytes": size, **(provenance or {})}
-    _atomic_write(folder, f"{sha}.json", lambda h: h.write(json.dumps(record, indent=2).encode()))
+    atomic_write(folder, f"{sha}.json", lambda h: h.write(json.dumps(record, indent=2).encode()))
     for old in folder.glob("*.safetensors"):  # one good copy per model
         if old != path:
             old.unlink(missing_ok=True)

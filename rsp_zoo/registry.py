@@ -3,6 +3,14 @@
 The manifest is data (as open_clip's pretrained table is): one entry per model naming its timm
 architecture, preprocessing, weight source, sha256, licence and the paper's numbers. Nothing
 here touches the network or the cache; ``hub.py`` resolves weights.
+
+Entry fields (``ENTRY_SCHEMA``): ``architecture`` + ``model_kwargs`` (timm); ``input_size``,
+``patch_size``, ``mean``, ``std``, ``interpolation``, ``crop_pct``, ``crop_mode`` (preprocessing,
+as timm's pretrained_cfg); ``source`` = {``hf_hub``: {repo_id, filename, revision} or null,
+``package_file``: a path relative to the package or null, ``release_url``, ``release_note``};
+``sha256`` / ``size_bytes`` of the safetensors file the zoo loads (null until someone produced
+it); ``license``; ``paper`` (reported numbers); ``recipe``; ``golden`` ([CLS] statistics of
+``rsp_zoo.verify.golden_image``, see ``verify.golden_stats``, or null); optional ``aliases``.
 """
 
 from __future__ import annotations

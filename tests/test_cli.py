@@ -43,7 +43,8 @@ def test_list_json_from_console_script():
     assert [r["name"] for r in rows] == rsp_zoo.list_models()
     tiny = next(r for r in rows if r["name"] == "vit_t16_skvideo")
     assert tiny["architecture"] == "vit_tiny_patch16_224"
-    assert 5e6 < tiny["params"] < 6e6  # ViT-Ti/16 without a head: 5.5M
+    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    assert tiny["params"] == sum(p.numel() for p in model.parameters())  # ViT-Ti/16, 6 blocks: 2.8M
     assert set(tiny) >= {"cached", "source", "path"}
 
 
@@ -120,7 +121,7 @@ def test_every_command_has_help(capsys):
 def test_info_json_and_table(capsys):
     assert main(["info", "vit_small_patch16_224.rsp_k400", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["name"] == "vit_s16_k400" and info["cache"] == {"state": "not cached", "path": None}
+    assert info["name"] == "vit_s16_k400" and info["cache"] == {"state": "not cached", "path": None, "sha256": None}
     assert info["architecture"] == "vit_small_patch16_224" and "sha256" in info
     assert main(["list"]) == 0
     table = capsys.readouterr().out.splitlines()

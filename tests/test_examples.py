@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import rsp_zoo
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -26,8 +28,9 @@ def test_quickstart(tmp_path):
     image = tmp_path / "photo.png"
     Image.fromarray(np.random.default_rng(0).integers(0, 255, (120, 90, 3), dtype=np.uint8)).save(image)
     out = run_example("quickstart.py", "--image", str(image))
-    assert "input (1, 3, 224, 224) -> [CLS] (192,)" in out
-    assert "patch grid (1, 14, 14, 192)" in out
+    _, size, _ = rsp_zoo.model_info(rsp_zoo.DEFAULT_MODEL)["input_size"]
+    assert f"input (1, 3, {size}, {size}) -> [CLS] (192,)" in out
+    assert f"patch grid (1, {size // 16}, {size // 16}, 192)" in out
 
 
 def test_robot_features(tmp_path):

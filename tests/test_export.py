@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -58,6 +60,14 @@ def test_dynamic_size_with_preprocessing_in_graph(tiny, tmp_path):
     np.testing.assert_allclose(cls, ref.cls.numpy(), atol=1e-4)
 
 
+def test_dynamic_size_at_the_models_own_size(tiny, tmp_path):
+    sized = copy.deepcopy(tiny)
+    sized.set_input_size(img_size=(32, 32))  # the traced size is now the model's grid (2x2)
+    report = export_onnx(sized, tmp_path / "own.onnx", img_size=32, dynamic_size=True, batch_sizes=(1,))
+    assert report.ok, report.checks
+    assert {c.size for c in report.checks} == {(32, 32), (48, 16)}
+
+
 def test_fp16_export_is_checked_against_fp32(tiny, tmp_path):
     report = export_onnx(tiny, tmp_path / "h.onnx", img_size=32, fp16=True, batch_sizes=(1,))
     assert report.fp16 and report.ok
@@ -71,8 +81,9 @@ def test_bad_options_raise_value_errors(tiny, tmp_path):
         export_onnx(tiny, tmp_path / "x.onnx", dynamic_size=True, opset=17, verify=False)
     with pytest.raises(ValueError, match="multiples of the patch size"):
         export_onnx(tiny, tmp_path / "x.onnx", img_size=40, verify=False)
-    with pytest.raises(ValueError, match="opset"):
-        export_onnx(tiny, tmp_path / "x.onnx", opset=11, verify=False)
+    for opset in (11, 30):
+        with pytest.raises(ValueError, match="choose 14 to 20"):
+            export_onnx(tiny, tmp_path / "x.onnx", opset=opset, verify=False)
 
 
 def test_fixed_size_copy_leaves_the_model_alone(tiny):

@@ -463,8 +463,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     except BaseException:
         reporter.close()
         raise
-    if info.is_main and vis_batch is not None and args.vis_every:
-        _save_vis(out_dir, step, model, vis_batch)
+    if info.is_main and vis_batch is not None and args.vis_every and step % args.vis_every:
+        _save_vis(out_dir, step, model, vis_batch)  # the final grid (unless this step just drew one)
     checksums = _gather_objects(param_checksum(model), info)
     final = {
         "event": "end",

@@ -12,9 +12,7 @@ loading it strictly; the entry follows ``rsp_zoo.registry.ENTRY_SCHEMA``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -22,14 +20,14 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from safetensors.torch import save_file  # noqa: E402
+import torch  # noqa: E402
 
 import rsp_zoo  # noqa: E402
 from rsp_zoo.factory import create_encoder  # noqa: E402
-from rsp_zoo.registry import validate_entry, validate_manifest  # noqa: E402
+from rsp_zoo.hub import atomic_write, safetensors_bytes, sha256_file  # noqa: E402
+from rsp_zoo.registry import DEFAULT_PREPROCESSING, validate_entry, validate_manifest  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
 from training.config import ARCHS, ModelConfig  # noqa: E402
-from training.data import IMAGENET_MEAN, IMAGENET_STD  # noqa: E402
 from training.model import encoder_state_dict  # noqa: E402
 
 # Entry fields a re-export keeps from an existing manifest entry of the same name.
@@ -47,14 +45,6 @@ _ABLATION_FIELDS = (
 )
 
 
-def sha256_of(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def encoder_kwargs(cfg: ModelConfig) -> dict[str, Any]:
     """timm kwargs that differ from ``cfg.timm_arch``'s defaults (the entry's ``model_kwargs``)."""
     defaults = {"img_size": 224, "patch_size": 16, "mlp_ratio": 4.0, **ARCHS[cfg.arch][1]}
@@ -69,13 +59,14 @@ def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
     defaults = ModelConfig()
     ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
     total = args.get("batch_size", 0) * args.get("accum_iter", 1) * args.get("_world_size", 1)
+    lr = f"lr {args['lr']}" if args.get("lr") else f"blr {args.get('blr')} x batch / 256"
     return (
         f"RSP ({cfg.arch}: encoder {cfg.embed_dim}x{cfg.depth}, {cfg.num_heads} heads, patch {cfg.patch_size}, "
         f"{cfg.img_size}px; decoder {cfg.decoder_embed_dim}x{cfg.decoder_depth}, {cfg.decoder_num_heads} heads; "
         f"{cfg.stoch}x{cfg.discrete} latent, KL scale {cfg.kl_scale}, noise {cfg.noise_scale}, mask {cfg.mask_ratio}"
         f"{'; ablations: ' + ', '.join(ablations) if ablations else ''}) trained by rsp-zoo training/pretrain.py "
-        f"for {step} steps on {Path(str(args.get('data_path', '?'))).name}: batch {total} x repeated sampling "
-        f"{args.get('repeated_sampling')}, AdamW blr {args.get('blr')}, wd {args.get('weight_decay')}, "
+        f"for {step} steps on {'/'.join(Path(str(args.get('data_path', '?'))).parts[-2:])}: batch {total} x "
+        f"repeated sampling {args.get('repeated_sampling')}, AdamW {lr}, wd {args.get('weight_decay')}, "
         f"precision {args.get('precision')}, seed {args.get('seed')}."
     )
 
@@ -89,8 +80,23 @@ def _package_relative(path: Path) -> str | None:
         return None
 
 
-def export_encoder(checkpoint: str | Path, out: str | Path) -> tuple[Path, ModelConfig, dict[str, Any]]:
+def preprocessing_fields(cfg: ModelConfig) -> dict[str, Any]:
+    """The entry fields that describe the encoder's input (the trainer normalises with ImageNet statistics)."""
+    return {
+        "architecture": cfg.timm_arch,
+        "model_kwargs": encoder_kwargs(cfg),
+        "input_size": [3, cfg.img_size, cfg.img_size],
+        "patch_size": cfg.patch_size,
+        **DEFAULT_PREPROCESSING,
+    }
+
+
+def export_encoder(
+    checkpoint: str | Path, out: str | Path, dtype: torch.dtype = torch.float32
+) -> tuple[Path, ModelConfig, dict[str, Any]]:
     """Write the checkpoint's encoder as safetensors (atomically) and check ``rsp_zoo`` can build it.
+
+    ``dtype`` is the stored precision (float16 halves the file; the zoo loads it into float32).
 
     Returns:
         (the file, the model config, the checkpoint's args dict plus its ``step``).
@@ -102,30 +108,13 @@ def export_encoder(checkpoint: str | Path, out: str | Path) -> tuple[Path, Model
             "(import the authors' release with `rsp-zoo import NAME FILE` instead)"
         )
     cfg = ModelConfig.from_dict(state["model_config"])
-    tensors = {k: v.detach().float().contiguous().clone() for k, v in encoder_state_dict(state["model"]).items()}
+    tensors = {k: v.detach().to(dtype).contiguous() for k, v in encoder_state_dict(state["model"]).items()}
     # Check against the architecture the zoo will build (strict: no missing or extra key).
-    entry = {"architecture": cfg.timm_arch, "model_kwargs": encoder_kwargs(cfg)}
-    probe_entry = {
-        **entry,
-        "name": "export-check",
-        "input_size": [3, cfg.img_size, cfg.img_size],
-        "mean": list(IMAGENET_MEAN),
-        "std": list(IMAGENET_STD),
-        "interpolation": "bicubic",
-        "crop_pct": 0.875,
-        "crop_mode": "center",
-        "license": "MIT",
-    }
-    encoder = create_encoder(probe_entry)
-    encoder.load_state_dict(tensors, strict=True)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    entry = {**preprocessing_fields(cfg), "name": "export-check", "license": "MIT"}
+    create_encoder(entry).load_state_dict(tensors, strict=True)
     metadata = {"format": "pt", "architecture": cfg.timm_arch, "model_kwargs": json.dumps(entry["model_kwargs"])}
-    save_file(tensors, str(tmp), metadata=metadata)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, out)
+    blob = safetensors_bytes(tensors, metadata)
+    out = atomic_write(Path(out).parent, Path(out).name, lambda handle: handle.write(blob))
     args = dict(state.get("args") or {})
     args["_world_size"] = int(state.get("world_size", 1))
     args["_step"] = int(state.get("step", 0))
@@ -141,22 +130,14 @@ def make_entry(
         "description": description
         or f"RSP {cfg.arch} encoder trained with rsp-zoo's training/pretrain.py ({args['_step']} steps).",
         "aliases": [],
-        "architecture": cfg.timm_arch,
-        "model_kwargs": encoder_kwargs(cfg),
-        "input_size": [3, cfg.img_size, cfg.img_size],
-        "patch_size": cfg.patch_size,
-        "mean": list(IMAGENET_MEAN),
-        "std": list(IMAGENET_STD),
-        "interpolation": "bicubic",
-        "crop_pct": 0.875,
-        "crop_mode": "center",
+        **preprocessing_fields(cfg),
         "source": {
             "hf_hub": None,
             "package_file": package_file,
             "release_url": None,
             "release_note": None if package_file else f"Exported locally to {path}; host it or ship it to serve it.",
         },
-        "sha256": sha256_of(path),
+        "sha256": sha256_file(path, use_memo=False),
         "size_bytes": path.stat().st_size,
         "license": license,
         "paper": None,
@@ -181,9 +162,8 @@ def merge_into_manifest(manifest_path: str | Path, name: str, entry: dict[str, A
     manifest["models"][name] = merged
     validate_manifest(manifest)
     target = path.resolve()  # write through a symlink (rsp_zoo/weights_manifest.json is one)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    os.replace(tmp, target)
+    text = (json.dumps(manifest, indent=2) + "\n").encode()
+    atomic_write(target.parent, target.name, lambda handle: handle.write(text))
     return merged
 
 
@@ -196,9 +176,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--manifest", default=None, help="merge the entry into this manifest JSON")
     p.add_argument("--description", default=None, help="the entry's description")
     p.add_argument("--license", default="MIT", help="the entry's licence")
+    p.add_argument(
+        "--dtype", choices=("float32", "float16"), default="float32", help="stored precision (float16: half the size)"
+    )
     a = p.parse_args(argv)
     out = Path(a.out) if a.out else Path(a.checkpoint).with_name(f"{a.name}.safetensors")
-    path, cfg, args = export_encoder(a.checkpoint, out)
+    path, cfg, args = export_encoder(a.checkpoint, out, getattr(torch, a.dtype))
     entry = make_entry(path, cfg, args, a.description, a.license)
     if a.manifest:
         entry["_default_description"] = a.description is None

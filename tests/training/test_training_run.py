@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import REPO, TINY_FLAGS
+from _training_helpers import REPO, TINY_FLAGS
 from safetensors.torch import load_file
 
 import training.model
@@ -22,15 +22,6 @@ from training.preresize import preresize
 from training.pretrain import main as pretrain_main
 
 PRETRAIN = str(REPO / "training" / "pretrain.py")
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Two shared cores: one intra-op thread per process is far faster than two contending ones.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _records(out: Path) -> list[dict]:
