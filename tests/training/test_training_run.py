@@ -72,6 +72,9 @@ def test_training_on_real_clips_lowers_the_loss_and_exports_into_the_zoo(small_c
 
     assert rsp_zoo.model_info("vit_t16_test")["sha256"] == entry["sha256"]
     zoo_model = rsp_zoo.load(str(weights))
+    from rsp_zoo import verify
+
+    assert verify.compare_golden(verify.golden_stats(zoo_model), entry["golden"]) == []  # what `verify` checks
     ckpt = torch.load(final["checkpoint"], weights_only=True)
     model = training.model.RSP(training.config.ModelConfig.from_dict(ckpt["model_config"]))
     model.load_state_dict(training.model.from_release_state_dict(model, ckpt["model"]))
