@@ -46,9 +46,7 @@ def main() -> None:
     print(f"onnxruntime: frames {frames.shape} uint8 -> cls {cls.shape}, patch_tokens {patch_tokens.shape}")
 
     # The same frames through PyTorch (normalised without the crop, as the graph does).
-    mean = torch.tensor(model.pretrained_cfg["mean"]).view(1, 3, 1, 1)
-    std = torch.tensor(model.pretrained_cfg["std"]).view(1, 3, 1, 1)
-    batch = (torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255 - mean) / std
+    batch = rsp_zoo.preprocess(model, resize=False)(frames)  # (x / 255 - mean) / std, no resize or crop
     with torch.inference_mode():
         reference = rsp_zoo.extract_features(model, batch).cls.numpy()
     print(f"[CLS] max abs diff to PyTorch on these frames: {np.abs(cls - reference).max():.1e}")

@@ -1,7 +1,7 @@
 """rsp_zoo: pre-trained RSP encoders as timm ViTs, their preprocessing, and label propagation."""
 
 from . import hub
-from .errors import CheckpointError, ChecksumError, RspZooError, WeightsUnavailableError
+from .errors import CheckpointError, ChecksumError, DatasetError, RspZooError, WeightsUnavailableError
 from .factory import load
 from .features import Features, extract_features
 from .preprocess import Preprocess, preprocess
@@ -15,6 +15,7 @@ __all__ = [
     "DEFAULT_MODEL",
     "CheckpointError",
     "ChecksumError",
+    "DatasetError",
     "Features",
     "Preprocess",
     "RspZooError",

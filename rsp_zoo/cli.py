@@ -12,9 +12,13 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
+
+if TYPE_CHECKING:  # the CLI imports torch, timm and numpy lazily, inside the commands
+    import numpy as np
+    from timm.models.vision_transformer import VisionTransformer
 
 PROG = "rsp-zoo"
 # Exceptions that describe a problem the user can fix; anything else is a bug and keeps its traceback.
@@ -88,12 +92,20 @@ def _model_row(name: str) -> dict[str, Any]:
     }
 
 
-def _print_table(rows: list[dict[str, Any]], columns: Sequence[str]) -> None:
-    cells = [[str(r[c]) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
-    print("  ".join(c.upper().ljust(w) for c, w in zip(columns, widths, strict=True)).rstrip())
-    for row in cells:
-        print("  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)).rstrip())
+def format_table(
+    rows: Sequence[Mapping[str, Any]], columns: Sequence[str], headers: Sequence[str] | None = None
+) -> str:
+    """A plain aligned text table (``list``, ``eval``): floats with 3 decimals, no trailing spaces.
+
+    Args:
+        rows: one mapping per row.
+        columns: the keys to show, in order.
+        headers: the header line (default: the column keys).
+    """
+    lines = [list(headers or columns)]
+    lines += [[f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in columns] for r in rows]
+    widths = [max(len(line[i]) for line in lines) for i in range(len(columns))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(line, widths, strict=True)).rstrip() for line in lines)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -107,7 +119,8 @@ def cmd_list(args: argparse.Namespace) -> int:
     for row in rows:
         row["params"] = f"{row['params'] / 1e6:.1f}M"
         row["cached"] = "yes" if row["cached"] else "no"
-    _print_table(rows, ("name", "architecture", "params", "cached", "source"))
+    columns = ("name", "architecture", "params", "cached", "source")
+    print(format_table(rows, columns, [c.upper() for c in columns]))
     return 0
 
 
@@ -166,7 +179,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 # embed / export
 
 
-def _load_model(args: argparse.Namespace):  # noqa: ANN202
+def _load_model(args: argparse.Namespace) -> VisionTransformer:
     """The model of ``args.name``, resized to ``--img-size`` when given (preprocessing follows)."""
     import rsp_zoo
 
@@ -257,7 +270,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def _real_frames(path: str, model) -> Any:  # noqa: ANN001
+def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
     """Up to 7 frames of an image, folder or video, resized to the model's input size: uint8 (N, H, W, 3)."""
     import numpy as np
     from PIL import Image
@@ -274,28 +287,11 @@ def _real_frames(path: str, model) -> Any:  # noqa: ANN001
 
 
 # ----------------------------------------------------------------------------------------------
-# the parser
+# the parser; the option helpers are shared with eval_cli
 
 
-def _add_model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
-    weights = parser.add_mutually_exclusive_group()
-    weights.add_argument(
-        "--pretrained", dest="pretrained", action="store_true", default=True, help="use the verified weights (default)"
-    )
-    weights.add_argument(
-        "--random-init", dest="pretrained", action="store_false", help="random weights, for testing the pipeline"
-    )
-    parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cpu)")
-    parser.add_argument(
-        "--img-size",
-        type=_positive_int,
-        default=None,
-        help="input size (a multiple of the patch size; default the model's)",
-    )
-
-
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
     try:
         value = int(text)
     except ValueError:
@@ -305,9 +301,62 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def device_name(text: str) -> str:
+    """argparse type of ``--device``: a torch device this machine has, checked before any work starts.
+
+    Without it a typo or a missing GPU would surface as torch's RuntimeError (a traceback) after
+    the model is built.
+    """
+    import torch
+
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"unknown device {text!r}: use cpu, cuda or cuda:N") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine; use --device cpu")
+        if device.index is not None and device.index >= count:
+            raise argparse.ArgumentTypeError(f"{text!r}: this machine has {count} CUDA device(s), cuda:0..{count - 1}")
+    elif device.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise argparse.ArgumentTypeError(f"{text!r}: MPS is not available on this machine; use --device cpu")
+    elif device.type != "cpu":
+        raise argparse.ArgumentTypeError(f"unsupported device {text!r}: use cpu, cuda, cuda:N or mps")
+    return text
+
+
+def add_weights_options(parser: argparse.ArgumentParser) -> None:
+    """``--pretrained`` (the default) / ``--random-init``, stored as ``args.pretrained``."""
+    weights = parser.add_mutually_exclusive_group()
+    weights.add_argument(
+        "--pretrained", dest="pretrained", action="store_true", default=True, help="use the verified weights (default)"
+    )
+    weights.add_argument(
+        "--random-init", dest="pretrained", action="store_false", help="random weights, for testing the pipeline"
+    )
+
+
+def _add_model_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
+    add_weights_options(parser)
+    parser.add_argument(
+        "--device", type=device_name, default=None, help="torch device, e.g. cpu or cuda (default: cpu)"
+    )
+    parser.add_argument(
+        "--img-size",
+        type=positive_int,
+        default=None,
+        help="input size (a multiple of the patch size; default the model's)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rsp-zoo`` argument parser with every subcommand."""
     from . import __version__
+    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS, PRECISIONS
+    from .export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
 
     parser = _Parser(prog=PROG, description="Pre-trained RSP encoders: list, fetch, verify, embed, export, evaluate.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -348,14 +397,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output file: .npy or .safetensors")
     p.add_argument(
         "--output",
-        choices=("cls", "patch", "grid"),
+        choices=OUTPUTS,
         default="cls",
         help="[CLS] vectors (default), patch tokens, or patch grid",
     )
-    p.add_argument("--batch-size", type=_positive_int, default=32, help="images per forward pass (default 32)")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="images per forward pass (default 32)")
     p.add_argument(
         "--precision",
-        choices=("auto", "fp32", "bf16"),
+        choices=PRECISIONS,
         default="auto",
         help="auto (default): bf16 autocast where the hardware has bf16 matrix units, else fp32; see docs/inference.md",
     )
@@ -364,12 +413,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--backend",
-        choices=("auto", "torch", "onnxruntime"),
+        choices=BACKENDS,
         default="auto",
-        help="auto (default): ONNX Runtime for fp32 CPU jobs of 64+ images (faster), else PyTorch",
+        help=f"auto (default): ONNX Runtime for fp32 CPU jobs of {ONNX_MIN_IMAGES}+ images (faster), else PyTorch",
     )
-    p.add_argument("--frame-step", type=_positive_int, default=1, help="keep every n-th video frame (default 1)")
-    p.add_argument("--max-frames", type=_positive_int, default=None, help="at most this many frames per video")
+    p.add_argument("--frame-step", type=positive_int, default=1, help="keep every n-th video frame (default 1)")
+    p.add_argument("--max-frames", type=positive_int, default=None, help="at most this many frames per video")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_embed)
 
@@ -383,7 +432,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     p.add_argument("--onnx", required=True, metavar="OUT", help="the .onnx file to write")
     p.add_argument(
-        "--opset", type=_positive_int, default=18, help="ONNX opset (default 18; --dynamic-size needs >= 18)"
+        "--opset",
+        type=positive_int,
+        default=DEFAULT_OPSET,
+        help=f"ONNX opset (default {DEFAULT_OPSET}; --dynamic-size needs >= {MIN_DYNAMIC_SIZE_OPSET})",
     )
     p.add_argument(
         "--dynamic-size", action="store_true", help="let height and width vary (multiples of the patch size)"
@@ -398,17 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime parity check")
     p.set_defaults(func=cmd_export)
 
-    _add_eval(sub)
-    return parser
+    from .eval_cli import add_eval_parser  # here, not at the top: eval_cli imports this module
 
-
-def _add_eval(sub: argparse._SubParsersAction) -> None:
-    """Register ``eval`` from eval_cli (the propagation benchmarks), when that module is present."""
-    try:
-        from .eval_cli import add_eval_parser
-    except ImportError:  # the evaluation module is optional for the rest of the CLI
-        return
     add_eval_parser(sub)
+    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,14 +23,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from .errors import RspZooError
+from ._atomic import atomic_write
+from .errors import DatasetError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 JHMDB_NUM_JOINTS = 15
-
-
-class DatasetError(RspZooError, ValueError):
-    """A benchmark folder does not follow the expected layout, or one of its files cannot be read."""
 
 
 @dataclass
@@ -78,9 +75,7 @@ def write_indexed_png(path: str | os.PathLike, ids: np.ndarray) -> None:
         raise ValueError(f"an indexed PNG needs a 2-D map of ids 0..255, got shape {arr.shape}")
     image = Image.fromarray(arr.astype(np.uint8), mode="P")
     image.putpalette(davis_palette())
-    tmp = path.with_name(path.name + ".tmp")
-    image.save(tmp, format="PNG")
-    os.replace(tmp, path)
+    atomic_write(path, lambda handle: image.save(handle, format="PNG"))
 
 
 def read_frame(path: str | os.PathLike) -> np.ndarray:

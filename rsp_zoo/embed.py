@@ -14,6 +14,7 @@ of ``ONNX_MIN_IMAGES`` or more on a CPU in ONNX Runtime (exported and verified o
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import json
 import tempfile
@@ -27,10 +28,12 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
+from ._atomic import atomic_write
+from .errors import RspZooError
 from .features import extract_features
+from .video import VIDEO_SUFFIXES
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif"})
-VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 OUTPUTS = ("cls", "patch", "grid")
 PRECISIONS = ("auto", "fp32", "bf16")
 BACKENDS = ("auto", "torch", "onnxruntime")
@@ -169,9 +172,12 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 
 
 def autocast_context(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
-    """bf16 autocast for ``"bf16"``, nothing for ``"fp32"``."""
-    if precision == "bf16":
-        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    """Autocast for a resolved precision: ``"bf16"`` or ``"fp16"`` (the trainer's GPU mode), nothing for ``"fp32"``."""
+    dtypes = {"bf16": torch.bfloat16, "fp16": torch.float16}
+    if precision in dtypes:
+        return torch.autocast(device_type=device.type, dtype=dtypes[precision])
+    if precision != "fp32":
+        raise ValueError(f"precision must be fp32, bf16 or fp16 here (resolve 'auto' first), got {precision!r}")
     return contextlib.nullcontext()
 
 
@@ -221,7 +227,7 @@ def _onnx_runner(model: VisionTransformer, folder: Path) -> Runner:
 
     report = export_onnx(model, folder / "encoder.onnx", batch_sizes=(2,))
     if not report.ok:  # never hand back numbers that differ from PyTorch's
-        raise RuntimeError(f"the ONNX graph differs from PyTorch by {report.max_abs_diff:.1e}; use --backend torch")
+        raise RspZooError(f"the ONNX graph differs from PyTorch by {report.max_abs_diff:.1e}; use --backend torch")
     session = ort.InferenceSession(str(report.path), providers=["CPUExecutionProvider"])
     patch = model.patch_embed.patch_size[0]
 
@@ -333,17 +339,17 @@ def save_embeddings(result: Embeddings, path: str | Path) -> list[Path]:
     suffix = path.suffix.lower()
     if suffix not in (".npy", ".safetensors"):
         raise ValueError(f"output file {str(path)!r} must end in .npy or .safetensors")
-    path.parent.mkdir(parents=True, exist_ok=True)
     header = _header(result)
     if suffix == ".npy":
-        np.save(path, result.array)
         sidecar = path.with_name(path.name + ".json")
-        sidecar.write_text(json.dumps(header, indent=1) + "\n")
+        atomic_write(path, functools.partial(np.save, arr=result.array))
+        atomic_write(sidecar, json.dumps(header, indent=1) + "\n")
         return [path, sidecar]
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
 
     # safetensors metadata is str -> str: the header travels as one JSON string.
-    save_file({"embeddings": np.ascontiguousarray(result.array)}, str(path), metadata={"rsp_zoo": json.dumps(header)})
+    tensors = {"embeddings": np.ascontiguousarray(result.array)}
+    atomic_write(path, save(tensors, metadata={"rsp_zoo": json.dumps(header)}))
     return [path]
 
 

@@ -17,3 +17,7 @@ class ChecksumError(RspZooError, RuntimeError):
 
 class CheckpointError(RspZooError, ValueError):
     """A checkpoint file is unsafe, malformed, or does not fit the architecture."""
+
+
+class DatasetError(RspZooError, ValueError):
+    """A benchmark folder does not follow the expected layout, or one of its files cannot be read."""

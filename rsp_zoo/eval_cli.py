@@ -8,28 +8,18 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 from . import labelprop
+from .cli import add_weights_options, device_name, format_table, positive_int
+from .evaluate import VIP_NUM_CLASSES
 
-BENCHMARKS = ("davis", "vip", "jhmdb")
 _MODEL_HELP = "a zoo model (`rsp-zoo list`), weights file, hf-hub:ORG/REPO, or any timm ViT name"
 _DAVIS_HELP = (
     "DAVIS 2017 video object segmentation (J&F). With --model: propagate and score, writing --out. With "
     "--results: score an existing results folder of indexed PNGs from any method, as the official "
     "davis2017-evaluation does (its global_results / per-sequence_results CSVs go to --out, else into the folder)."
 )
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def _sequence_list(text: str) -> list[str]:
@@ -49,18 +39,15 @@ def _add_common(p: argparse.ArgumentParser, benchmark: str, *, model_required: b
     p.add_argument(
         "--sequences", type=_sequence_list, metavar="A,B", help="only these videos (default: the whole split)"
     )
-    weights = p.add_mutually_exclusive_group()
-    weights.add_argument(
-        "--pretrained", dest="pretrained", action="store_true", default=True, help="verified weights (default)"
-    )
-    weights.add_argument(
-        "--random-init", dest="pretrained", action="store_false", help="random weights, to test the pipeline"
-    )
+    add_weights_options(p)
     p.add_argument(
-        "--device", default=None, help="torch device for features and propagation (default: cuda if available)"
+        "--device",
+        type=device_name,
+        default=None,
+        help="torch device for features and propagation (default: cuda if available)",
     )
-    p.add_argument("--batch-size", type=_positive_int, default=8, help="frames per forward pass (default 8)")
-    p.add_argument("--topk", type=_positive_int, default=None, help=f"neighbours kept (default {preset.topk})")
+    p.add_argument("--batch-size", type=positive_int, default=8, help="frames per forward pass (default 8)")
+    p.add_argument("--topk", type=positive_int, default=None, help=f"neighbours kept (default {preset.topk})")
     p.add_argument(
         "--radius", type=int, default=None, help=f"window radius in patches, -1 for none (default {preset.radius})"
     )
@@ -94,7 +81,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--results", metavar="DIR", help="score this results folder instead of running a model")
     p.add_argument("--split", default="val", help="ImageSets/2017 list (default val)")
     p.add_argument("--resolution", default="480p", help="JPEGImages/Annotations sub-folder (default 480p)")
-    p.add_argument("--short-side", type=_positive_int, default=480, help="frame short side in pixels (default 480)")
+    p.add_argument("--short-side", type=positive_int, default=480, help="frame short side in pixels (default 480)")
     p.add_argument(
         "--width-mode",
         choices=("floor64", "full"),
@@ -106,15 +93,20 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p = bench.add_parser("vip", help="VIP part propagation mIoU", description="VIP video part segmentation (mIoU).")
     _add_common(p, "vip", model_required=True)
     p.add_argument("--split", default="val", help="lists/<split>_videos.txt (default val)")
-    p.add_argument("--short-side", type=_positive_int, default=560, help="frame short side in pixels (default 560)")
-    p.add_argument("--num-classes", type=_positive_int, default=20, help="classes incl. background (default 20)")
+    p.add_argument("--short-side", type=positive_int, default=560, help="frame short side in pixels (default 560)")
+    p.add_argument(
+        "--num-classes",
+        type=positive_int,
+        default=VIP_NUM_CLASSES,
+        help=f"classes incl. background (default {VIP_NUM_CLASSES})",
+    )
 
     p = bench.add_parser("jhmdb", help="JHMDB pose propagation PCK", description="JHMDB pose tracking (PCK@0.1, @0.2).")
     _add_common(p, "jhmdb", model_required=True)
-    p.add_argument("--split", type=_positive_int, default=1, help="official split whose test videos to use (default 1)")
-    p.add_argument("--size", type=_positive_int, default=320, help="frames resized to SIZE x SIZE (default 320)")
+    p.add_argument("--split", type=positive_int, default=1, help="official split whose test videos to use (default 1)")
+    p.add_argument("--size", type=positive_int, default=320, help="frames resized to SIZE x SIZE (default 320)")
     p.add_argument("--sigma", type=float, default=0.5, help="joint Gaussian std in patch units (default 0.5)")
-    p.add_argument("--decode-topk", type=_positive_int, default=3, help="pixels averaged to decode a joint (default 3)")
+    p.add_argument("--decode-topk", type=positive_int, default=3, help="pixels averaged to decode a joint (default 3)")
     return evaluate
 
 
@@ -126,25 +118,16 @@ def _device(name: str | None) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def _format_table(rows: Sequence[Mapping[str, object]], columns: Sequence[str]) -> str:
-    """A plain aligned text table, numbers with 3 decimals."""
-    cells = [[f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(columns)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True))]
-    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)) for row in cells]
-    return "\n".join(line.rstrip() for line in lines)
-
-
 def _print_summary(summary: dict[str, Any]) -> None:
     glob = {k: v for k, v in summary["global"].items() if isinstance(v, float)}
-    print(_format_table([glob], list(glob)))
+    print(format_table([glob], list(glob)))
     rows = [
         {"Sequence": name, **{k: v for k, v in s.items() if isinstance(v, float)}}
         for name, s in summary["per_sequence"].items()
     ]
     if rows:
         print()
-        print(_format_table(rows, list(rows[0])))
+        print(format_table(rows, list(rows[0])))
 
 
 def score_results(args: argparse.Namespace) -> dict[str, Any]:

@@ -21,11 +21,13 @@ Runs are resumable: a video whose predictions are all on disk is not recomputed 
 from __future__ import annotations
 
 import csv
+import functools
+import io
 import json
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,8 +38,8 @@ import torch.nn.functional as F
 from PIL import Image
 
 from . import labelprop
+from ._atomic import atomic_write
 from .datasets import (
-    DatasetError,
     VideoSequence,
     davis_palette,
     load_davis,
@@ -47,6 +49,7 @@ from .datasets import (
     read_label_map,
     write_indexed_png,
 )
+from .errors import DatasetError, WeightsUnavailableError
 from .features import extract_features
 from .labelprop import PropagationConfig
 from .metrics import (
@@ -60,12 +63,14 @@ from .metrics import (
     pck,
     summarize_davis,
 )
+from .preprocess import normalize
+from .registry import IMAGENET_MEAN
 
 # SPEC: the authors' DAVIS normalisation (0.228, not ImageNet's 0.229, for the red channel).
-DAVIS_MEAN = (0.485, 0.456, 0.406)
+DAVIS_MEAN = IMAGENET_MEAN
 DAVIS_STD = (0.228, 0.224, 0.225)
 WIDTH_MODES = ("floor64", "full", "square")
-VIP_NUM_CLASSES = 20
+VIP_NUM_CLASSES = 20  # 19 human parts + background
 SUMMARY_FILE = "summary.json"
 SETTINGS_FILE = "settings.json"
 _CHUNK = 16  # frames normalised at once (a 480x832 float frame is 4.8 MB)
@@ -124,9 +129,7 @@ def prepare_frames(
     batch = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float().div_(255)
     if tuple(batch.shape[-2:]) != tuple(size):
         batch = F.interpolate(batch, size=size, mode="bilinear", align_corners=False, antialias=False)
-    mean_t = torch.tensor(mean, dtype=torch.float32)[:, None, None]
-    std_t = torch.tensor(std, dtype=torch.float32)[:, None, None]
-    return (batch - mean_t) / std_t
+    return normalize(batch, mean, std)
 
 
 class ModelFeatures:
@@ -175,7 +178,13 @@ def load_encoder(
     except ValueError:
         if not timm.is_model(name_or_path):
             raise
-    model = timm.create_model(name_or_path, pretrained=pretrained, num_classes=0, dynamic_img_size=True)
+    try:
+        model = timm.create_model(name_or_path, pretrained=pretrained, num_classes=0, dynamic_img_size=True)
+    except Exception as err:  # timm fetches its weights from a hub: offline, missing, or refused
+        raise WeightsUnavailableError(
+            f"timm could not provide pretrained weights for {name_or_path!r} ({type(err).__name__}: {err}); "
+            "use a zoo model (`rsp-zoo list`), a local weights file, or --random-init"
+        ) from err
     if not hasattr(model, "patch_embed"):
         raise ValueError(f"timm model {name_or_path!r} is not a ViT with a patch embedding")
     return model.to(device or "cpu").eval()
@@ -278,10 +287,8 @@ def _overlay_strip(
             width = max(1, round(frame.shape[1] * height / frame.shape[0]))
             row.append(np.asarray(Image.fromarray(blended.astype(np.uint8)).resize((width, height), Image.BILINEAR)))
         tiles.append(np.concatenate(row, axis=1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    Image.fromarray(np.concatenate(tiles, axis=0)).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    strip = Image.fromarray(np.concatenate(tiles, axis=0))
+    atomic_write(path, lambda handle: strip.save(handle, format="PNG"))
 
 
 def _prediction_paths(seq: VideoSequence, folder: Path) -> list[Path]:
@@ -349,17 +356,21 @@ class DavisReport:
     def write_tables(self, folder: str | os.PathLike, split: str = "val") -> None:
         """The official evaluator's CSVs: ``global_results-<split>.csv`` and ``per-sequence_results-<split>.csv``."""
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"global_results-{split}.csv", "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(DAVIS_MEASURES)
-            writer.writerow([f"{self.summary[m]:.6f}" for m in DAVIS_MEASURES])
-        with open(folder / f"per-sequence_results-{split}.csv", "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(["Sequence", "J-Mean", "F-Mean", "J-Recall", "J-Decay", "F-Recall", "F-Decay"])
-            for o in self.objects:
-                (jm, jr, jd), (fm, fr, fd) = o.j_stats, o.f_stats
-                writer.writerow([o.name, *(f"{v:.6f}" for v in (jm, fm, jr, jd, fr, fd))])
+        _write_csv(folder / f"global_results-{split}.csv", DAVIS_MEASURES, [[self.summary[m] for m in DAVIS_MEASURES]])
+        _write_csv(
+            folder / f"per-sequence_results-{split}.csv",
+            ["Sequence", "J-Mean", "F-Mean", "J-Recall", "J-Decay", "F-Recall", "F-Decay"],
+            [[o.name, o.j_stats[0], o.f_stats[0], *o.j_stats[1:], *o.f_stats[1:]] for o in self.objects],
+        )
+
+
+def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[Any]]) -> None:
+    """A CSV table (floats with 6 decimals), written atomically."""
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(header)
+    writer.writerows([f"{v:.6f}" if isinstance(v, float) else v for v in row] for row in rows)
+    atomic_write(path, text.getvalue())
 
 
 def score_davis(
@@ -414,9 +425,7 @@ def score_davis(
 
 
 def _write_summary(out: Path, summary: dict[str, Any]) -> None:
-    tmp = out / (SUMMARY_FILE + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, out / SUMMARY_FILE)
+    atomic_write(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
 
 
 def _start_run(
@@ -445,9 +454,7 @@ def _start_run(
                 f"{out} holds predictions made with other settings (changed: {', '.join(changed)}); "
                 "pass --overwrite (overwrite=True) to recompute them, or choose another output folder"
             )
-    tmp = out / (SETTINGS_FILE + ".tmp")
-    tmp.write_text(json.dumps(settings, indent=2) + "\n")
-    os.replace(tmp, record)
+    atomic_write(record, json.dumps(settings, indent=2) + "\n")
     return out, settings
 
 
@@ -563,10 +570,7 @@ def evaluate_vip(
 
 
 def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["Sequence"])
-        writer.writeheader()
-        writer.writerows({k: f"{v:.6f}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+    _write_csv(path, list(rows[0]) if rows else ["Sequence"], [list(r.values()) for r in rows])
 
 
 # ---------------------------------------------------------------------------------------------- JHMDB
@@ -647,10 +651,7 @@ def evaluate_jhmdb(
             info.advance(len(seq))
         else:
             pred = _track_joints(seq, features, config, frame_size, info, sigma, decode_topk)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name("keypoints.tmp.npy")
-            np.save(tmp, pred)
-            os.replace(tmp, path)
+            atomic_write(path, functools.partial(np.save, arr=pred))
             info.computed.append(seq.name)
         if pred.shape != seq.keypoints.shape:
             raise DatasetError(

@@ -32,6 +32,7 @@ from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from .errors import RspZooError
+from .preprocess import denormalize_to_uint8, normalize
 
 OUTPUT_NAMES = ("cls", "patch_tokens")
 DEFAULT_OPSET = 18
@@ -196,12 +197,7 @@ def frames_to_input(
     """uint8 (B, H, W, 3) frames resized to ``size`` (bilinear, anti-aliased) and normalised: (B, 3, h, w)."""
     x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
     x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
-    return (x - torch.tensor(mean).view(1, 3, 1, 1)) / torch.tensor(std).view(1, 3, 1, 1)
-
-
-def _denormalise_to_uint8(x: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
-    x = x * torch.tensor(std).view(1, 3, 1, 1) + torch.tensor(mean).view(1, 3, 1, 1)
-    return (x.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    return normalize(x, mean, std)
 
 
 def default_real_frames(count: int = max(VERIFY_BATCH_SIZES)) -> tuple[np.ndarray | None, str]:
@@ -366,7 +362,7 @@ def _verify(
             if real_frames is not None:
                 picked = real_frames[np.arange(batch) % len(real_frames)]
                 x = frames_to_input(picked, check_size, mean, std)
-                inputs.append(("real", _denormalise_to_uint8(x, mean, std) if report.preprocess_in_graph else x))
+                inputs.append(("real", denormalize_to_uint8(x, mean, std) if report.preprocess_in_graph else x))
     for label, x in inputs:
         with torch.no_grad():
             expected = [t.numpy() for t in reference(x)]

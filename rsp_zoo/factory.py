@@ -158,6 +158,13 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
         state_dict = release.encoder_state_dict(checkpoint["model"])
         arch = release.architecture_from_args(checkpoint.get("args"))
         entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
+        # The head count shows in no tensor shape, and a non-standard width defeats the shape
+        # reading: a checkpoint of training/pretrain.py records both in its model_config.
+        model_config = checkpoint.get("model_config")
+        if isinstance(model_config, Mapping):
+            for key in ("embed_dim", "depth", "num_heads"):
+                if isinstance(model_config.get(key), int):
+                    entry["model_kwargs"][key] = model_config[key]
         cfg = pretrained_cfg_from_entry(entry, state_dict=state_dict)
     else:
         raise ValueError(

@@ -22,7 +22,6 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import time
 from collections.abc import Mapping
 from importlib import resources
@@ -31,6 +30,7 @@ from typing import Any
 
 import torch
 
+from ._atomic import atomic_write
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .registry import model_info, resolve_name
 
@@ -259,29 +259,6 @@ def download(name: str, *, progress: bool = True) -> Path:
 # Writing into the zoo cache.
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(folder: Path, final_name: str, write: Any) -> Path:
-    """Call ``write(handle)`` on a temporary file in ``folder``, fsync, and rename it to ``final_name``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    handle = tempfile.NamedTemporaryFile(dir=folder, prefix=f".{final_name}.", suffix=".partial", delete=False)
-    try:
-        with handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(handle.name, 0o666 & ~_umask())  # NamedTemporaryFile is owner-only; give the usual mode
-        os.replace(handle.name, folder / final_name)
-    except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
-        raise
-    return folder / final_name
-
-
 def _canonical_header(blob: bytes) -> bytes:
     """The same safetensors file with its JSON header in one canonical form.
 
@@ -341,7 +318,7 @@ def store_weights(
     if isinstance(weights, Mapping):
         blob = safetensors_bytes(weights, metadata)
         sha, size = hashlib.sha256(blob).hexdigest(), len(blob)
-        path = atomic_write(folder, f"{sha}.safetensors", lambda h: h.write(blob))
+        path = atomic_write(folder / f"{sha}.safetensors", blob)
     else:
         digest = hashlib.sha256()
 
@@ -351,7 +328,7 @@ def store_weights(
                     digest.update(chunk)
                     handle.write(chunk)
 
-        tmp = atomic_write(folder, f".incoming-{os.getpid()}-{time.monotonic_ns()}", copy)
+        tmp = atomic_write(folder / f".incoming-{os.getpid()}-{time.monotonic_ns()}", copy)
         _require_safetensors(tmp, shown_as=Path(weights))
         sha, size = digest.hexdigest(), tmp.stat().st_size
         path = folder / f"{sha}.safetensors"
@@ -363,7 +340,7 @@ def store_weights(
             f"they are not the published weights ({how_to_get(entry)}). Nothing was kept."
         )
     record = {"name": entry["name"], "sha256": sha, "size_bytes": size, **(provenance or {})}
-    atomic_write(folder, f"{sha}.json", lambda h: h.write(json.dumps(record, indent=2).encode()))
+    atomic_write(folder / f"{sha}.json", json.dumps(record, indent=2))
     for old in folder.glob("*.safetensors"):  # one good copy per model
         if old != path:
             old.unlink(missing_ok=True)

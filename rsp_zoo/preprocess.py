@@ -267,6 +267,25 @@ class Preprocess:
             )
 
 
+def _per_channel(values: Sequence[float], like: torch.Tensor) -> torch.Tensor:
+    return torch.tensor(values, dtype=like.dtype, device=like.device).view(1, -1, 1, 1)
+
+
+def normalize(batch: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """Per-channel ``(x - mean) / std`` of a (B, 3, H, W) float batch of [0, 1] values.
+
+    The tensor step the trainer, the label-propagation frames and the ONNX check share;
+    :func:`preprocess` is the whole pipeline of a loaded model.
+    """
+    return (batch - _per_channel(mean, batch)) / _per_channel(std, batch)
+
+
+def denormalize_to_uint8(batch: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """Inverse of :func:`normalize`, for display or uint8 inputs: (B, 3, H, W) -> (B, H, W, 3) uint8, clamped."""
+    x = (batch * _per_channel(std, batch) + _per_channel(mean, batch)).clamp(0, 1)
+    return (x * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+
+
 def _check_range(input_range: Sequence[float] | None) -> tuple[float, float] | None:
     if input_range is None:
         return None

@@ -60,10 +60,14 @@ HF_HUB_KEYS = ("repo_id", "filename", "revision")
 # The "golden" field: [CLS] statistics of rsp_zoo.verify's fixed synthetic image (see verify.golden_stats).
 GOLDEN_KEYS = ("image", "cls_mean", "cls_std", "cls_norm", "cls_head", "atol")
 
+# ImageNet normalisation (SPEC: Inputs), the one copy: the trainer normalises with it too.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
 # Preprocessing of the RSP recipe (SPEC: Inputs), used for weight files that carry no manifest entry.
 DEFAULT_PREPROCESSING: dict[str, Any] = {
-    "mean": [0.485, 0.456, 0.406],
-    "std": [0.229, 0.224, 0.225],
+    "mean": list(IMAGENET_MEAN),
+    "std": list(IMAGENET_STD),
     "interpolation": "bicubic",
     "crop_pct": 0.875,
     "crop_mode": "center",

@@ -25,8 +25,9 @@ import torch
 from .errors import CheckpointError
 from .registry import model_info
 
-# Pre-training-only parts of the RSP model (SPEC): the decoder, its [MASK] token, posterior and prior.
-PRETRAINING_ONLY_PREFIXES = ("decoder_", "mask_token", "to_posterior.", "to_prior.")
+# Pre-training-only parts of the RSP model (SPEC): the decoder, its [MASK] token, posterior and prior
+# (``mae_decoder_``: the separate MAE decoder of that ablation, in checkpoints of training/pretrain.py).
+PRETRAINING_ONLY_PREFIXES = ("decoder_", "mae_decoder_", "mask_token", "to_posterior.", "to_prior.")
 # Keys every encoder has; without them the architecture cannot even be read from the file.
 REQUIRED_ENCODER_KEYS = (
     "cls_token",
@@ -61,7 +62,10 @@ def read_release(path: str | Path) -> dict[str, Any]:
     except pickle.UnpicklingError as err:
         unsafe = _unsafe_globals(path)
         if not unsafe:
-            raise CheckpointError(f"{path} is not a readable torch checkpoint ({err})") from err
+            raise CheckpointError(
+                f"{path} is not a readable torch checkpoint ({_unpickler_reason(err)}); "
+                "is it the authors' .pth file, complete (not a partial download)?"
+            ) from err
         raise CheckpointError(
             f"refused to load {path}: it needs {', '.join(unsafe)} to unpickle, which could run code. "
             "Only checkpoints holding tensors, plain containers and argparse.Namespace are read."
@@ -74,6 +78,15 @@ def read_release(path: str | Path) -> dict[str, Any]:
         return {"model": dict(checkpoint)}
     keys = sorted(checkpoint)[:10] if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
     raise CheckpointError(f"{path} holds no state dict under 'model' (found {keys})")
+
+
+def _unpickler_reason(err: Exception) -> str:
+    # torch's message wraps the cause in advice to retry with weights_only=False, which would run
+    # the file's code: show the cause alone.
+    text = str(err)
+    if "WeightsUnpickler error:" in text:
+        return text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0].strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def _unsafe_globals(path: Path) -> list[str]:

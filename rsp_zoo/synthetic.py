@@ -20,6 +20,7 @@ import numpy as np
 from PIL import Image
 
 from .datasets import JHMDB_NUM_JOINTS, write_indexed_png
+from .video import iter_frames
 
 # Saturated, well separated colours, one per object.
 OBJECT_COLOURS = np.array(
@@ -39,17 +40,11 @@ class SyntheticVideo:
 
 def read_clip_frames(clip_path: str | os.PathLike, num_frames: int, size: tuple[int, int]) -> np.ndarray:
     """The first ``num_frames`` frames of a video file, resized to ``size = (H, W)``, as (T, H, W, 3) uint8."""
-    try:
-        import av
-    except ImportError as exc:  # PyAV is the optional "video" extra
-        raise ImportError("reading video clips needs PyAV: pip install 'rsp-zoo[video]'") from exc
     height, width = size
-    frames = []
-    with av.open(str(clip_path)) as container:
-        for frame in container.decode(video=0):
-            frames.append(np.asarray(frame.to_image().resize((width, height), Image.BILINEAR)))
-            if len(frames) == num_frames:
-                break
+    frames = [
+        np.asarray(Image.fromarray(frame).resize((width, height), Image.BILINEAR))
+        for frame in iter_frames(clip_path, max_frames=num_frames)
+    ]
     if len(frames) < num_frames:
         raise ValueError(f"{clip_path} has only {len(frames)} frames, {num_frames} were asked for")
     return np.stack(frames)

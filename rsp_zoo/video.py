@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+# File suffixes read as video, the one list: `rsp-zoo embed` inputs and the trainer's video index.
+VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 # Decoding forward is cheaper than a seek (which restarts at a keyframe) for short gaps.
 _SEEK_MIN_GAP = 24
 

@@ -83,6 +83,8 @@ def test_user_mistakes_print_one_line_through_python_m(tmp_path):
         (["frobnicate"], ["invalid choice"], 2),
         (["embed", "vit_t16_skvideo"], ["required"], 2),
         (["embed", "vit_t16_skvideo", "x.png", "--out", "x.npy", "--batch-size", "0"], ["positive integer"], 2),
+        (["embed", "vit_t16_skvideo", "x.png", "--out", "x.npy", "--device", "tpu9"], ["unknown device", "tpu9"], 2),
+        (["eval", "davis", "--data", "d", "--results", "r", "--device", "gpu"], ["unknown device", "gpu"], 2),
         (["export", "vit_t16_skvideo", "--onnx", "x.onnx", "--random-init", "--img-size", "30"], ["patch size"], 1),
         (["download", "vit_b16_k400", "--no-progress"], ["vit_b16_k400", "rsp-zoo import"], 1),
         (["import", "vit_s16_k400", "missing.pth"], ["missing.pth", "does not exist"], 1),

@@ -84,3 +84,17 @@ def test_bad_names_and_files_are_clear_errors(tmp_path):
     (tmp_path / "partial.safetensors").write_bytes(safetensors_bytes(state_dict)[0])
     with pytest.raises(CheckpointError, match="norm.bias"):
         rsp_zoo.load(tmp_path / "partial.safetensors")
+
+
+def test_a_trainer_checkpoint_keeps_its_head_count(tmp_path):
+    # The number of heads shows in no tensor shape: a training/pretrain.py checkpoint records it in model_config.
+    torch.manual_seed(0)
+    direct = timm.create_model("vit_tiny_patch16_224", num_classes=0, num_heads=6, **TINY_KWARGS).eval()
+    path = tmp_path / "checkpoint-00000010.pth"
+    config = {"embed_dim": 192, "depth": 2, "num_heads": 6}
+    torch.save({"model": direct.state_dict(), "model_config": config, "args": {"model": "rsp_vit_tiny_patch16"}}, path)
+    model = rsp_zoo.load(path)
+    assert model.blocks[0].attn.num_heads == 6
+    x = torch.randn(1, 3, 32, 32)
+    with torch.inference_mode():
+        assert torch.equal(model(x), direct(x))

@@ -8,7 +8,6 @@ A checkpoint is ``torch.save`` of plain data only (tensors, numbers, strings, li
 
 from __future__ import annotations
 
-import os
 import random
 import re
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rsp_zoo._atomic import atomic_write
 from rsp_zoo.errors import CheckpointError
 
 FORMAT = "rsp-zoo-train-1"
@@ -24,33 +24,17 @@ _NAME = re.compile(r"^checkpoint-(\d+)\.pth$")
 
 
 def checkpoint_path(output_dir: str | Path, step: int) -> Path:
+    """The file name of step ``step``'s checkpoint: ``checkpoint-<8-digit step>.pth`` (sorts by step)."""
     return Path(output_dir) / f"checkpoint-{step:08d}.pth"
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` atomically: a temporary file in the same folder, fsync, then rename.
+    """Write ``state`` atomically (``rsp_zoo._atomic.atomic_write``: temporary file, fsync, rename).
 
     A crash at any moment leaves either the previous file or the complete new one under
-    ``path``, never a truncated one (the temporary name starts with a dot and ends in ``.tmp``).
+    ``path``, never a truncated one (the temporary name starts with a dot and ends in ``.partial``).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # make the rename itself durable
-    finally:
-        os.close(dir_fd)
-    return path
+    return atomic_write(path, lambda handle: torch.save(state, handle))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -80,6 +64,7 @@ def list_checkpoints(output_dir: str | Path) -> list[Path]:
 
 
 def latest_checkpoint(output_dir: str | Path) -> Path | None:
+    """The newest step-numbered checkpoint in ``output_dir``, or None (what ``--resume auto`` picks)."""
     found = list_checkpoints(output_dir)
     return found[-1] if found else None
 

@@ -1,7 +1,7 @@
 """Frame pairs from a folder tree of videos (SPEC: Inputs and augmentation).
 
-* :func:`build_index` finds the videos (mp4, webm, avi, mkv, mov; any tree, Kinetics-400's
-  ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
+* :func:`build_index` finds the videos (``rsp_zoo.video.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
+  in any tree, Kinetics-400's ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
   that cannot be read, are empty or too short are reported, counted and left out.
 * :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
   applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,13 +25,13 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, DistributedSampler
 
-from rsp_zoo.video import probe, read_frames
+from rsp_zoo._atomic import atomic_write
+from rsp_zoo.preprocess import normalize
+from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
+from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
 
 log = logging.getLogger(__name__)
 
-VIDEO_EXTENSIONS = (".mp4", ".webm", ".avi", ".mkv", ".mov")
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 INDEX_VERSION = 1
 _MAX_READ_ATTEMPTS = 10
 
@@ -46,16 +45,7 @@ def find_videos(root: str | Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"--data_path {str(root)!r} is not a directory")
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTENSIONS and p.is_file())
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_SUFFIXES and p.is_file())
 
 
 def build_index(
@@ -112,13 +102,13 @@ def build_index(
         (skipped if "reason" in entry else videos).append(entry)
     index = {"version": INDEX_VERSION, "root": str(root.resolve()), "videos": videos, "skipped": skipped}
     if index_path is not None and (changed or len(cached) != len(files)):
-        _atomic_write_text(Path(index_path), json.dumps(index, indent=1))
+        atomic_write(index_path, json.dumps(index, indent=1))
     for entry in skipped:
         log.warning("skipping video %s: %s", entry["path"], entry["reason"])
     if not videos:
         raise ValueError(
             f"no usable video under {str(root)!r} ({len(files)} files with extensions "
-            f"{', '.join(VIDEO_EXTENSIONS)}, {len(skipped)} skipped)"
+            f"{', '.join(sorted(VIDEO_SUFFIXES))}, {len(skipped)} skipped)"
         )
     return index
 
@@ -187,9 +177,7 @@ def crop_resize_normalize(
     x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
     if flip:
         x = x.flip(-1)
-    mean_t = torch.tensor(mean).view(1, 3, 1, 1)
-    std_t = torch.tensor(std).view(1, 3, 1, 1)
-    return (x - mean_t) / std_t
+    return normalize(x, mean, std)
 
 
 class FramePairDataset(Dataset):

@@ -23,9 +23,11 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
 import torch  # noqa: E402
 
 import rsp_zoo  # noqa: E402
+from rsp_zoo._atomic import atomic_write  # noqa: E402
 from rsp_zoo.factory import create_encoder  # noqa: E402
-from rsp_zoo.hub import atomic_write, safetensors_bytes, sha256_file  # noqa: E402
+from rsp_zoo.hub import safetensors_bytes, sha256_file  # noqa: E402
 from rsp_zoo.registry import DEFAULT_PREPROCESSING, validate_entry, validate_manifest  # noqa: E402
+from rsp_zoo.verify import golden_stats  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
 from training.config import ARCHS, ModelConfig  # noqa: E402
 from training.model import encoder_state_dict  # noqa: E402
@@ -99,7 +101,7 @@ def export_encoder(
     ``dtype`` is the stored precision (float16 halves the file; the zoo loads it into float32).
 
     Returns:
-        (the file, the model config, the checkpoint's args dict plus its ``step``).
+        (the file, the model config, the checkpoint's args dict plus ``_step`` and the ``_golden`` record).
     """
     state = load_checkpoint(checkpoint)
     if "model_config" not in state:
@@ -111,13 +113,16 @@ def export_encoder(
     tensors = {k: v.detach().to(dtype).contiguous() for k, v in encoder_state_dict(state["model"]).items()}
     # Check against the architecture the zoo will build (strict: no missing or extra key).
     entry = {**preprocessing_fields(cfg), "name": "export-check", "license": "MIT"}
-    create_encoder(entry).load_state_dict(tensors, strict=True)
+    encoder = create_encoder(entry)
+    encoder.load_state_dict(tensors, strict=True)
+    # The golden [CLS] record `rsp-zoo verify` checks, from the stored (possibly float16) weights.
+    golden = golden_stats(encoder.eval())
     metadata = {"format": "pt", "architecture": cfg.timm_arch, "model_kwargs": json.dumps(entry["model_kwargs"])}
-    blob = safetensors_bytes(tensors, metadata)
-    out = atomic_write(Path(out).parent, Path(out).name, lambda handle: handle.write(blob))
+    out = atomic_write(out, safetensors_bytes(tensors, metadata))
     args = dict(state.get("args") or {})
     args["_world_size"] = int(state.get("world_size", 1))
     args["_step"] = int(state.get("step", 0))
+    args["_golden"] = golden
     return out, cfg, args
 
 
@@ -142,28 +147,31 @@ def make_entry(
         "license": license,
         "paper": None,
         "recipe": recipe(cfg, args, args["_step"]),
-        "golden": None,  # golden outputs belong to the old weights; regenerate them
+        "golden": args["_golden"],
     }
     validate_entry("exported", entry)
     return entry
 
 
-def merge_into_manifest(manifest_path: str | Path, name: str, entry: dict[str, Any]) -> dict[str, Any]:
-    """Set ``models[name]`` in the manifest file (keeping description, aliases, licence, paper of an
-    existing entry unless the new one sets them), validate the whole manifest, write it atomically."""
+def merge_into_manifest(
+    manifest_path: str | Path, name: str, entry: dict[str, Any], given: frozenset[str] = frozenset()
+) -> dict[str, Any]:
+    """Set ``models[name]`` in the manifest file, validate the whole manifest, write it atomically.
+
+    An existing entry keeps its description, aliases, licence and paper, except the fields named
+    in ``given`` (set explicitly by the caller, e.g. ``--license``).
+    """
     path = Path(manifest_path)
     manifest = json.loads(path.read_text()) if path.is_file() else {"schema_version": 1, "models": {}}
     old = manifest["models"].get(name, {})
     merged = dict(entry)
     for field in _KEPT_FIELDS:
-        if field in old and (field != "description" or entry.get("_default_description")):
+        if field in old and field not in given:
             merged[field] = old[field]
-    merged.pop("_default_description", None)
     manifest["models"][name] = merged
     validate_manifest(manifest)
     target = path.resolve()  # write through a symlink (rsp_zoo/weights_manifest.json is one)
-    text = (json.dumps(manifest, indent=2) + "\n").encode()
-    atomic_write(target.parent, target.name, lambda handle: handle.write(text))
+    atomic_write(target, json.dumps(manifest, indent=2) + "\n")
     return merged
 
 
@@ -175,20 +183,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
     p.add_argument("--manifest", default=None, help="merge the entry into this manifest JSON")
     p.add_argument("--description", default=None, help="the entry's description")
-    p.add_argument("--license", default="MIT", help="the entry's licence")
+    p.add_argument("--license", default=None, help="the entry's licence (default: the existing entry's, else MIT)")
     p.add_argument(
         "--dtype", choices=("float32", "float16"), default="float32", help="stored precision (float16: half the size)"
     )
     a = p.parse_args(argv)
     out = Path(a.out) if a.out else Path(a.checkpoint).with_name(f"{a.name}.safetensors")
     path, cfg, args = export_encoder(a.checkpoint, out, getattr(torch, a.dtype))
-    entry = make_entry(path, cfg, args, a.description, a.license)
+    entry = make_entry(path, cfg, args, a.description, a.license or "MIT")
     if a.manifest:
-        entry["_default_description"] = a.description is None
-        entry = merge_into_manifest(a.manifest, a.name, entry)
+        given = frozenset(f for f, value in (("description", a.description), ("license", a.license)) if value)
+        entry = merge_into_manifest(a.manifest, a.name, entry, given)
     print(json.dumps({a.name: entry}, indent=2))
     return entry
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, OSError) as err:  # CheckpointError and schema errors are ValueErrors: one line, no traceback
+        sys.exit(f"export.py: error: {err}")

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from timm.models.vision_transformer import VisionTransformer
 
 from rsp_zoo.pos_embed import sincos_2d
+from rsp_zoo.release import encoder_state_dict as release_encoder_state_dict
 
 from .config import ModelConfig
 
@@ -583,12 +584,13 @@ def from_release_state_dict(model: RSP, state: dict[str, torch.Tensor]) -> dict[
     return {mapping[k]: v for k, v in state.items()}
 
 
-ENCODER_EXCLUDE_PREFIXES = ("decoder_", "mae_decoder_", "mask_token", "to_posterior.", "to_prior.")
-
-
 def encoder_state_dict(release_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The timm-ViT keys of a release-layout state dict (ours or the authors'): the encoder alone."""
-    return {k: v for k, v in release_state.items() if not k.startswith(ENCODER_EXCLUDE_PREFIXES)}
+    """The timm-ViT keys of a release-layout state dict (ours or the authors'): the encoder alone.
+
+    The zoo's release importer does the filtering, so a checkpoint of this trainer and the
+    authors' release lose exactly the same pre-training-only keys.
+    """
+    return release_encoder_state_dict(release_state)
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:

@@ -142,4 +142,10 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from rsp_zoo.errors import RspZooError
+    from training.engine import NonFiniteLossError
+
+    try:
+        main()
+    except (ValueError, RspZooError, NonFiniteLossError) as err:  # a bad flag, bad data or a diverged run
+        sys.exit(f"pretrain.py: error: {err}")

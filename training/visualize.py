@@ -14,16 +14,15 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .data import IMAGENET_MEAN, IMAGENET_STD
+from rsp_zoo.preprocess import denormalize_to_uint8
+from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
+
 from .model import RSP, patchify, unpatchify
 
 
 def _to_uint8(imgs: torch.Tensor) -> np.ndarray:
     """(B, 3, H, W) ImageNet-normalised -> (B, H, W, 3) uint8."""
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    x = (imgs.detach().float().cpu() * std + mean).clamp(0, 1)
-    return (x.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+    return denormalize_to_uint8(imgs.detach().float().cpu(), IMAGENET_MEAN, IMAGENET_STD).numpy()
 
 
 def _pred_to_image(pred: torch.Tensor, future: torch.Tensor, model: RSP) -> torch.Tensor:

@@ -1,0 +1,27 @@
+"""_atomic.atomic_write: a file appears complete under its name or not at all."""
+
+from __future__ import annotations
+
+import pytest
+
+from rsp_zoo._atomic import atomic_write
+
+
+def test_bytes_text_and_writer_content(tmp_path):
+    assert atomic_write(tmp_path / "sub" / "a.bin", b"\x00\x01").read_bytes() == b"\x00\x01"
+    assert atomic_write(tmp_path / "b.txt", "héllo").read_text(encoding="utf-8") == "héllo"
+    assert atomic_write(tmp_path / "c.bin", lambda handle: handle.write(b"xyz")).read_bytes() == b"xyz"
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["a.bin", "b.txt", "c.bin"]
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    target = atomic_write(tmp_path / "f.json", "old")
+
+    def half_then_fail(handle):  # noqa: ANN001
+        handle.write(b"half of the new")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(target, half_then_fail)
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.json"]
