@@ -48,7 +48,8 @@ def inference_rows(data: dict[str, Any], peak: float) -> list[dict[str, Any]]:
         rows.append(
             {
                 "benchmark": "inference",
-                "measurement": f"{data['model']} {r['path']}, batch {r['batch']} (max|diff| {r['max_abs_diff']:.1e})",
+                "measurement": f"{data['model']} {r['path']}, batch {r['batch']} "
+                f"(max abs diff {r['max_abs_diff']:.1e})",
                 "value": f"{r['images_per_s']:.1f} img/s",
                 "baseline": f"eager fp32 {base['images_per_s']:.1f} img/s",
                 "ratio": r["ratio"],

@@ -17,7 +17,8 @@ is the row's own):
     python benchmarks/train_step.py --steps 20   # a longer loss curve for the bf16 check
 
 It prints the CPU's ISA (AVX2 / AVX-512 / AVX512-BF16 / AMX): bf16 is only fast where the
-CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and slower.
+CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and far slower,
+so there the bf16 row runs only when asked for (``--rows release "ours bf16"``).
 """
 
 from __future__ import annotations
@@ -136,7 +137,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     p.add_argument("--log_every", type=int, default=20, help="the trainer decodes the prior 1 step in this many")
     p.add_argument("--quick", action="store_true", help="2 timed steps per row")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--rows", nargs="*", default=list(ROWS), choices=list(ROWS))
+    p.add_argument(
+        "--rows", nargs="*", default=None, choices=list(ROWS), help="default: all (no bf16 on CPUs that emulate it)"
+    )
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("--_one_row", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -148,16 +151,22 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
 
     isa = cpu_isa()
     print("CPU:", json.dumps(isa))
-    if not (isa["amx_bf16"] or isa["avx512_bf16"]):
-        print("note: no AMX / AVX512-BF16 here: bf16 matmuls are emulated, expect bf16 to be slower than fp32")
+    rows = args.rows or list(ROWS)
+    if args.device == "cpu" and not (isa["amx_bf16"] or isa["avx512_bf16"]):
+        print("note: no AMX / AVX512-BF16 here: bf16 matmuls are emulated, far slower than fp32", end="")
+        if args.rows is None:  # an emulated ViT-S bf16 step takes minutes: only on request
+            rows = [r for r in rows if ROWS[r]["precision"] != "bf16"]
+            print("; the bf16 row is left out (ask for it with --rows release 'ours bf16')", end="")
+        print()
     results = []
-    for name in args.rows:
+    for name in rows:
         cmd = [sys.executable, __file__, "--_one_row", name, "--model", args.model, "--input_size",
                str(args.input_size), "--batch", str(args.batch), "--steps", str(args.steps), "--warmup",
                str(args.warmup), "--log_every", str(args.log_every), "--device", args.device]  # fmt: skip
         done = subprocess.run(cmd, capture_output=True, text=True, check=True)
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))
-        print(f"  measured {name}", flush=True)
+        r = results[-1]  # shown at once: a slow later row (emulated bf16) must not hide the finished ones
+        print(f"  measured {name}: {r['pairs_per_s']:.3f} pairs/s, peak {r['peak_gib']:.2f} GiB", flush=True)
     base = next((r for r in results if r["row"] == "release"), None)
     print(f"\n{args.model}, {args.input_size} px, batch {args.batch} pairs, {args.device}, {args.steps} timed steps")
     print(f"{'row':<12} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}")
