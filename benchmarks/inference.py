@@ -28,7 +28,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 import rsp_zoo
-from rsp_zoo.export import export_onnx
+from rsp_zoo.onnx_export import export_onnx
 
 
 def matmul_flops_per_s(dtype: torch.dtype, size: int, seconds: float) -> float:

@@ -27,8 +27,8 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from rsp_zoo import labelprop
-from rsp_zoo.evaluate import ModelFeatures
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.run import ModelFeatures
 
 GRIDS = ((30, 52), (30, 55))
 PATCH = 16

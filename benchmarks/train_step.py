@@ -39,8 +39,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
-from training.engine import autocast  # noqa: E402
 from training.model import RSP, Draws, param_groups  # noqa: E402
 
 ROWS = {

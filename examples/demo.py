@@ -23,8 +23,8 @@ from label_propagation import overlay, propagate_sequence
 import rsp_zoo
 from rsp_zoo import DEFAULT_MODEL
 from rsp_zoo.embed import embed, save_embeddings
-from rsp_zoo.metrics import region_similarity
-from rsp_zoo.synthetic import make_davis_sequence
+from rsp_zoo.eval.metrics import region_similarity
+from rsp_zoo.eval.synthetic import make_davis_sequence
 
 
 def main() -> None:

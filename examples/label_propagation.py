@@ -19,10 +19,10 @@ from _common import sample_clip
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo import labelprop
-from rsp_zoo.datasets import davis_palette, load_davis, read_frame, read_label_map
-from rsp_zoo.metrics import region_similarity
-from rsp_zoo.synthetic import make_davis_sequence
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.datasets import davis_palette, load_davis, read_frame, read_label_map
+from rsp_zoo.eval.metrics import region_similarity
+from rsp_zoo.eval.synthetic import make_davis_sequence
 
 
 def overlay(frames: np.ndarray, masks: np.ndarray, alpha: float = 0.5) -> Image.Image:

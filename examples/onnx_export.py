@@ -18,7 +18,7 @@ from _common import sample_clip
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo.export import export_onnx
+from rsp_zoo.onnx_export import export_onnx
 from rsp_zoo.video import read_frames
 
 

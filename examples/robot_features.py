@@ -16,7 +16,7 @@ import torch
 from _common import sample_clip
 
 import rsp_zoo
-from rsp_zoo.embed import autocast_context, resolve_precision
+from rsp_zoo.runtime import autocast, inference_precision
 from rsp_zoo.video import probe, read_frames
 
 
@@ -35,8 +35,8 @@ def main() -> None:
 
     model = rsp_zoo.load(args.model)
     device = torch.device("cpu")
-    precision = resolve_precision("auto", device)
-    with torch.inference_mode(), autocast_context(precision, device):
+    precision = inference_precision("auto", device)
+    with torch.inference_mode(), autocast(precision, device):
         cls = rsp_zoo.extract_features(model, rsp_zoo.preprocess(model)(frames)).cls.float()  # (T, D)
 
     print(f"{len(frames)} frames of {clip.name} -> features {tuple(cls.shape)} ({precision})")

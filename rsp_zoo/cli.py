@@ -153,7 +153,7 @@ def cmd_download(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Convert the authors' release checkpoint into the zoo cache."""
-    from .release import import_release
+    from .convert import import_release
 
     if not Path(args.file).is_file():
         raise FileNotFoundError(f"release checkpoint {args.file!r} does not exist")
@@ -234,7 +234,7 @@ def _format_shape(shape: Sequence[int | str]) -> str:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export to ONNX and verify it in ONNX Runtime; exit 1 when the parity check fails."""
-    from .export import export_onnx
+    from .onnx_export import export_onnx
 
     model = _load_model(args)
     real = _real_frames(args.verify_input, model) if args.verify_input else None
@@ -355,8 +355,9 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``rsp-zoo`` argument parser with every subcommand."""
     from . import __version__
-    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS, PRECISIONS
-    from .export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
+    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
+    from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
+    from .runtime import INFERENCE_PRECISIONS as PRECISIONS
 
     parser = _Parser(prog=PROG, description="Pre-trained RSP encoders: list, fetch, verify, embed, export, evaluate.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -450,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime parity check")
     p.set_defaults(func=cmd_export)
 
-    from .eval_cli import add_eval_parser  # here, not at the top: eval_cli imports this module
+    from .eval.cli import add_eval_parser  # here, not at the top: eval_cli imports this module
 
     add_eval_parser(sub)
     return parser

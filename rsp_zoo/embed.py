@@ -13,14 +13,12 @@ of ``ONNX_MIN_IMAGES`` or more on a CPU in ONNX Runtime (exported and verified o
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import importlib.util
 import json
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -28,18 +26,16 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from ._atomic import atomic_write
 from .errors import RspZooError
 from .features import extract_features
+from .fileio import atomic_write
+from .runtime import autocast, inference_precision
 from .video import VIDEO_SUFFIXES
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif"})
 OUTPUTS = ("cls", "patch", "grid")
-PRECISIONS = ("auto", "fp32", "bf16")
 BACKENDS = ("auto", "torch", "onnxruntime")
 ONNX_MIN_IMAGES = 64  # below this, the few seconds of ONNX export cost more than they save
-# CPU flags (Linux /proc/cpuinfo) of bf16 matrix hardware: there autocast is several times faster.
-_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
 @dataclass(frozen=True)
@@ -149,38 +145,6 @@ def iter_frames(
             yield {"source": str(item.path), "frame": i * frame_step}, frame
 
 
-@lru_cache(maxsize=1)
-def _cpu_has_bf16_units() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:  # not Linux: no cheap way to tell, stay with fp32
-        return False
-    return any(flag in flags.split() for flag in _BF16_CPU_FLAGS)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """The precision ``"auto"`` means on ``device``: ``"bf16"`` with bf16 matrix hardware, else ``"fp32"``."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    if device.type == "cpu":
-        return "bf16" if _cpu_has_bf16_units() else "fp32"
-    return "fp32"
-
-
-def autocast_context(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
-    """Autocast for a resolved precision: ``"bf16"`` or ``"fp16"`` (the trainer's GPU mode), nothing for ``"fp32"``."""
-    dtypes = {"bf16": torch.bfloat16, "fp16": torch.float16}
-    if precision in dtypes:
-        return torch.autocast(device_type=device.type, dtype=dtypes[precision])
-    if precision != "fp32":
-        raise ValueError(f"precision must be fp32, bf16 or fp16 here (resolve 'auto' first), got {precision!r}")
-    return contextlib.nullcontext()
-
-
 def resolve_backend(backend: str, precision: str, device: torch.device, num_images: int | None) -> str:
     """The engine ``"auto"`` picks: ONNX Runtime for fp32 work of at least ``ONNX_MIN_IMAGES`` on a CPU.
 
@@ -212,7 +176,7 @@ Runner = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 def _torch_runner(model: VisionTransformer, precision: str, device: torch.device) -> Runner:
     def run(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with torch.inference_mode(), autocast_context(precision, device):
+        with torch.inference_mode(), autocast(precision, device):
             feats = extract_features(model, images.to(device))
         return feats.cls.float(), feats.patch_grid.float()
 
@@ -223,7 +187,7 @@ def _onnx_runner(model: VisionTransformer, folder: Path) -> Runner:
     """Export ``model`` at its input size (verified on a small batch) and run it in ONNX Runtime."""
     import onnxruntime as ort
 
-    from .export import export_onnx
+    from .onnx_export import export_onnx
 
     report = export_onnx(model, folder / "encoder.onnx", batch_sizes=(2,))
     if not report.ok:  # never hand back numbers that differ from PyTorch's
@@ -270,7 +234,7 @@ def embed(
         output: ``"cls"`` ([CLS] vectors), ``"patch"`` (patch tokens, flattened) or ``"grid"``
             (patch tokens on the patch grid).
         batch_size: images per forward pass.
-        precision: ``"auto"``, ``"fp32"`` or ``"bf16"`` (see :func:`resolve_precision`).
+        precision: ``"auto"``, ``"fp32"`` or ``"bf16"`` (see :func:`rsp_zoo.runtime.inference_precision`).
         backend: ``"auto"``, ``"torch"`` or ``"onnxruntime"`` (see :func:`resolve_backend`).
         frame_step: keep every n-th frame of each video.
         max_frames: at most this many frames per video.
@@ -291,7 +255,7 @@ def embed(
         raise ValueError(f"frame_step must be >= 1 and max_frames >= 1 or None, got {frame_step} and {max_frames}")
     files = list(inputs) if all(isinstance(i, InputFile) for i in inputs) else collect_inputs(inputs)  # type: ignore[arg-type]
     device = next(model.parameters()).device
-    precision = resolve_precision(precision, device)
+    precision = inference_precision(precision, device)
     total = count_frames(files, frame_step=frame_step, max_frames=max_frames)
     backend = resolve_backend(backend, precision, device, total)
     transform = make_preprocess(model)

@@ -104,7 +104,7 @@ def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str
         name: what to call the model (its ``pretrained_cfg`` tag).
         architecture: the timm architecture when the file names it.
     """
-    from .release import infer_architecture
+    from .convert import infer_architecture
 
     arch, kwargs = infer_architecture(shapes, architecture)
     img_size = kwargs.get("img_size", 224)
@@ -136,7 +136,7 @@ def _metadata_kwargs(meta: Mapping[str, str], path: Path) -> dict[str, Any]:
 
 
 def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
-    from . import release
+    from . import convert
 
     if not path.is_file():
         raise FileNotFoundError(f"weights file {path} does not exist")
@@ -154,9 +154,9 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
         entry["model_kwargs"].update(_metadata_kwargs(meta, path))
         cfg = pretrained_cfg_from_entry(entry, file=path)
     elif path.suffix in _CHECKPOINT_SUFFIXES:
-        checkpoint = release.read_release(path)
-        state_dict = release.encoder_state_dict(checkpoint["model"])
-        arch = release.architecture_from_args(checkpoint.get("args"))
+        checkpoint = convert.read_release(path)
+        state_dict = convert.encoder_state_dict(checkpoint["model"])
+        arch = convert.architecture_from_args(checkpoint.get("args"))
         entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
         # The head count shows in no tensor shape, and a non-standard width defeats the shape
         # reading: a checkpoint of training/pretrain.py records both in its model_config.
@@ -226,7 +226,7 @@ def load(
     Raises:
         ValueError: unknown model name (with close matches) or unsupported file.
         FileNotFoundError: a named file does not exist.
-        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.release``.
+        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.convert``.
     """
     if isinstance(name_or_path, str) and name_or_path.startswith(hub.HF_PREFIX):
         registered = hub.registry_name_for_hf(name_or_path)

@@ -30,8 +30,8 @@ from typing import Any
 
 import torch
 
-from ._atomic import atomic_write
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from .fileio import atomic_write
 from .registry import model_info, resolve_name
 
 HOME_ENV = "RSP_ZOO_HOME"

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rsp_zoo import datasets, synthetic
-from rsp_zoo.datasets import DatasetError
+from rsp_zoo.eval import datasets, synthetic
+from rsp_zoo.eval.datasets import DatasetError
 
 SIZE = (48, 64)
 

@@ -9,15 +9,16 @@ from PIL import Image
 
 import rsp_zoo
 from rsp_zoo import embed as embed_module
+from rsp_zoo import runtime
 from rsp_zoo.embed import (
     Embeddings,
     collect_inputs,
     embed,
     load_embeddings,
     resolve_backend,
-    resolve_precision,
     save_embeddings,
 )
+from rsp_zoo.runtime import inference_precision as resolve_precision
 from rsp_zoo.video import read_frames
 
 
@@ -91,9 +92,9 @@ def test_bf16_is_close_to_fp32(tiny, image_folder):
 def test_resolve_precision(monkeypatch):
     cpu = torch.device("cpu")
     assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
-    monkeypatch.setattr(embed_module, "_cpu_has_bf16_units", lambda: True)
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: True)
     assert resolve_precision("auto", cpu) == "bf16"
-    monkeypatch.setattr(embed_module, "_cpu_has_bf16_units", lambda: False)
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: False)
     assert resolve_precision("auto", cpu) == "fp32"
     with pytest.raises(ValueError, match="precision must be one of"):
         resolve_precision("fp8", cpu)

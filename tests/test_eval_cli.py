@@ -8,10 +8,10 @@ import shutil
 
 import pytest
 
-from rsp_zoo import synthetic
 from rsp_zoo.cli import main
-from rsp_zoo.eval_cli import add_eval_parser
-from rsp_zoo.metrics import DAVIS_MEASURES
+from rsp_zoo.eval import synthetic
+from rsp_zoo.eval.cli import add_eval_parser
+from rsp_zoo.eval.metrics import DAVIS_MEASURES
 
 
 @pytest.fixture(scope="module")

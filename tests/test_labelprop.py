@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from rsp_zoo import labelprop
-from rsp_zoo.labelprop import PropagationConfig
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.labelprop import PropagationConfig
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA"))]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rsp_zoo.metrics import (
+from rsp_zoo.eval.metrics import (
     DAVIS_MEASURES,
     boundary_f_measure,
     boundary_map,

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rsp_zoo._atomic import atomic_write
 from rsp_zoo.errors import CheckpointError
+from rsp_zoo.fileio import atomic_write
 
 FORMAT = "rsp-zoo-train-1"
 _NAME = re.compile(r"^checkpoint-(\d+)\.pth$")
@@ -29,7 +29,7 @@ def checkpoint_path(output_dir: str | Path, step: int) -> Path:
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` atomically (``rsp_zoo._atomic.atomic_write``: temporary file, fsync, rename).
+    """Write ``state`` atomically (``rsp_zoo.fileio.atomic_write``: temporary file, fsync, rename).
 
     A crash at any moment leaves either the previous file or the complete new one under
     ``path``, never a truncated one (the temporary name starts with a dot and ends in ``.partial``).

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, DistributedSampler
 
-from rsp_zoo._atomic import atomic_write
+from rsp_zoo.fileio import atomic_write
 from rsp_zoo.preprocess import normalize
 from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
 from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames

@@ -26,7 +26,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from rsp_zoo.embed import autocast_context as autocast  # one autocast helper (benchmarks import it from here)
+from rsp_zoo.runtime import autocast, training_precision
 
 from .checkpoint import (
     FORMAT,
@@ -90,19 +90,6 @@ def setup_distributed(device: str) -> DistInfo:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
     return DistInfo(rank=rank, world_size=world, local_rank=local_rank, device=dev)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto``: bf16 on a GPU that supports it, else fp16 on GPU; fp32 on CPU (bf16 is opt-in there)."""
-    if precision == "auto":
-        if device.type == "cuda":
-            return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-        return "fp32"
-    if precision == "fp16" and device.type != "cuda":
-        raise ValueError("--precision fp16 needs a GPU (it uses a grad scaler); use bf16 or fp32 on CPU")
-    if precision not in ("fp32", "bf16", "fp16"):
-        raise ValueError(f"--precision must be auto, fp32, bf16 or fp16; got {precision!r}")
-    return precision
 
 
 def lr_at(step: int, total_steps: int, warmup_steps: int, lr: float, min_lr: float = 0.0) -> float:
@@ -225,7 +212,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     """Pre-train RSP as ``args`` (from ``pretrain.py``'s parser) describes; returns the final record."""
     info = setup_distributed(args.device)
     device = info.device
-    precision = resolve_precision(args.precision, device)
+    precision = training_precision(args.precision, device)
     out_dir = Path(args.output_dir)
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)

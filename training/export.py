@@ -23,8 +23,8 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
 import torch  # noqa: E402
 
 import rsp_zoo  # noqa: E402
-from rsp_zoo._atomic import atomic_write  # noqa: E402
 from rsp_zoo.factory import create_encoder  # noqa: E402
+from rsp_zoo.fileio import atomic_write  # noqa: E402
 from rsp_zoo.hub import safetensors_bytes, sha256_file  # noqa: E402
 from rsp_zoo.registry import DEFAULT_PREPROCESSING, validate_entry, validate_manifest  # noqa: E402
 from rsp_zoo.verify import golden_stats  # noqa: E402

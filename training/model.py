@@ -20,8 +20,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from timm.models.vision_transformer import VisionTransformer
 
+from rsp_zoo.convert import encoder_state_dict as release_encoder_state_dict
 from rsp_zoo.pos_embed import sincos_2d
-from rsp_zoo.release import encoder_state_dict as release_encoder_state_dict
 
 from .config import ModelConfig
 

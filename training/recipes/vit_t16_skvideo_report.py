@@ -25,8 +25,9 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
 
 import torch  # noqa: E402
 
-from rsp_zoo import factory, synthetic  # noqa: E402
-from rsp_zoo.evaluate import FrameSize, ModelFeatures, evaluate_davis  # noqa: E402
+from rsp_zoo import factory  # noqa: E402
+from rsp_zoo.eval import synthetic  # noqa: E402
+from rsp_zoo.eval.run import FrameSize, ModelFeatures, evaluate_davis  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
 from training.config import ModelConfig  # noqa: E402
 from training.data import FramePairDataset, build_index  # noqa: E402

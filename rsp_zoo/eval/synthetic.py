@@ -7,7 +7,7 @@ so a propagation whose features carry the objects' appearance must score high, a
 features are scrambled must score low.
 
 ``make_davis_sequence`` (``make_davis_dataset`` for several clips) writes the DAVIS 2017 layout,
-``make_vip_sequence`` and ``make_jhmdb_sequence`` the VIP and JHMDB layouts read by :mod:`rsp_zoo.datasets`.
+``make_vip_sequence`` and ``make_jhmdb_sequence`` the VIP and JHMDB layouts read by :mod:`rsp_zoo.eval.datasets`.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..video import iter_frames
 from .datasets import JHMDB_NUM_JOINTS, write_indexed_png
-from .video import iter_frames
 
 # Saturated, well separated colours, one per object.
 OBJECT_COLOURS = np.array(
@@ -144,7 +144,7 @@ def make_davis_sequence(
         split: the split list to append the name to.
 
     Returns:
-        The DAVIS root (``out_root``), ready for :func:`rsp_zoo.datasets.load_davis`.
+        The DAVIS root (``out_root``), ready for :func:`rsp_zoo.eval.datasets.load_davis`.
     """
     root = Path(out_root)
     name = name or f"{Path(clip_path).stem}-{seed}"

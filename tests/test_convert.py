@@ -11,7 +11,8 @@ import torch
 from _core_helpers import TINY_KWARGS, tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import hub, release
+from rsp_zoo import convert as release
+from rsp_zoo import hub
 from rsp_zoo.errors import CheckpointError, ChecksumError
 
 

@@ -1,8 +1,8 @@
 """Run an encoder over a label-propagation benchmark (DAVIS 2017, VIP, JHMDB) and score it.
 
 One run: per video, frames are resized and normalised (:class:`FrameSize`, SPEC "Evaluation
-details"), encoded in batches, frame 0's labels propagated (:mod:`rsp_zoo.labelprop`) and the
-predictions written to disk; then everything written is scored (:mod:`rsp_zoo.metrics`).
+details"), encoded in batches, frame 0's labels propagated (:mod:`rsp_zoo.eval.labelprop`) and the
+predictions written to disk; then everything written is scored (:mod:`rsp_zoo.eval.metrics`).
 
 Output folder (``out``)::
 
@@ -37,8 +37,12 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from ..errors import DatasetError, WeightsUnavailableError
+from ..features import extract_features
+from ..fileio import atomic_write
+from ..preprocess import normalize
+from ..registry import IMAGENET_MEAN
 from . import labelprop
-from ._atomic import atomic_write
 from .datasets import (
     VideoSequence,
     davis_palette,
@@ -49,8 +53,6 @@ from .datasets import (
     read_label_map,
     write_indexed_png,
 )
-from .errors import DatasetError, WeightsUnavailableError
-from .features import extract_features
 from .labelprop import PropagationConfig
 from .metrics import (
     DAVIS_MEASURES,
@@ -63,8 +65,6 @@ from .metrics import (
     pck,
     summarize_davis,
 )
-from .preprocess import normalize
-from .registry import IMAGENET_MEAN
 
 # SPEC: the authors' DAVIS normalisation (0.228, not ImageNet's 0.229, for the red channel).
 DAVIS_MEAN = IMAGENET_MEAN
@@ -171,7 +171,7 @@ def load_encoder(
     """
     import timm
 
-    from .factory import load
+    from ..factory import load
 
     try:
         return load(name_or_path, pretrained=pretrained, device=device)
@@ -480,7 +480,7 @@ def evaluate_davis(
         features: a feature source, e.g. ``ModelFeatures(rsp_zoo.load("vit_s16_k400"))``.
         config: propagation settings (default: the paper's DAVIS preset).
         frame_size: frame resizing (default: 480 short side, width floored to a multiple of 64).
-        split, resolution, sequences: which data (see :func:`rsp_zoo.datasets.load_davis`).
+        split, resolution, sequences: which data (see :func:`rsp_zoo.eval.datasets.load_davis`).
         overwrite: recompute sequences whose predictions are already on disk.
         progress: show a progress bar.
         model_name: recorded in the summary.

@@ -1,7 +1,7 @@
 """``rsp-zoo eval davis|vip|jhmdb``: label-propagation benchmarks from the command line.
 
 ``rsp_zoo.cli`` calls :func:`add_eval_parser`; each benchmark parses its options, calls one
-function of :mod:`rsp_zoo.evaluate` and prints the scores (a table, or ``--json``).
+function of :mod:`rsp_zoo.eval.run` and prints the scores (a table, or ``--json``).
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import argparse
 import json
 from typing import Any
 
+from ..cli import add_weights_options, device_name, format_table, positive_int
 from . import labelprop
-from .cli import add_weights_options, device_name, format_table, positive_int
-from .evaluate import VIP_NUM_CLASSES
+from .run import VIP_NUM_CLASSES
 
 _MODEL_HELP = "a zoo model (`rsp-zoo list`), weights file, hf-hub:ORG/REPO, or any timm ViT name"
 _DAVIS_HELP = (
@@ -32,7 +32,7 @@ def _sequence_list(text: str) -> list[str]:
 def _add_common(p: argparse.ArgumentParser, benchmark: str, *, model_required: bool) -> None:
     preset = labelprop.PRESETS[benchmark]
     p.add_argument(
-        "--data", required=True, metavar="PATH", help="the dataset root (see rsp_zoo.datasets for the layout)"
+        "--data", required=True, metavar="PATH", help="the dataset root (see rsp_zoo.eval.datasets for the layout)"
     )
     p.add_argument("--model", required=model_required, metavar="NAME_OR_PATH", help=_MODEL_HELP)
     p.add_argument("--out", metavar="DIR", help="the results folder (predictions, summary.json, tables, overlays)")
@@ -132,7 +132,7 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 def score_results(args: argparse.Namespace) -> dict[str, Any]:
     """``eval davis --results``: the official scores of a results folder, its tables written."""
-    from .evaluate import score_davis
+    from .run import score_davis
 
     report = score_davis(
         args.data,
@@ -154,7 +154,7 @@ def score_results(args: argparse.Namespace) -> dict[str, Any]:
 
 def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     """Load ``--model``, propagate over the benchmark, write ``--out``; returns the summary."""
-    from . import evaluate
+    from . import run
 
     if not args.out:
         raise ValueError("--out DIR is required with --model: it receives the predictions and the summary")
@@ -162,8 +162,8 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         args.benchmark, topk=args.topk, radius=args.radius, queue_size=args.queue, temperature=args.temperature
     )
     device = _device(args.device)
-    model = evaluate.load_encoder(args.model, pretrained=args.pretrained, device=device)
-    features = evaluate.ModelFeatures(model, batch_size=args.batch_size, device=device)
+    model = run.load_encoder(args.model, pretrained=args.pretrained, device=device)
+    features = run.ModelFeatures(model, batch_size=args.batch_size, device=device)
     common = dict(
         config=config,
         sequences=args.sequences,
@@ -172,17 +172,17 @@ def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         model_name=args.model,
     )
     if args.benchmark == "davis":
-        size = evaluate.FrameSize(args.short_side, args.width_mode)
-        return evaluate.evaluate_davis(
+        size = run.FrameSize(args.short_side, args.width_mode)
+        return run.evaluate_davis(
             args.data, args.out, features, frame_size=size, split=args.split, resolution=args.resolution, **common
         )
     if args.benchmark == "vip":
-        size = evaluate.FrameSize(args.short_side, "full")
-        return evaluate.evaluate_vip(
+        size = run.FrameSize(args.short_side, "full")
+        return run.evaluate_vip(
             args.data, args.out, features, frame_size=size, split=args.split, num_classes=args.num_classes, **common
         )
-    size = evaluate.FrameSize(args.size, "square")
-    return evaluate.evaluate_jhmdb(
+    size = run.FrameSize(args.size, "square")
+    return run.evaluate_jhmdb(
         args.data,
         args.out,
         features,

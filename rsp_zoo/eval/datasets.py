@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from ._atomic import atomic_write
-from .errors import DatasetError
+from ..errors import DatasetError
+from ..fileio import atomic_write
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 JHMDB_NUM_JOINTS = 15

@@ -11,10 +11,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from rsp_zoo import datasets, evaluate, synthetic
-from rsp_zoo.datasets import DatasetError
-from rsp_zoo.evaluate import FrameSize
-from rsp_zoo.metrics import DAVIS_MEASURES
+from rsp_zoo.eval import datasets, synthetic
+from rsp_zoo.eval import run as evaluate
+from rsp_zoo.eval.datasets import DatasetError
+from rsp_zoo.eval.metrics import DAVIS_MEASURES
+from rsp_zoo.eval.run import FrameSize
 
 SIZE = (96, 160)
 SMALL = FrameSize(96, "full")  # the generated frames' own size

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rsp_zoo._atomic import atomic_write
+from rsp_zoo.fileio import atomic_write
 
 
 def test_bytes_text_and_writer_content(tmp_path):
