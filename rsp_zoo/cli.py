@@ -12,13 +12,16 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 if TYPE_CHECKING:  # the CLI imports torch, timm and numpy lazily, inside the commands
     import numpy as np
     from timm.models.vision_transformer import VisionTransformer
+
+from .cli_common import add_weights_options, device_name, format_table, positive_int
+from .eval.cli import add_eval_parser
 
 PROG = "rsp-zoo"
 # Exceptions that describe a problem the user can fix; anything else is a bug and keeps its traceback.
@@ -90,22 +93,6 @@ def _model_row(name: str) -> dict[str, Any]:
         "source": _source_label(entry),
         "description": entry["description"],
     }
-
-
-def format_table(
-    rows: Sequence[Mapping[str, Any]], columns: Sequence[str], headers: Sequence[str] | None = None
-) -> str:
-    """A plain aligned text table (``list``, ``eval``): floats with 3 decimals, no trailing spaces.
-
-    Args:
-        rows: one mapping per row.
-        columns: the keys to show, in order.
-        headers: the header line (default: the column keys).
-    """
-    lines = [list(headers or columns)]
-    lines += [[f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in columns] for r in rows]
-    widths = [max(len(line[i]) for line in lines) for i in range(len(columns))]
-    return "\n".join("  ".join(v.ljust(w) for v, w in zip(line, widths, strict=True)).rstrip() for line in lines)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -287,55 +274,7 @@ def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# the parser; the option helpers are shared with eval_cli
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def device_name(text: str) -> str:
-    """argparse type of ``--device``: a torch device this machine has, checked before any work starts.
-
-    Without it a typo or a missing GPU would surface as torch's RuntimeError (a traceback) after
-    the model is built.
-    """
-    import torch
-
-    try:
-        device = torch.device(text)
-    except RuntimeError:
-        raise argparse.ArgumentTypeError(f"unknown device {text!r}: use cpu, cuda or cuda:N") from None
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine; use --device cpu")
-        if device.index is not None and device.index >= count:
-            raise argparse.ArgumentTypeError(f"{text!r}: this machine has {count} CUDA device(s), cuda:0..{count - 1}")
-    elif device.type == "mps":
-        if not torch.backends.mps.is_available():
-            raise argparse.ArgumentTypeError(f"{text!r}: MPS is not available on this machine; use --device cpu")
-    elif device.type != "cpu":
-        raise argparse.ArgumentTypeError(f"unsupported device {text!r}: use cpu, cuda, cuda:N or mps")
-    return text
-
-
-def add_weights_options(parser: argparse.ArgumentParser) -> None:
-    """``--pretrained`` (the default) / ``--random-init``, stored as ``args.pretrained``."""
-    weights = parser.add_mutually_exclusive_group()
-    weights.add_argument(
-        "--pretrained", dest="pretrained", action="store_true", default=True, help="use the verified weights (default)"
-    )
-    weights.add_argument(
-        "--random-init", dest="pretrained", action="store_false", help="random weights, for testing the pipeline"
-    )
+# the parser
 
 
 def _add_model_options(parser: argparse.ArgumentParser) -> None:
@@ -450,8 +389,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime parity check")
     p.set_defaults(func=cmd_export)
-
-    from .eval.cli import add_eval_parser  # here, not at the top: eval_cli imports this module
 
     add_eval_parser(sub)
     return parser

@@ -10,7 +10,7 @@ import argparse
 import json
 from typing import Any
 
-from ..cli import add_weights_options, device_name, format_table, positive_int
+from ..cli_common import add_weights_options, device_name, format_table, positive_int
 from . import labelprop
 from .run import VIP_NUM_CLASSES
 
