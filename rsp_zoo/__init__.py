@@ -7,7 +7,7 @@ from .features import Features, extract_features
 from .preprocess import Preprocess, preprocess
 from .registry import list_models, model_info, resolve_name
 
-__version__ = "0.1.0"
+from .version import __version__
 
 DEFAULT_MODEL = "vit_t16_skvideo"
 

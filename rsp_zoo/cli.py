@@ -293,7 +293,7 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``rsp-zoo`` argument parser with every subcommand."""
-    from . import __version__
+    from .version import __version__
     from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
     from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
     from .runtime import INFERENCE_PRECISIONS as PRECISIONS

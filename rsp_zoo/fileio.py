@@ -1,4 +1,4 @@
-"""The one atomic file writer of the project (weights, manifests, masks, summaries, checkpoints).
+"""Files in and out: the atomic writer (weights, manifests, masks, summaries, checkpoints) and image reading.
 
 A file written with :func:`atomic_write` appears complete under its final name or not at all:
 the bytes go to a temporary file in the same folder, are fsynced, and the file is renamed over
@@ -15,7 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
 Writer = Callable[[IO[bytes]], Any]
+# Image files the zoo reads (``embed`` inputs, benchmark frames).
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif"})
 
 
 def _umask() -> int:
@@ -67,3 +71,14 @@ def atomic_write(path: str | os.PathLike[str], content: bytes | str | Writer) ->
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """An image file as an (H, W, 3) uint8 RGB array; ValueError naming the file if it cannot be decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as err:
+        raise ValueError(f"cannot read image {str(path)!r}: {err}; replace or re-extract this file") from err

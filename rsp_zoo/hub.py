@@ -117,7 +117,7 @@ def _hf_download(repo_id: str, filename: str, revision: str, *, local_only: bool
     from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import LocalEntryNotFoundError
 
-    from . import __version__
+    from .version import __version__
 
     try:
         path = hf_hub_download(
