@@ -6,7 +6,6 @@ from .factory import load
 from .features import Features, extract_features
 from .preprocess import Preprocess, preprocess
 from .registry import list_models, model_info, resolve_name
-
 from .version import __version__
 
 DEFAULT_MODEL = "vit_t16_skvideo"
@@ -20,6 +19,7 @@ __all__ = [
     "Preprocess",
     "RspZooError",
     "WeightsUnavailableError",
+    "__version__",
     "extract_features",
     "hub",
     "list_models",

@@ -293,10 +293,10 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``rsp-zoo`` argument parser with every subcommand."""
-    from .version import __version__
     from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
     from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
     from .runtime import INFERENCE_PRECISIONS as PRECISIONS
+    from .version import __version__
 
     parser = _Parser(prog=PROG, description="Pre-trained RSP encoders: list, fetch, verify, embed, export, evaluate.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
