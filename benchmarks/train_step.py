@@ -110,7 +110,9 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
         decode_prior = row["prior_every_step"] or (i % args.log_every == 0)
         start = time.perf_counter()
         with autocast(row["precision"], device):
-            out = model(x_t, x_tk, draws, decode_prior=decode_prior)
+            out = model(x_t, x_tk, draws)
+            if decode_prior:
+                model.decode_prior(out, draws.prior_index)
         out.loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)

@@ -8,6 +8,7 @@ A checkpoint is ``torch.save`` of plain data only (tensors, numbers, strings, li
 
 from __future__ import annotations
 
+import logging
 import random
 import re
 from pathlib import Path
@@ -18,6 +19,8 @@ import torch
 
 from rsp_zoo.errors import CheckpointError
 from rsp_zoo.fileio import atomic_write
+
+log = logging.getLogger(__name__)
 
 FORMAT = "rsp-zoo-train-1"
 _NAME = re.compile(r"^checkpoint-(\d+)\.pth$")
@@ -42,12 +45,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"checkpoint {str(path)!r} is empty (0 bytes): its write was cut off")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # a truncated or foreign file: name it, with the fix
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
-            f"cannot load checkpoint {str(path)!r} with weights_only=True: {err}. "
-            "Is it a training checkpoint written by training/pretrain.py (or the authors' release)?"
+            f"cannot load checkpoint {str(path)!r} ({size} bytes) with weights_only=True: {reason}. "
+            "Is it a complete training checkpoint written by training/pretrain.py (or the authors' release)?"
         ) from err
     if not isinstance(state, dict) or "model" not in state:
         raise CheckpointError(f"checkpoint {str(path)!r} has no 'model' entry")
@@ -67,6 +74,28 @@ def latest_checkpoint(output_dir: str | Path) -> Path | None:
     """The newest step-numbered checkpoint in ``output_dir``, or None (what ``--resume auto`` picks)."""
     found = list_checkpoints(output_dir)
     return found[-1] if found else None
+
+
+def newest_loadable(output_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint in ``output_dir`` that loads, and its state (what ``--resume auto`` picks).
+
+    Unloadable newer ones (a truncated copy, a disk that filled up) are passed over with a warning.
+    """
+    for path in reversed(list_checkpoints(output_dir)):
+        try:
+            return path, load_checkpoint(path)
+        except CheckpointError as err:
+            log.warning("passing over %s: %s", path.name, err)
+    return None
+
+
+def remove_partials(output_dir: str | Path) -> list[Path]:
+    """Delete the temporary files of checkpoint writes that were killed (``.checkpoint-*.partial``)."""
+    folder = Path(output_dir)
+    found = sorted(folder.glob(".checkpoint-*.partial")) if folder.is_dir() else []
+    for path in found:
+        path.unlink(missing_ok=True)
+    return found
 
 
 def prune_checkpoints(output_dir: str | Path, keep_last: int) -> list[Path]:

@@ -1,4 +1,4 @@
-"""Frame pairs from a folder tree of videos (SPEC: Inputs and augmentation).
+"""Frame pairs from a folder tree of videos (paper section 4.1; docs/method.md, Inputs).
 
 * :func:`build_index` finds the videos (``rsp_zoo.video.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
   in any tree, Kinetics-400's ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
@@ -120,7 +120,7 @@ def build_index(
 def sample_pair_indices(num_frames: int, rng: np.random.Generator, gap: tuple[int, int] = (4, 48)) -> tuple[int, int]:
     """Frame indices (t, t + k) with k uniform in [gap[0], gap[1]].
 
-    A video too short for the largest gap gives two distinct random frames, in order (SPEC).
+    A video too short for the largest gap gives two distinct random frames, in order (the release's rule).
     """
     lo, hi = gap
     if num_frames > hi:

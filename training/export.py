@@ -1,6 +1,13 @@
-"""Export a training checkpoint's encoder into the zoo: timm-keyed safetensors + a manifest entry.
+"""Checkpoint -> encoder-only safetensors + registry entry: a trained model into the zoo.
 
-    python training/export.py out/checkpoint-00002000.pth --name vit_t16_skvideo \\
+    python training/export.py out/checkpoint-00002000.pth --name my_model
+    python -c "import rsp_zoo; rsp_zoo.load('my_model')"
+
+By default the entry goes to the user's own manifest in the zoo's cache folder
+(``rsp_zoo.registry.add_user_model``), never into the package's ``weights_manifest.json``;
+``--manifest PATH`` writes into that manifest instead (the project's own releases)::
+
+    python training/export.py out/checkpoint-00000800.pth --name vit_t16_skvideo \\
         --out rsp_zoo/weights/vit_t16_skvideo.safetensors --manifest weights_manifest.json
 
 The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
@@ -23,14 +30,15 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
 import torch  # noqa: E402
 
 import rsp_zoo  # noqa: E402
+from rsp_zoo import registry  # noqa: E402
+from rsp_zoo.convert import encoder_state_dict  # noqa: E402
+from rsp_zoo.errors import RspZooError  # noqa: E402
 from rsp_zoo.factory import create_encoder  # noqa: E402
 from rsp_zoo.fileio import atomic_write  # noqa: E402
 from rsp_zoo.hub import safetensors_bytes, sha256_file  # noqa: E402
-from rsp_zoo.registry import DEFAULT_PREPROCESSING, validate_entry, validate_manifest  # noqa: E402
 from rsp_zoo.verify import golden_stats  # noqa: E402
 from training.checkpoint import load_checkpoint  # noqa: E402
-from training.config import ARCHS, ModelConfig  # noqa: E402
-from training.model import encoder_state_dict  # noqa: E402
+from training.config import ModelConfig  # noqa: E402
 
 # Entry fields a re-export keeps from an existing manifest entry of the same name.
 _KEPT_FIELDS = ("description", "aliases", "license", "paper")
@@ -47,17 +55,11 @@ _ABLATION_FIELDS = (
 )
 
 
-def encoder_kwargs(cfg: ModelConfig) -> dict[str, Any]:
-    """timm kwargs that differ from ``cfg.timm_arch``'s defaults (the entry's ``model_kwargs``)."""
-    defaults = {"img_size": 224, "patch_size": 16, "mlp_ratio": 4.0, **ARCHS[cfg.arch][1]}
-    kwargs = {k: getattr(cfg, k) for k in defaults if getattr(cfg, k) != defaults[k]}
-    if "mlp_ratio" in kwargs:
-        kwargs["mlp_ratio"] = float(kwargs["mlp_ratio"])
-    return kwargs
-
-
 def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
-    """One line describing how the weights were trained (the manifest's ``recipe``)."""
+    """One line describing how the weights were trained (the manifest's ``recipe``).
+
+    ``args`` is the checkpoint's, with ``_precision`` the precision the run resolved ``auto`` to.
+    """
     defaults = ModelConfig()
     ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
     total = args.get("batch_size", 0) * args.get("accum_iter", 1) * args.get("_world_size", 1)
@@ -67,9 +69,9 @@ def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
         f"{cfg.img_size}px; decoder {cfg.decoder_embed_dim}x{cfg.decoder_depth}, {cfg.decoder_num_heads} heads; "
         f"{cfg.stoch}x{cfg.discrete} latent, KL scale {cfg.kl_scale}, noise {cfg.noise_scale}, mask {cfg.mask_ratio}"
         f"{'; ablations: ' + ', '.join(ablations) if ablations else ''}) trained by rsp-zoo training/pretrain.py "
-        f"for {step} steps on {'/'.join(Path(str(args.get('data_path', '?'))).parts[-2:])}: batch {total} x "
+        f"for {step} steps on {args.get('data_path', '?')}: batch {total} x "
         f"repeated sampling {args.get('repeated_sampling')}, AdamW {lr}, wd {args.get('weight_decay')}, "
-        f"precision {args.get('precision')}, seed {args.get('seed')}."
+        f"precision {args.get('_precision')}, seed {args.get('seed')}."
     )
 
 
@@ -80,17 +82,6 @@ def _package_relative(path: Path) -> str | None:
         return path.resolve().relative_to(package).as_posix()
     except ValueError:
         return None
-
-
-def preprocessing_fields(cfg: ModelConfig) -> dict[str, Any]:
-    """The entry fields that describe the encoder's input (the trainer normalises with ImageNet statistics)."""
-    return {
-        "architecture": cfg.timm_arch,
-        "model_kwargs": encoder_kwargs(cfg),
-        "input_size": [3, cfg.img_size, cfg.img_size],
-        "patch_size": cfg.patch_size,
-        **DEFAULT_PREPROCESSING,
-    }
 
 
 def export_encoder(
@@ -112,7 +103,7 @@ def export_encoder(
     cfg = ModelConfig.from_dict(state["model_config"])
     tensors = {k: v.detach().to(dtype).contiguous() for k, v in encoder_state_dict(state["model"]).items()}
     # Check against the architecture the zoo will build (strict: no missing or extra key).
-    entry = {**preprocessing_fields(cfg), "name": "export-check", "license": "MIT"}
+    entry = {**cfg.encoder_entry(), "name": "export-check", "license": "MIT"}
     encoder = create_encoder(entry)
     encoder.load_state_dict(tensors, strict=True)
     # The golden [CLS] record `rsp-zoo verify` checks, from the stored (possibly float16) weights.
@@ -123,6 +114,8 @@ def export_encoder(
     args["_world_size"] = int(state.get("world_size", 1))
     args["_step"] = int(state.get("step", 0))
     args["_golden"] = golden
+    # Checkpoints of older trainers recorded only the flag; their CPU runs resolved auto to fp32.
+    args["_precision"] = state.get("precision") or args.get("precision", "?")
     return out, cfg, args
 
 
@@ -135,7 +128,7 @@ def make_entry(
         "description": description
         or f"RSP {cfg.arch} encoder trained with rsp-zoo's training/pretrain.py ({args['_step']} steps).",
         "aliases": [],
-        **preprocessing_fields(cfg),
+        **cfg.encoder_entry(),
         "source": {
             "hf_hub": None,
             "package_file": package_file,
@@ -149,7 +142,7 @@ def make_entry(
         "recipe": recipe(cfg, args, args["_step"]),
         "golden": args["_golden"],
     }
-    validate_entry("exported", entry)
+    registry.validate_entry("exported", entry)
     return entry
 
 
@@ -169,10 +162,16 @@ def merge_into_manifest(
         if field in old and field not in given:
             merged[field] = old[field]
     manifest["models"][name] = merged
-    validate_manifest(manifest)
+    registry.validate_manifest(manifest)
     target = path.resolve()  # write through a symlink (rsp_zoo/weights_manifest.json is one)
     atomic_write(target, json.dumps(manifest, indent=2) + "\n")
     return merged
+
+
+def register_user_model(name: str, entry: dict[str, Any], path: Path) -> Path:
+    """Add the entry to the user's manifest (``rsp_zoo.registry.add_user_model``); returns that manifest."""
+    source = {**entry["source"], "package_file": None, "local_file": str(path.resolve()), "release_note": None}
+    return registry.add_user_model({**entry, "name": name, "source": source})
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -181,7 +180,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("checkpoint", help="a checkpoint-*.pth written by training/pretrain.py")
     p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_skvideo)")
     p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
-    p.add_argument("--manifest", default=None, help="merge the entry into this manifest JSON")
+    p.add_argument(
+        "--manifest",
+        default=None,
+        help="merge the entry into this manifest JSON (the project's releases); default: your user manifest",
+    )
     p.add_argument("--description", default=None, help="the entry's description")
     p.add_argument("--license", default=None, help="the entry's licence (default: the existing entry's, else MIT)")
     p.add_argument(
@@ -194,12 +197,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if a.manifest:
         given = frozenset(f for f, value in (("description", a.description), ("license", a.license)) if value)
         entry = merge_into_manifest(a.manifest, a.name, entry, given)
+        where = a.manifest
+    else:
+        where = register_user_model(a.name, entry, path)
     print(json.dumps({a.name: entry}, indent=2))
+    print(f"registered {a.name!r} in {where}: rsp_zoo.load({a.name!r}) serves {path}", file=sys.stderr)
     return entry
 
 
 if __name__ == "__main__":
     try:
         main()
-    except (ValueError, OSError) as err:  # CheckpointError and schema errors are ValueErrors: one line, no traceback
+    except (ValueError, OSError, RspZooError) as err:  # one line, no traceback
         sys.exit(f"export.py: error: {err}")

@@ -17,7 +17,8 @@ from PIL import Image
 from rsp_zoo.preprocess import denormalize_to_uint8
 from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
 
-from .model import RSP, patchify, unpatchify
+from .model import RSP
+from .objectives import patchify, unpatchify
 
 
 def _to_uint8(imgs: torch.Tensor) -> np.ndarray:

@@ -13,5 +13,5 @@ if str(REPO) not in sys.path:  # `training` is a top-level folder of the checkou
 TINY_FLAGS = [
     "--model", "rsp_vit_tiny_patch16", "--input_size", "64", "--depth", "2",
     "--decoder_embed_dim", "64", "--decoder_depth", "1", "--decoder_num_heads", "2",
-    "--device", "cpu", "--num_workers", "0", "--no_progress",
+    "--norm_pix_loss", "--device", "cpu", "--precision", "fp32", "--num_workers", "0", "--no_progress",
 ]  # fmt: skip

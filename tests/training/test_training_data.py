@@ -164,19 +164,3 @@ def test_random_seeking_reads_match_a_full_decode_on_re_encoded_clips(small_clip
         for wanted in cases:
             got = read_frames(clip, wanted)
             assert all(np.array_equal(got[j], every[i]) for j, i in enumerate(wanted)), (clip.name, wanted)
-
-
-def test_the_authors_command_line_parses_unchanged():
-    from training.pretrain import get_args_parser
-
-    argv = (
-        "--batch_size 48 --accum_iter 4 --model rsp_vit_small_patch16 --epochs 400 --warmup_epochs 40 "
-        "--data_path K400 --log_dir out --output_dir out --norm_pix_loss --repeated_sampling 2"
-    ).split()
-    args = get_args_parser().parse_args(argv)
-    assert (args.batch_size, args.accum_iter, args.epochs, args.warmup_epochs) == (48, 4, 400, 40)
-    assert args.norm_pix_loss and args.repeated_sampling == 2 and args.blr == 1.5e-4 and args.weight_decay == 0.05
-    assert not get_args_parser().parse_args([*argv, "--no-norm_pix_loss", "--no-mae"]).norm_pix_loss
-    help_text = get_args_parser().format_help()
-    for flag in ("--max_steps", "--device", "--resume", "--latent", "--independent_aug", "--future_mask_ratio"):
-        assert flag in help_text

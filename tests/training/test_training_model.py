@@ -1,4 +1,4 @@
-"""RSP's terms, each against an independent computation on tiny shapes (SPEC.md)."""
+"""RSP's terms, each against an independent computation on tiny shapes (paper section 3, docs/method.md)."""
 
 from __future__ import annotations
 
@@ -7,24 +7,20 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from rsp_zoo.convert import encoder_state_dict
 from rsp_zoo.pos_embed import sincos_2d
 from training.config import ModelConfig, model_config
-from training.engine import lr_at
-from training.model import (
-    RSP,
-    Draws,
-    encoder_state_dict,
-    from_release_state_dict,
+from training.model import RSP, Draws, from_release_state_dict, param_groups, release_state_dict
+from training.objectives import (
     kl_balanced,
     norm_pix_target,
-    param_groups,
     patchify,
     random_masking,
-    release_state_dict,
     restore_order,
     straight_through_onehot,
     unpatchify,
 )
+from training.schedule import lr_at
 
 
 def tiny(**overrides) -> ModelConfig:
@@ -173,7 +169,8 @@ def test_losses_match_a_hand_computation():
         prior_index=torch.tensor([[1, 1, 1], [2, 0, 3]]),
         mask_noise=torch.rand(b, n),
     )
-    out = model(x_t, x_tk, draws, decode_prior=True)
+    out = model(x_t, x_tk, draws)
+    pred_prior, loss_prior = model.decode_prior(out, draws.prior_index)
 
     target = _norm_pix_np(x_tk.numpy(), 8)
     pred_post, pred_mae = out.pred_post.detach().numpy(), out.pred_mae.detach().numpy()
@@ -188,7 +185,7 @@ def test_losses_match_a_hand_computation():
     assert out.kl_value.item() == pytest.approx(kl, rel=1e-5)
     assert out.kl_loss.item() == pytest.approx(max(kl, 0.1), rel=1e-5)
     assert out.loss.item() == pytest.approx(loss_post + 0.01 * max(kl, 0.1) + mae, rel=1e-5)
-    assert out.loss_prior.item() == pytest.approx(((out.pred_prior.numpy() - target) ** 2).mean(), rel=1e-5)
+    assert loss_prior.item() == pytest.approx(((pred_prior.numpy() - target) ** 2).mean(), rel=1e-5)
 
     # What the parts were computed from: the noisy future for the posterior, the given one-hots.
     with torch.no_grad():
@@ -199,10 +196,11 @@ def test_losses_match_a_hand_computation():
         z_post = F.one_hot(draws.post_index, 4).float().flatten(1)
         torch.testing.assert_close(out.pred_post, model.decode_future(h_t, z_post))
         z_prior = F.one_hot(draws.prior_index, 4).float().flatten(1)
-        torch.testing.assert_close(out.pred_prior, model.decode_future(h_t, z_prior))
+        torch.testing.assert_close(pred_prior, model.decode_future(h_t, z_prior))
     # The same draws replay exactly.
-    again = model(x_t, x_tk, draws, decode_prior=True)
+    again = model(x_t, x_tk, draws)
     assert again.parts() == out.parts()
+    assert model.decode_prior(again, draws.prior_index)[1] == loss_prior
 
 
 def test_speed_switches_do_not_change_the_maths():
@@ -213,8 +211,10 @@ def test_speed_switches_do_not_change_the_maths():
     x_t, x_tk = torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32)
     index = torch.randint(0, 4, (2, 3))
     draws = Draws(torch.randn(2, 3, 32, 32), index, index.flip(0), torch.rand(2, 16))
-    a, b = fast(x_t, x_tk, draws, True).parts(), slow(x_t, x_tk, draws, True).parts()
-    assert a == pytest.approx(b, rel=1e-5)
+    out_fast, out_slow = fast(x_t, x_tk, draws), slow(x_t, x_tk, draws)
+    assert out_fast.parts() == pytest.approx(out_slow.parts(), rel=1e-5)
+    prior_fast, prior_slow = fast.decode_prior(out_fast, index), slow.decode_prior(out_slow, index)
+    assert prior_fast[1].item() == pytest.approx(prior_slow[1].item(), rel=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -236,8 +236,11 @@ def test_speed_switches_do_not_change_the_maths():
 def test_every_ablation_trains_all_its_parameters(overrides):
     torch.manual_seed(0)
     model = RSP(tiny(**overrides))
-    out = model(torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32), decode_prior=True)
+    out = model(torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32))
     assert torch.isfinite(out.loss)
+    prior = model.decode_prior(out)
+    assert (prior is None) == (overrides.get("latent") == "none")
+    assert prior is None or torch.isfinite(prior[1])
     out.loss.backward()
     # Every trainable parameter gets a gradient: DDP (without find_unused_parameters) needs it.
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]

@@ -1,0 +1,132 @@
+"""What a user meets when a run is stopped, a disk fills, or a checkpoint is damaged."""
+
+from __future__ import annotations
+
+import errno
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from _training_helpers import REPO, TINY_FLAGS
+
+import training.checkpoint as checkpoint
+import training.engine as engine
+from rsp_zoo.errors import CheckpointError
+from training.pretrain import cli
+
+SLOW_PRETRAIN = str(Path(__file__).with_name("_slow_pretrain.py"))
+
+
+def _flags(clips: Path, out: Path, *extra: str) -> list[str]:
+    return [*TINY_FLAGS, "--data_path", str(clips), "--output_dir", str(out), "--batch_size", "2", "--lr", "1e-3",
+            "--warmup_steps", "1", "--log_every", "2", "--vis_every", "0", *extra]  # fmt: skip
+
+
+def _logged_steps(out: Path) -> list[int]:
+    log = out / "log.jsonl"
+    lines = log.read_text().splitlines() if log.exists() else []
+    return [r["step"] for r in map(json.loads, lines) if "loss" in r]
+
+
+def test_ctrl_c_writes_a_final_checkpoint_and_one_line_saying_how_to_resume(small_clips, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, SLOW_PRETRAIN, "0.4", *_flags(small_clips, out, "--max_steps", "50", "--save_every", "1000")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)})  # fmt: skip
+    deadline = time.monotonic() + 120
+    while len(_logged_steps(out)) < 3:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "the run logged no steps"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("pretrain.py: stopped by Ctrl-C at step ") and "--resume auto" in last
+    saved = checkpoint.list_checkpoints(out)
+    assert len(saved) == 1 and str(saved[0]) in last
+    step = int(saved[0].stem.split("-")[1])
+    assert 3 <= step < 50 and step == _logged_steps(out)[-1]
+    assert checkpoint.load_checkpoint(saved[0])["step"] == step
+    assert not list(out.glob(".checkpoint-*.partial"))
+
+    # The line's advice works: the run goes on from there to the end.
+    assert cli(_flags(small_clips, out, "--max_steps", str(step + 2), "--save_every", "1000", "--resume", "auto")) == 0
+    assert _logged_steps(out)[-2:] == [step + 1, step + 2]
+
+
+def test_a_full_disk_ends_in_one_line_naming_the_folder_and_the_intact_checkpoint(small_clips, tmp_path, monkeypatch,
+                                                                                   capsys):  # fmt: skip
+    real = engine.save_checkpoint
+
+    def fills_up(path, state):  # noqa: ANN001
+        if state["step"] >= 4:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, state)
+
+    monkeypatch.setattr(engine, "save_checkpoint", fills_up)
+    out = tmp_path / "full"
+    assert cli(_flags(small_clips, out, "--max_steps", "6", "--save_every", "2")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pretrain.py: error: cannot write the step-4 checkpoint in ")
+    assert str(out.resolve()) in err[0] and "No space left on device" in err[0]
+    assert f"the previous checkpoint {out / 'checkpoint-00000002.pth'} is intact" in err[0]
+    assert checkpoint.load_checkpoint(out / "checkpoint-00000002.pth")["step"] == 2
+
+
+def test_resuming_with_other_decoder_flags_lists_the_differences(small_clips, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--max_steps", "2")) == 0
+    capsys.readouterr()
+    other = [*_flags(small_clips, out, "--max_steps", "4", "--resume", "auto"), "--decoder_depth", "2",
+             "--decoder_embed_dim", "32"]  # fmt: skip
+    assert cli(other) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "size mismatch" not in err[0]
+    assert "--decoder_embed_dim 64 (flags: 32)" in err[0] and "--decoder_depth 1 (flags: 2)" in err[0]
+    assert "checkpoint-00000002.pth" in err[0]
+
+
+def test_stale_partial_files_are_removed_when_a_run_starts(small_clips, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    stale = [out / ".checkpoint-00000003.pth.abc123.partial", out / ".checkpoint-00000009.pth.x.partial"]
+    for path in stale:
+        path.write_bytes(b"\0" * 1000)
+    keep = out / "notes.partial"
+    keep.write_text("not ours")
+    assert cli(_flags(small_clips, out, "--max_steps", "1")) == 0
+    assert not any(p.exists() for p in stale) and keep.exists()
+
+
+def test_resume_auto_passes_over_a_truncated_newest_checkpoint(small_clips, tmp_path, caplog):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--max_steps", "4", "--save_every", "2", "--keep_last", "0")) == 0
+    newest = out / "checkpoint-00000004.pth"
+    newest.write_bytes(newest.read_bytes()[:5000])  # cut off, as by a crash outside atomic_write
+    with caplog.at_level("INFO"):
+        assert cli(_flags(small_clips, out, "--max_steps", "5", "--save_every", "2", "--resume", "auto")) == 0
+    passed = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "passing over" in r.getMessage()]
+    assert len(passed) == 1 and "checkpoint-00000004.pth" in passed[0] and "\n" not in passed[0]
+    assert any("resumed from" in r.getMessage() and "checkpoint-00000002.pth" in r.getMessage() for r in caplog.records)
+    assert torch.load(out / "checkpoint-00000005.pth", weights_only=True)["step"] == 5
+
+
+def test_a_zero_byte_checkpoint_gives_a_reason(tmp_path):
+    empty = tmp_path / "checkpoint-00000007.pth"
+    empty.write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"is empty \(0 bytes\): its write was cut off"):
+        checkpoint.load_checkpoint(empty)
+    torch.save({"model": {}}, tmp_path / "whole.pth")
+    cut = tmp_path / "cut.pth"
+    cut.write_bytes((tmp_path / "whole.pth").read_bytes()[:40])
+    with pytest.raises(CheckpointError) as info:
+        checkpoint.load_checkpoint(cut)
+    reason = str(info.value).split("weights_only=True:")[1].split(". Is it")[0].strip()
+    assert reason and "40 bytes" in str(info.value)
