@@ -1,0 +1,16 @@
+"""Robot learning as CortexBench measures it: behaviour cloning on a frozen encoder's [CLS] in MetaWorld.
+
+``env`` wraps a MetaWorld v3 task with CortexBench's ``top_cap2`` camera and fast headless rendering,
+``demos`` records and caches scripted-policy demonstrations, ``policy`` is the fused-history MLP,
+``probe`` trains and evaluates it (batched rollouts), ``report`` writes the tables and figures, and
+``davis_export`` writes rendered rollouts with true object masks in the DAVIS 2017 layout.
+
+Nothing here imports metaworld or mujoco at import time: they come with the ``robot`` extra
+(``pip install 'rsp-zoo[robot]'``) and are imported when a function needs them.
+"""
+
+import os
+
+# Headless machines have no display: Mesa's EGL renders off-screen. MuJoCo reads this once, when it
+# is first imported, so it is set here, before any robot module (or a caller) imports it.
+os.environ.setdefault("MUJOCO_GL", "egl")

@@ -1,0 +1,175 @@
+"""A MetaWorld v3 task seen through CortexBench's ``top_cap2`` camera, rendered fast and headless.
+
+CortexBench (eai-vc, ``cortexbench/mujoco_vc``) films MetaWorld from ``top_cap2``: a camera at
+(0, 0.9, 0.6) that tracks the table from across it, facing the robot. MetaWorld v3's scenes lack it, so
+it is added to the scene with ``mujoco.MjSpec`` (cameras do not change the physics). Rendering
+uses Mesa's software renderer; without multisampling, shadows and reflections a frame costs
+~10-20x less, a deviation from CortexBench's (blurrier, shadowed) frames.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ._deps import require
+
+# CortexBench's five MetaWorld tasks (paper Sec. 5: robot learning).
+TASKS: tuple[str, ...] = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
+CAMERA = "top_cap2"
+CAMERA_POS = (0.0, 0.9, 0.6)
+CAMERA_TARGET = "tablelink"
+PROPRIO_DIM = 4  # hand xyz and gripper opening: the first 4 entries of a MetaWorld observation
+ACTION_DIM = 4
+
+
+def check_tasks(tasks: Sequence[str]) -> list[str]:
+    """The tasks as MetaWorld names them without ``-v3``; an unknown one raises naming the valid ones."""
+    metaworld = require("metaworld")
+    known = sorted(name.removesuffix("-v3") for name in metaworld.env_dict.ALL_V3_ENVIRONMENTS)
+    bad = [t for t in tasks if t not in known]
+    if bad:
+        raise ValueError(f"unknown MetaWorld task(s) {bad}: choose from {', '.join(known)}")
+    if not tasks:
+        raise ValueError(f"no task given: choose from {', '.join(TASKS)} (CortexBench) or {', '.join(known)}")
+    return list(tasks)
+
+
+def _size(size: int | tuple[int, int]) -> tuple[int, int]:
+    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
+def _copy_model_arrays(source: Any, target: Any) -> None:
+    """Copy every array of ``source`` (an MjModel) into ``target`` where both have it with one shape."""
+    for name in dir(source):
+        value = getattr(source, name, None)
+        if name.startswith("_") or not isinstance(value, np.ndarray):
+            continue
+        dest = getattr(target, name, None)
+        if isinstance(dest, np.ndarray) and dest.shape == value.shape:
+            dest[...] = value
+
+
+class RobotEnv:
+    """One MetaWorld v3 task (goal observable, a new random layout per :meth:`reset`) with a camera.
+
+    Args:
+        task: a MetaWorld task without the version, e.g. ``"drawer-open"``.
+        size: the RGB frame size, ``S`` or ``(height, width)``.
+        camera: a camera of the scene; ``top_cap2`` is added (CortexBench's view).
+        fast: no multisampling, shadows or reflections (see the module docstring).
+    """
+
+    def __init__(self, task: str, *, size: int | tuple[int, int], camera: str = CAMERA, fast: bool = True) -> None:
+        mujoco = require("mujoco")
+        metaworld = require("metaworld")
+        (self.task,) = check_tasks([task])
+        self.height, self.width = _size(size)
+        self.camera = camera
+        env = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
+        spec = mujoco.MjSpec.from_file(env.model_name)
+        if camera == CAMERA:
+            cam = spec.worldbody.add_camera()
+            cam.name, cam.pos, cam.targetbody = CAMERA, list(CAMERA_POS), CAMERA_TARGET
+            cam.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
+        model = spec.compile()
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            cams = [model.camera(i).name for i in range(model.ncam)]
+            raise ValueError(f"camera {camera!r} is not in the {task} scene: choose from {cams}")
+        # Same bodies and joints as the env's own model (a camera adds no dof), so its ids stay valid;
+        # the env edits its model after loading (mocap weld, body and site positions): carry those over.
+        _copy_model_arrays(env.model, model)
+        model.opt.timestep = env.model.opt.timestep
+        model.vis.global_.offwidth = max(self.width, model.vis.global_.offwidth)
+        model.vis.global_.offheight = max(self.height, model.vis.global_.offheight)
+        if fast:
+            model.vis.quality.offsamples = 0
+        env.model, env.data = model, mujoco.MjData(model)
+        # A fresh layout from the env's own seeded generator at every reset (CortexBench's setting).
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        self.env = env
+        self.max_steps = int(env.max_path_length)
+        self._renderers: dict[tuple[int, int, bool], Any] = {}
+        self._fast = fast
+        self.obs = np.zeros(39)
+
+    def _renderer(self, height: int, width: int, segmentation: bool) -> Any:
+        key = (height, width, segmentation)
+        if key not in self._renderers:
+            mujoco = require("mujoco")
+            model = self.env.model
+            model.vis.global_.offwidth = max(width, model.vis.global_.offwidth)
+            model.vis.global_.offheight = max(height, model.vis.global_.offheight)
+            try:
+                renderer = mujoco.Renderer(model, height, width)
+            except mujoco.FatalError as err:
+                raise RuntimeError(
+                    f"MuJoCo cannot open an off-screen OpenGL context ({err}; MUJOCO_GL="
+                    f"{os.environ.get('MUJOCO_GL')}): set MUJOCO_GL=egl before mujoco is first imported and install "
+                    "Mesa's EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri), or use MUJOCO_GL=osmesa"
+                ) from None
+            if self._fast:
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            if segmentation:
+                renderer.enable_segmentation_rendering()
+            self._renderers[key] = renderer
+        return self._renderers[key]
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Start an episode on the layout drawn from ``seed``; returns the 39-d observation."""
+        self.env.seed(int(seed))
+        self.obs, _ = self.env.reset()
+        return self.obs
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Apply a 4-d action (clipped to [-1, 1]); returns (observation, success now)."""
+        if self.env.curr_path_length >= self.max_steps:
+            raise ValueError(f"the episode has reached MetaWorld's {self.max_steps} steps: call reset()")
+        self.obs, _, _, _, info = self.env.step(np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0))
+        return self.obs, bool(info["success"])
+
+    @property
+    def proprio(self) -> np.ndarray:
+        """(4,) float32 hand xyz and gripper opening, the policy's proprioception."""
+        return self.obs[:PROPRIO_DIM].astype(np.float32)
+
+    def render(self, size: int | tuple[int, int] | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB frame of the camera (default: the env's size)."""
+        height, width = _size(size) if size is not None else (self.height, self.width)
+        renderer = self._renderer(height, width, segmentation=False)
+        renderer.update_scene(self.env.data, camera=self.camera)
+        return renderer.render()
+
+    def render_segmentation(self, size: int | tuple[int, int] | None = None) -> np.ndarray:
+        """(H, W) int32 geom id of each pixel (-1: background), from the same camera."""
+        mujoco = require("mujoco")
+        height, width = _size(size) if size is not None else (self.height, self.width)
+        renderer = self._renderer(height, width, segmentation=True)
+        renderer.update_scene(self.env.data, camera=self.camera)
+        seg = renderer.render()
+        ids = seg[..., 0].astype(np.int32)
+        ids[seg[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
+        return ids
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+        self.env.close()
+
+    def __enter__(self) -> RobotEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def scripted_policy(task: str) -> Any:
+    """MetaWorld's scripted expert of ``task`` (``get_action(obs) -> (4,)``)."""
+    policies = require("metaworld.policies")
+    return policies.ENV_POLICY_MAP[f"{task}-v3"]()

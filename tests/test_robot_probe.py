@@ -1,0 +1,121 @@
+"""The MetaWorld probe: fused inputs by hand, a tiny end-to-end run that is deterministic and resumes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from rsp_zoo.eval.robot import _deps
+from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
+
+metaworld = pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
+
+from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402
+from rsp_zoo.eval.robot.env import RobotEnv  # noqa: E402
+from rsp_zoo.eval.robot.probe import embed_demos, load_encoders, run_metaworld  # noqa: E402
+from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
+from rsp_zoo.eval.robot.report import format_table, interval95  # noqa: E402
+
+TINY = replace(
+    PROTOCOLS["quick"], name="tiny", size=64, demos=2, horizon=40, episodes=2, epochs=4, eval_epochs=(2, 4), seeds=2
+)
+
+
+def test_fuse_history_by_hand():
+    e = torch.tensor([[1.0, 10.0], [2.0, 30.0], [4.0, 60.0], [8.0, 100.0]])
+    fused = fuse_history(e)
+    # t=0 and t=1 see frame 0 repeated before the episode: [e(t-1)-e(t-2), e(t)-e(t-1), e(t)]
+    expected = torch.tensor(
+        [
+            [0.0, 0.0, 0.0, 0.0, 1.0, 10.0],
+            [0.0, 0.0, 1.0, 20.0, 2.0, 30.0],
+            [1.0, 20.0, 2.0, 30.0, 4.0, 60.0],
+            [2.0, 30.0, 4.0, 40.0, 8.0, 100.0],
+        ]
+    )
+    torch.testing.assert_close(fused, expected)
+    # The rollout's sliding window gives the same rows step by step.
+    padded = torch.cat([e[:1], e[:1], e])
+    for t in range(len(e)):
+        torch.testing.assert_close(fuse_window(padded[t : t + 3][None])[0], expected[t])
+
+
+def test_policy_input_and_shape():
+    fused, proprio = torch.zeros(5, 6), torch.arange(20, dtype=torch.float64).view(5, 4)
+    x = policy_input(fused, proprio)
+    assert x.shape == (5, 10) and x.dtype == torch.float32
+    torch.testing.assert_close(x[:, 6:], proprio.float())
+    assert BCPolicy(2)(x).shape == (5, 4)
+
+
+def test_missing_extra_names_the_install(monkeypatch):
+    real = _deps.importlib.import_module
+
+    def fail(name):
+        if name == "metaworld":
+            raise ImportError(f"No module named {name!r}")
+        return real(name)
+
+    monkeypatch.setattr(_deps.importlib, "import_module", fail)
+    with pytest.raises(ImportError, match=r"pip install 'rsp-zoo\[robot\]'"):
+        _deps.require("metaworld")
+
+
+def test_proprio_is_hand_xyz_and_gripper_by_hand():
+    with RobotEnv("drawer-open", size=32) as env:
+        env.reset(3)
+        for _ in range(5):
+            env.step(np.array([0.5, -0.3, 0.2, 1.0]))
+        data = env.env.data
+        gripper = np.clip(np.linalg.norm(data.body("rightclaw").xpos - data.body("leftclaw").xpos) / 0.1, 0, 1)
+        np.testing.assert_allclose(env.proprio[:3], data.body("hand").xpos, atol=1e-6)
+        np.testing.assert_allclose(env.proprio[3], gripper, atol=1e-6)
+        assert env.render().shape == (32, 32, 3)
+
+
+def test_demo_inputs_match_a_hand_computation(tmp_path):
+    demos = load_or_record_demos(DemoSettings("drawer-open", 0, 64, 12, 1), tmp_path, progress=False)
+    runner = load_encoders("vit_t16_skvideo", baseline=False)["pretrained"]
+    data = embed_demos(runner, demos)
+    demo = demos[0]
+    e = runner(demo.frames)
+    t = 5  # x(t) = [e(t-1) - e(t-2), e(t) - e(t-1), e(t), hand xyz, gripper]
+    by_hand = torch.cat([e[t - 1] - e[t - 2], e[t] - e[t - 1], e[t], torch.from_numpy(demo.proprio[t])])
+    torch.testing.assert_close(data["x"][t], by_hand, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(data["y"], torch.from_numpy(demo.actions))
+    assert demo.frames.shape == (12, 64, 64, 3) and demo.frames.dtype == np.uint8
+
+
+@pytest.mark.slow
+def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
+    cache = tmp_path / "demos"
+    kwargs = dict(tasks=["drawer-open"], protocol=TINY, demo_cache=cache, progress=False)
+    first = run_metaworld("vit_t16_skvideo", tmp_path / "a", **kwargs)
+    second = run_metaworld("vit_t16_skvideo", tmp_path / "b", baseline=False, **kwargs)
+    assert first["encoders"]["pretrained"] == second["encoders"]["pretrained"]  # same seeds, same numbers
+    assert set(first["encoders"]) == {"pretrained", "random-init"}
+    for tag in first["encoders"]:
+        stats = first["encoders"][tag]["mean"]
+        assert len(stats["per_seed"]) == 2 and all(0.0 <= v <= 1.0 for v in stats["per_seed"])
+        assert stats["mean"] == pytest.approx(np.mean(stats["per_seed"]))
+    run = json.loads((tmp_path / "a" / "runs" / "pretrained" / "drawer-open" / "seed0.json").read_text())
+    assert set(run["success_by_epoch"]) == {"2", "4"} and run["eval_frames"] == 2 * 2 * 40
+    for name in ("summary.json", "results.csv", "success.png", "rollouts/pretrained_drawer-open.gif"):
+        assert (tmp_path / "a" / name).is_file(), name
+    assert "random-init" in format_table(first)
+    # A rerun finds every result and trains nothing: the result files are untouched.
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "a" / "runs").rglob("*.json")}
+    run_metaworld("vit_t16_skvideo", tmp_path / "a", **kwargs)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    with pytest.raises(ValueError, match="other settings"):
+        run_metaworld("vit_t16_skvideo", tmp_path / "a", **{**kwargs, "protocol": replace(TINY, epochs=5)})
+
+
+def test_interval95_is_the_t_interval():
+    mean, half = interval95([0.2, 0.4, 0.6])
+    assert mean == pytest.approx(0.4) and half == pytest.approx(4.303 * 0.2 / np.sqrt(3))
+    assert np.isnan(interval95([0.5])[1])
