@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from rsp_zoo.eval import labelprop
-from rsp_zoo.eval.run import ModelFeatures
+from rsp_zoo.eval.pipeline import ModelFeatures
 
 GRIDS = ((30, 52), (30, 55))
 PATCH = 16

@@ -11,11 +11,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from rsp_zoo.eval import datasets, synthetic
-from rsp_zoo.eval import run as evaluate
+from rsp_zoo.eval import datasets, pipeline, synthetic
 from rsp_zoo.eval.datasets import DatasetError
 from rsp_zoo.eval.metrics import DAVIS_MEASURES
-from rsp_zoo.eval.run import FrameSize
+from rsp_zoo.eval.pipeline import FrameSize
+from rsp_zoo.eval.run import evaluate, score_results
 
 SIZE = (96, 160)
 SMALL = FrameSize(96, "full")  # the generated frames' own size
@@ -73,21 +73,21 @@ def test_frame_size_rejects_bad_values():
 
 
 def test_prepare_frames_uses_the_davis_normalisation():
-    mean = np.array(evaluate.DAVIS_MEAN) * 255
+    mean = np.array(pipeline.DAVIS_MEAN) * 255
     frame = np.broadcast_to(mean.round().astype(np.uint8), (32, 48, 3))
-    out = evaluate.prepare_frames([frame, frame], (16, 24))
+    out = pipeline.prepare_frames([frame, frame], (16, 24))
     assert out.shape == (2, 3, 16, 24) and out.dtype == torch.float32
     assert out.abs().max() < 0.01  # mean colour -> 0
-    white = evaluate.prepare_frames([np.full((4, 4, 3), 255, np.uint8)], (4, 4))
+    white = pipeline.prepare_frames([np.full((4, 4, 3), 255, np.uint8)], (4, 4))
     torch.testing.assert_close(
-        white[0, :, 0, 0], (1 - torch.tensor(evaluate.DAVIS_MEAN)) / torch.tensor([0.228, 0.224, 0.225])
+        white[0, :, 0, 0], (1 - torch.tensor(pipeline.DAVIS_MEAN)) / torch.tensor([0.228, 0.224, 0.225])
     )
 
 
 def test_signal_feature_scores_high_and_shuffled_low(davis_root, tmp_path):
-    good = evaluate.evaluate_davis(davis_root, tmp_path / "good", ColourFeatures(), frame_size=SMALL, progress=False)
-    bad = evaluate.evaluate_davis(
-        davis_root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=SMALL, progress=False
+    good = evaluate("davis", davis_root, tmp_path / "good", ColourFeatures(), frame_size=SMALL, progress=False)
+    bad = evaluate(
+        "davis", davis_root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=SMALL, progress=False
     )
     assert good["global"]["J&F-Mean"] > 0.7
     assert bad["global"]["J&F-Mean"] < 0.3
@@ -96,7 +96,7 @@ def test_signal_feature_scores_high_and_shuffled_low(davis_root, tmp_path):
 
 def test_results_layout_tables_and_resume(davis_root, tmp_path):
     out = tmp_path / "run"
-    first = evaluate.evaluate_davis(davis_root, out, ColourFeatures(), frame_size=SMALL, progress=False)
+    first = evaluate("davis", davis_root, out, ColourFeatures(), frame_size=SMALL, progress=False)
     seqs = datasets.load_davis(davis_root)
     assert first["run"]["computed"] == [s.name for s in seqs] and first["run"]["frames"] == 2 * 7
     for seq in seqs:
@@ -116,37 +116,43 @@ def test_results_layout_tables_and_resume(davis_root, tmp_path):
 
     # A rerun skips finished sequences; a sequence with a missing PNG is recomputed.
     (out / seqs[1].name / "00004.png").unlink()
-    second = evaluate.evaluate_davis(davis_root, out, ColourFeatures(), frame_size=SMALL, progress=False)
+    second = evaluate("davis", davis_root, out, ColourFeatures(), frame_size=SMALL, progress=False)
     assert second["run"]["skipped"] == [seqs[0].name] and second["run"]["computed"] == [seqs[1].name]
     assert second["global"] == first["global"]
-    third = evaluate.evaluate_davis(davis_root, out, ColourFeatures(), frame_size=SMALL, overwrite=True, progress=False)
+    third = evaluate("davis", davis_root, out, ColourFeatures(), frame_size=SMALL, overwrite=True, progress=False)
     assert third["run"]["computed"] == [s.name for s in seqs]
 
 
 def test_score_davis_ground_truth_scores_one(davis_root, tmp_path):
     results = tmp_path / "gt_as_results"
     shutil.copytree(davis_root / "Annotations" / "480p", results)
-    report = evaluate.score_davis(davis_root, results)
+    report = score_results("davis", davis_root, results)
     assert report.summary == {name: (0.0 if "Decay" in name else 1.0) for name in DAVIS_MEASURES}
-    assert len(report.objects) == 4
+    assert sum(s["objects"] for s in report.per_sequence.values()) == 4
     (results / "bikes-0" / "00003.png").unlink()
     with pytest.raises(DatasetError, match=r"no result for sequence 'bikes-0'.*00003\.png"):
-        evaluate.score_davis(davis_root, results)
+        score_results("davis", davis_root, results)
     datasets.write_indexed_png(results / "bikes-0" / "00003.png", np.zeros((10, 10), np.uint8))
     with pytest.raises(DatasetError, match="10x10 but its annotation 160x96"):
-        evaluate.score_davis(davis_root, results)
+        score_results("davis", davis_root, results)
 
 
 def test_zoo_model_features_run_end_to_end(davis_root, tmp_path):
     import rsp_zoo
 
     model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
-    features = evaluate.ModelFeatures(model, batch_size=3)
-    frames = evaluate.prepare_frames([np.zeros((64, 112, 3), np.uint8)] * 4, (64, 112))
+    features = pipeline.ModelFeatures(model, batch_size=3)
+    frames = pipeline.prepare_frames([np.zeros((64, 112, 3), np.uint8)] * 4, (64, 112))
     grid = features(frames)
     assert grid.shape == (4, 4, 7, model.embed_dim)
-    summary = evaluate.evaluate_davis(
-        davis_root, tmp_path / "vit", features, frame_size=FrameSize(64, "full"), sequences=["bikes-0"], progress=False
+    summary = evaluate(
+        "davis",
+        davis_root,
+        tmp_path / "vit",
+        features,
+        frame_size=FrameSize(64, "full"),
+        sequences=["bikes-0"],
+        progress=False,
     )
     assert summary["settings"]["patch_size"] == 16
     assert all(0.0 <= summary["global"][m] <= 1.0 for m in ("J&F-Mean", "J-Mean", "F-Mean"))
@@ -155,9 +161,9 @@ def test_zoo_model_features_run_end_to_end(davis_root, tmp_path):
 def test_vip_miou(tmp_path, skvideo_clips):
     root = tmp_path / "vip"
     for seed, clip in enumerate(("bikes", "bigbuckbunny")):
-        synthetic.make_vip_sequence(root, skvideo_clips[clip], num_frames=6, size=SIZE, num_objects=3, seed=seed)
-    good = evaluate.evaluate_vip(root, tmp_path / "good", ColourFeatures(), frame_size=SMALL, progress=False)
-    bad = evaluate.evaluate_vip(root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=SMALL, progress=False)
+        synthetic.make_sequence("vip", root, skvideo_clips[clip], num_frames=6, size=SIZE, num_objects=3, seed=seed)
+    good = evaluate("vip", root, tmp_path / "good", ColourFeatures(), frame_size=SMALL, progress=False)
+    bad = evaluate("vip", root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=SMALL, progress=False)
     assert good["global"]["mIoU"] > 0.6 > bad["global"]["mIoU"]
     assert len(good["global"]["IoU"]) == 20 and good["global"]["IoU"][5] is None  # absent classes
     assert (tmp_path / "good" / "per-sequence.csv").read_text().startswith("Sequence,mIoU")
@@ -166,15 +172,22 @@ def test_vip_miou(tmp_path, skvideo_clips):
 def test_jhmdb_pck(tmp_path, skvideo_clips):
     root = tmp_path / "jhmdb"
     for seed, clip in enumerate(("bikes", "bigbuckbunny")):
-        synthetic.make_jhmdb_sequence(root, skvideo_clips[clip], num_frames=6, size=SIZE, seed=seed)
+        synthetic.make_sequence("jhmdb", root, skvideo_clips[clip], num_frames=6, size=SIZE, seed=seed)
     size = FrameSize(96, "square")
-    good = evaluate.evaluate_jhmdb(root, tmp_path / "good", ColourFeatures(), frame_size=size, progress=False)
-    bad = evaluate.evaluate_jhmdb(root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=size, progress=False)
+    good = evaluate("jhmdb", root, tmp_path / "good", ColourFeatures(), frame_size=size, progress=False)
+    bad = evaluate("jhmdb", root, tmp_path / "bad", ColourFeatures(shuffle=True), frame_size=size, progress=False)
     assert good["global"]["PCK@0.2"] > 0.6 and bad["global"]["PCK@0.2"] < 0.3
     assert good["global"]["PCK@0.1"] <= good["global"]["PCK@0.2"]
     seq = datasets.load_jhmdb(root)[0]
     pred = np.load(tmp_path / "good" / seq.name / "keypoints.npy", allow_pickle=False)
     assert pred.shape == seq.keypoints.shape
     np.testing.assert_array_equal(pred[0], seq.keypoints[0])
-    again = evaluate.evaluate_jhmdb(root, tmp_path / "good", ColourFeatures(), frame_size=size, progress=False)
+    again = evaluate("jhmdb", root, tmp_path / "good", ColourFeatures(), frame_size=size, progress=False)
     assert again["global"] == good["global"] and len(again["run"]["skipped"]) == 2
+    # A scoring option rescores what is on disk; an option the predictions depend on needs --overwrite.
+    rescored = evaluate(
+        "jhmdb", root, tmp_path / "good", ColourFeatures(), frame_size=size, thresholds=(0.3,), progress=False
+    )
+    assert list(rescored["global"]) == ["PCK@0.3"] and len(rescored["run"]["skipped"]) == 2
+    with pytest.raises(ValueError, match=r"other settings \(changed: sigma\)"):
+        evaluate("jhmdb", root, tmp_path / "good", ColourFeatures(), frame_size=size, sigma=1.0, progress=False)

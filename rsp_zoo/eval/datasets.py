@@ -24,9 +24,8 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import DatasetError
-from ..fileio import atomic_write
+from ..fileio import IMAGE_SUFFIXES, atomic_write, read_image
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 JHMDB_NUM_JOINTS = 15
 
 
@@ -48,6 +47,13 @@ class VideoSequence:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def read_frames(self) -> list[np.ndarray]:
+        """Every frame as (H, W, 3) uint8 RGB; DatasetError naming a file that cannot be decoded."""
+        try:
+            return [read_image(path) for path in self.frames]
+        except ValueError as err:  # read_image's message names the file and says to replace it
+            raise DatasetError(f"{self.name}: {err}") from err
 
 
 def davis_palette() -> list[int]:
@@ -76,15 +82,6 @@ def write_indexed_png(path: str | os.PathLike, ids: np.ndarray) -> None:
     image = Image.fromarray(arr.astype(np.uint8), mode="P")
     image.putpalette(davis_palette())
     atomic_write(path, lambda handle: image.save(handle, format="PNG"))
-
-
-def read_frame(path: str | os.PathLike) -> np.ndarray:
-    """A frame as (H, W, 3) uint8 RGB; DatasetError naming the file when it cannot be decoded."""
-    try:
-        with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"))
-    except (UnidentifiedImageError, OSError) as exc:
-        raise DatasetError(f"cannot read frame {path}: {exc}; replace or re-extract this file") from exc
 
 
 def read_label_map(path: str | os.PathLike) -> np.ndarray:
@@ -119,7 +116,7 @@ def _paired(name: str, frame_dir: Path, label_dir: Path) -> VideoSequence:
     frames = _images_in(_require_dir(frame_dir, f"frames of {name!r}"))
     labels = sorted(_require_dir(label_dir, f"annotations of {name!r}").glob("*.png"))
     if not frames:
-        raise DatasetError(f"{frame_dir} holds no frame images (.jpg/.png)")
+        raise DatasetError(f"{frame_dir} holds no frame images ({', '.join(sorted(IMAGE_SUFFIXES))})")
     by_stem = {p.stem: p for p in labels}
     missing = [f for f in frames if f.stem not in by_stem]
     if missing or len(labels) != len(frames):

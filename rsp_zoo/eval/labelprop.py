@@ -1,4 +1,4 @@
-"""k-nearest-neighbour label propagation over a video (SPEC: "Evaluation protocols" and "Evaluation details").
+"""k-nearest-neighbour label propagation over a video (the paper's Section 4.3 and Appendix A; DINO's protocol).
 
 The first frame's labels (segmentation one-hot, part labels or keypoint heatmaps) are carried to
 every later frame through feature affinities::
@@ -51,7 +51,7 @@ class PropagationConfig:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
 
 
-# The paper's evaluation hyperparameters (appendix table "Evaluation hyperparameters").
+# The paper's evaluation hyperparameters (Appendix A, table "Evaluation hyperparameters").
 PRESETS: dict[str, PropagationConfig] = {
     "davis": PropagationConfig(topk=7, radius=30, queue_size=30, temperature=0.1),
     "vip": PropagationConfig(topk=7, radius=5, queue_size=3, temperature=0.1),
@@ -169,17 +169,16 @@ def reference_propagate_step(
     context_feats: torch.Tensor,
     context_labels: torch.Tensor,
     config: PropagationConfig,
-    mask: torch.Tensor | None = None,
+    mask: torch.Tensor,
 ) -> torch.Tensor:
     """The dense recipe of the authors' (DINO-derived) script, for tests and the benchmark.
 
-    ``exp(cos / T)`` for every (context patch, target patch) pair, times the mask, zero below each
-    target's k-th largest value, columns normalised, labels multiplied. Same arguments and result
-    as :func:`propagate_step`, several full passes over the (C*N, N) affinity more.
+    ``exp(cos / T)`` for every (context patch, target patch) pair, times the mask (which that script
+    always applies; all ones for no window), zero below each target's k-th largest value, columns
+    normalised, labels multiplied. The result of :func:`propagate_step`, with several full passes
+    over the (C*N, N) affinity more.
     """
-    aff = torch.exp(torch.einsum("cnd,md->cnm", context_feats, target) / config.temperature)
-    if mask is not None:
-        aff = aff * mask
+    aff = torch.exp(torch.einsum("cnd,md->cnm", context_feats, target) / config.temperature) * mask
     aff = aff.reshape(-1, target.shape[0])
     kth = torch.topk(aff, min(config.topk, aff.shape[0]), dim=0).values.min(dim=0).values
     aff[aff < kth] = 0
@@ -245,7 +244,7 @@ def one_hot_labels(index_map: np.ndarray | torch.Tensor, num_classes: int | None
 def upsample_labels(soft: torch.Tensor, patch_size: int) -> torch.Tensor:
     """(h, w, K) soft labels -> (K, h*p, w*p): bilinear by the patch size, each channel min-max normalised.
 
-    A channel whose maximum is 0 is left as is (SPEC: "Output").
+    A channel whose maximum is 0 is left as is (no label to normalise), as the authors' script does.
     """
     up = F.interpolate(soft.permute(2, 0, 1)[None].float(), scale_factor=patch_size, mode="bilinear")[0]
     flat = up.flatten(1)
@@ -277,7 +276,7 @@ def gaussian_heatmaps(keypoints: np.ndarray | torch.Tensor, grid: tuple[int, int
         keypoints: (J, 2) joint positions as (x, y) in patch units (patch centre of cell (r, c) is (c, r));
             a joint with a negative coordinate (invisible) gets an all-zero channel.
         grid: (h, w) patch grid.
-        sigma: Gaussian standard deviation in patch units (SPEC: 0.5).
+        sigma: Gaussian standard deviation in patch units (0.5 in the CRW / UVC protocol).
     """
     pts = torch.as_tensor(np.asarray(keypoints), dtype=torch.float32)
     height, width = grid

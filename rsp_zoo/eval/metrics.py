@@ -4,7 +4,7 @@ DAVIS follows the official davis2017-evaluation (semi-supervised task): J is the
 when both masks are empty); F is the boundary F-measure on DAVIS boundary maps with a tolerance
 of ceil(0.008 * image diagonal) pixels, matched by disk dilation; per object, statistics over all
 frames except the first and the last; J&F-Mean is the mean of J-Mean and F-Mean over all objects.
-Void pixels (255) count as background. See SPEC "Evaluation details that change the numbers".
+Void pixels (255) count as background.
 """
 
 from __future__ import annotations

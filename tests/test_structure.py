@@ -1,0 +1,226 @@
+"""Structure rules of the package, read from the source: one-way imports, no cycles, modules of a readable size.
+
+``rsp_zoo`` stands alone (``training`` imports it, never the reverse) and its modules import each
+other without cycles. Imports are read from every module's AST, those inside functions included
+(a lazy import still couples the modules); imports under ``if TYPE_CHECKING:`` are left out, as
+they never run.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "rsp_zoo"
+MAX_MODULE_LINES = 450
+# Modules still over the limit while they are split; an entry must go once its module is under it.
+KNOWN_LONG: set[str] = set()
+
+
+def module_names(package_dir: Path) -> dict[str, Path]:
+    """Dotted name -> file of every module under ``package_dir`` (a package's ``__init__`` is the package)."""
+    names = {}
+    for path in sorted(package_dir.rglob("*.py")):
+        parts = path.relative_to(package_dir.parent).with_suffix("").parts
+        names[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return names
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def _import_nodes(tree: ast.AST):
+    """Every Import / ImportFrom node that can run, at any depth."""
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            stack.extend(node.orelse)
+            continue
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            yield node
+        stack.extend(ast.iter_child_nodes(node))
+
+
+def imports_of(name: str, path: Path) -> list[tuple[str, list[str], int]]:
+    """(absolute dotted module, names imported from it, line) of every import in a module; relative
+    imports resolved. ``import a.b`` gives ``("a.b", [], line)``."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = []
+    for node in _import_nodes(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(alias.name, [], node.lineno) for alias in node.names]
+        elif node.level:
+            base = package.split(".")[: len(package.split(".")) - node.level + 1]
+            source = ".".join(base + ([node.module] if node.module else []))
+            found.append((source, [alias.name for alias in node.names], node.lineno))
+        else:
+            found.append((node.module or "", [alias.name for alias in node.names], node.lineno))
+    return found
+
+
+def import_graph(package_dir: Path) -> dict[str, set[str]]:
+    """Module -> the package's modules it imports.
+
+    ``from pkg import sub`` is an edge to the submodule ``pkg.sub`` when it exists, else to ``pkg``;
+    ``import a.b.c`` to its longest prefix that is a module of the package. A package's ``__init__``
+    running before its submodules is not an edge (every module would otherwise cycle with it).
+    """
+    modules = module_names(package_dir)
+    graph: dict[str, set[str]] = {m: set() for m in modules}
+    for name, path in modules.items():
+        for source, names, _ in imports_of(name, path):
+            targets = [f"{source}.{n}" if f"{source}.{n}" in modules else source for n in names] or [source]
+            for target in targets:
+                parts = target.split(".")
+                known = [".".join(parts[:end]) for end in range(len(parts), 0, -1) if ".".join(parts[:end]) in modules]
+                if known and known[0] != name:
+                    graph[name].add(known[0])
+    return graph
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle (``[a, b, ..., a]``) per strongly connected group of modules that import each other."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    groups: list[list[str]] = []
+
+    def connect(node: str) -> None:  # Tarjan's algorithm; the graph is small enough for recursion
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if nxt not in index:
+                connect(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            group = []
+            while True:
+                member = stack.pop()
+                group.append(member)
+                if member == node:
+                    break
+            if len(group) > 1:
+                groups.append(sorted(group))
+
+    for node in sorted(graph):
+        if node not in index:
+            connect(node)
+    return [_cycle_through(group, graph) for group in groups]
+
+
+def _cycle_through(group: list[str], graph: dict[str, set[str]]) -> list[str]:
+    """The shortest path from the group's first module back to itself, inside the group."""
+    start, members = group[0], set(group)
+    paths = {start: [start]}
+    frontier = [start]
+    while frontier:
+        following = []
+        for node in frontier:
+            for nxt in sorted(graph[node] & members):
+                if nxt == start:
+                    return [*paths[node], start]
+                if nxt not in paths:
+                    paths[nxt] = [*paths[node], nxt]
+                    following.append(nxt)
+        frontier = following
+    raise AssertionError(f"no cycle through {group}")
+
+
+def training_imports(package_dir: Path) -> list[str]:
+    """``file:line target`` of every import of ``training`` in the package."""
+    hits = []
+    for name, path in module_names(package_dir).items():
+        for source, _, line in imports_of(name, path):
+            if source == "training" or source.startswith("training."):
+                hits.append(f"{path.relative_to(package_dir.parent)}:{line} imports {source}")
+    return sorted(set(hits))
+
+
+# ---------------------------------------------------------------------------------------------- the rules
+
+
+def test_rsp_zoo_never_imports_training():
+    assert training_imports(PACKAGE) == []
+
+
+def test_rsp_zoo_has_no_import_cycles():
+    cycles = find_cycles(import_graph(PACKAGE))
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_importing_every_rsp_zoo_module_leaves_training_unimported():
+    # A fresh interpreter in the repository root, where `training` *is* importable, so a stray import would succeed.
+    script = textwrap.dedent(
+        """
+        import importlib, sys
+        import rsp_zoo
+        assert "training" not in sys.modules, "import rsp_zoo imported training"
+        for name in sys.argv[1:]:
+            try:
+                importlib.import_module(name)
+            except ModuleNotFoundError as err:  # an optional extra (metaworld, onnx, ...) that is not installed
+                if err.name.split(".")[0] in ("rsp_zoo", "training"):
+                    raise
+        leaked = sorted(m for m in sys.modules if m == "training" or m.startswith("training."))
+        assert not leaked, f"importing rsp_zoo's modules imported {leaked}"
+        """
+    )
+    names = sorted(n for n in module_names(PACKAGE) if not n.endswith("__main__"))  # __main__ runs the CLI
+    result = subprocess.run([sys.executable, "-c", script, *names], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_no_module_is_over_the_size_limit():
+    sizes = {str(p.relative_to(ROOT)): len(p.read_text().splitlines()) for p in module_names(PACKAGE).values()}
+    long = {path: n for path, n in sizes.items() if n > MAX_MODULE_LINES}
+    assert set(long) <= KNOWN_LONG, f"modules over {MAX_MODULE_LINES} lines (split them by concern): {long}"
+    fixed = sorted(KNOWN_LONG - set(long))
+    assert not fixed, f"{fixed} no longer exceed {MAX_MODULE_LINES} lines: remove them from KNOWN_LONG"
+
+
+# ---------------------------------------------------------------------------------------------- the checker
+
+
+@pytest.fixture
+def toy_package(tmp_path):
+    """A package whose modules break both rules: a cycle through a lazy relative import, and a training import."""
+    pkg = tmp_path / "toy"
+    (pkg / "sub").mkdir(parents=True)
+    files = {
+        "__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .b import thing\n",
+        "a.py": "from .sub import c\n",
+        "b.py": "def later():\n    from . import a\n    import training.model\n",
+        "sub/__init__.py": "",
+        "sub/c.py": "from ..b import later\n",
+        "d.py": "import toy.sub.c\n",
+    }
+    for name, text in files.items():
+        (pkg / name).write_text(text)
+    return pkg
+
+
+def test_checker_resolves_imports_and_finds_the_cycle(toy_package):
+    graph = import_graph(toy_package)
+    assert graph == {
+        "toy": set(),  # the TYPE_CHECKING import never runs
+        "toy.a": {"toy.sub.c"},
+        "toy.b": {"toy.a"},
+        "toy.sub": set(),
+        "toy.sub.c": {"toy.b"},
+        "toy.d": {"toy.sub.c"},
+    }
+    assert find_cycles(graph) == [["toy.a", "toy.sub.c", "toy.b", "toy.a"]]
+    assert training_imports(toy_package) == ["toy/b.py:3 imports training.model"]
