@@ -1,0 +1,362 @@
+"""The authors' release file fetched from its link (Google Drive aware), then imported safely.
+
+A registry model with ``source.release_url`` and no Hub copy (the two release models) is fetched
+on first use: the file is streamed into ``cache_dir()/downloads/`` under a ``.partial`` name (a
+cut transfer resumes with an HTTP Range request, or restarts when the server cannot resume), it
+is checked against ``release_sha256`` / ``release_size_bytes`` when the manifest pins them, and
+``import_release`` (``torch.load(weights_only=True)``, strict keys) writes the encoder-only
+safetensors into the cache. The downloaded pickle is deleted afterwards: the cache keeps only the
+safetensors and its JSON record, so later loads need no network.
+
+Google Drive answers a large file's link with a "can't scan for viruses" page holding a form
+(``confirm``, ``uuid``, the download host); the form is followed. A quota or permission page, or
+any other HTML where a checkpoint was expected, is an error naming the link and the manual route
+(``rsp-zoo import``). One process downloads at a time per model (a file lock); the others wait and
+use its result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import http.client
+import http.cookiejar
+import json
+import os
+import re
+import sys
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Callable
+from html.parser import HTMLParser
+from pathlib import Path
+from typing import Any
+
+from .errors import ChecksumError, RspZooError, WeightsUnavailableError
+from .fileio import atomic_write
+from .hfhub import OFFLINE_ENV, downloads_off
+from .registry import cache_dir
+
+DRIVE_ENDPOINT_ENV = "RSP_ZOO_DRIVE_ENDPOINT"  # where Drive links are fetched from (a loopback server in tests)
+DRIVE_ENDPOINT = "https://drive.google.com"
+_DRIVE_HOSTS = ("drive.google.com", "docs.google.com")
+_DRIVE_ID_RES = (re.compile(r"/file/d/([\w-]+)"), re.compile(r"[?&]id=([\w-]+)"))
+_CHUNK = 1 << 20
+_TIMEOUT_S = 60
+_MAX_PAGE_BYTES = 1 << 20
+_MAX_CONFIRM_PAGES = 3
+
+
+class TransferError(RspZooError):
+    """Why a transfer failed, in words; :func:`fetch_release` adds the link and the manual route."""
+
+
+def download_url(release_url: str) -> str:
+    """The URL that serves a release link's bytes: a Drive share link becomes its ``uc?export=download`` form.
+
+    Drive links are rewritten onto ``$RSP_ZOO_DRIVE_ENDPOINT`` when it is set; other http(s) links are used as given.
+    """
+    parsed = urllib.parse.urlparse(release_url)
+    if parsed.scheme not in ("http", "https"):
+        raise ValueError(f"release link {release_url!r} is not an http(s) URL")
+    if parsed.hostname not in _DRIVE_HOSTS:
+        return release_url
+    file_id = next((m.group(1) for r in _DRIVE_ID_RES if (m := r.search(release_url))), None)
+    if file_id is None:
+        raise ValueError(f"release link {release_url!r} names no Google Drive file id")
+    endpoint = (os.environ.get(DRIVE_ENDPOINT_ENV) or DRIVE_ENDPOINT).rstrip("/")
+    return f"{endpoint}/uc?{urllib.parse.urlencode({'export': 'download', 'id': file_id})}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Drive's pages.
+
+
+class _FormParser(HTMLParser):
+    """The page's forms: each one's action and named inputs."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.forms: list[tuple[str, dict[str, str]]] = []
+        self._in_form = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        values = {k: v or "" for k, v in attrs}
+        if tag == "form":
+            self.forms.append((values.get("action", ""), {}))
+            self._in_form = True
+        elif tag == "input" and self._in_form and values.get("name"):
+            self.forms[-1][1][values["name"]] = values.get("value", "")
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "form":
+            self._in_form = False
+
+
+# Drive's older warning page: a "download anyway" link instead of a form (the confirm code is also set as a cookie).
+_CONFIRM_LINK_RE = re.compile(r'href="(/uc\?export=download[^"]*?confirm=[^"]+)"')
+
+
+def _confirm_url(page: str, page_url: str) -> str | None:
+    """Where the "download anyway" form (or link) of Drive's virus-scan page leads; None if it has none."""
+    parser = _FormParser()
+    parser.feed(page)
+    target = next(
+        (f"{action}?{urllib.parse.urlencode(fields)}" for action, fields in parser.forms if "confirm" in fields), None
+    )
+    if target is None and (match := _CONFIRM_LINK_RE.search(page)):
+        target = html.unescape(match.group(1))
+    if target is None:
+        return None
+    url = urllib.parse.urljoin(page_url, target)
+    return url if urllib.parse.urlparse(url).scheme in ("http", "https") else None
+
+
+def _page_problem(page: str, status: int) -> str:
+    text = page.lower()
+    if "quota" in text or "too many users" in text:
+        return "Google Drive's download quota for this file is used up for now (it resets within a day)"
+    if status in (401, 403) or "you need access" in text or "accounts.google.com" in text or "sign in" in text:
+        return f"the file is not shared publicly (HTTP {status}, Google Drive asks to sign in)"
+    if status == 404:
+        return "there is no file at this link (HTTP 404)"
+    return f"the link answered with a web page (HTTP {status}), not the checkpoint"
+
+
+# ----------------------------------------------------------------------------------------------
+# The transfer.
+
+
+def _open(
+    opener: urllib.request.OpenerDirector, url: str, offset: int, validator: str | None
+) -> http.client.HTTPResponse | None:
+    """The response to a GET (from ``offset`` when resuming); None when the server cannot resume there."""
+    from .version import __version__
+
+    headers = {"User-Agent": f"rsp-zoo/{__version__}"}
+    if offset:
+        headers["Range"] = f"bytes={offset}-"
+        if validator:  # a changed file comes back whole (200) instead of as a mismatched tail
+            headers["If-Range"] = validator
+    try:
+        return opener.open(urllib.request.Request(url, headers=headers), timeout=_TIMEOUT_S)
+    except urllib.error.HTTPError as err:
+        if err.code == 416 and offset:  # the kept part is not a prefix of the file (any longer): start again
+            return None
+        page = err.read(_MAX_PAGE_BYTES).decode("utf-8", "replace")
+        raise TransferError(_page_problem(page, err.code)) from err
+    except (urllib.error.URLError, OSError) as err:
+        raise TransferError(f"network error ({getattr(err, 'reason', err)})") from err
+
+
+def _resume_offset(response: http.client.HTTPResponse, offset: int) -> int:
+    """Where the body starts: ``offset`` when the server resumed there (206), else 0."""
+    match = re.match(r"bytes (\d+)-", response.headers.get("Content-Range", ""))
+    return offset if response.status == 206 and match and int(match.group(1)) == offset else 0
+
+
+def _total_size(response: http.client.HTTPResponse, start: int) -> int | None:
+    match = re.search(r"/(\d+)$", response.headers.get("Content-Range", ""))
+    if match:
+        return int(match.group(1))
+    length = response.headers.get("Content-Length")
+    return start + int(length) if length and length.isdigit() else None
+
+
+def _stream(
+    response: http.client.HTTPResponse, first: bytes, partial: Path, start: int, *, label: str, progress: bool
+) -> None:
+    from tqdm.auto import tqdm
+
+    total = _total_size(response, start)
+    written = start
+    bar = tqdm(
+        total=total, initial=start, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
+        disable=None if progress else True,  # None: off when stderr is not a terminal
+    )  # fmt: skip
+    with bar, open(partial, "ab" if start else "wb") as handle:
+        chunk = first
+        try:
+            while chunk:
+                handle.write(chunk)
+                written += len(chunk)
+                bar.update(len(chunk))
+                chunk = response.read(_CHUNK)
+        except (http.client.IncompleteRead, OSError) as err:
+            raise TransferError(f"the transfer was cut at {written} of {total or '?'} bytes ({err})") from err
+        finally:
+            handle.flush()
+            os.fsync(handle.fileno())
+    if total is not None and written != total:
+        raise TransferError(f"the transfer was cut at {written} of {total} bytes")
+
+
+def fetch_file(url: str, dest: Path, *, progress: bool = True) -> Path:
+    """Download ``url`` to ``dest``, following Drive's confirmation form; resumes a previous cut transfer.
+
+    The bytes go to ``.DEST.partial`` beside ``dest`` (kept after a failure, so the next call resumes)
+    and are renamed to ``dest`` once complete.
+
+    Raises:
+        TransferError: the transfer failed or the link gave a web page; the message says why.
+    """
+    partial = dest.with_name(f".{dest.name}.partial")
+    validator_file = dest.with_name(f".{dest.name}.validator")
+    offset = partial.stat().st_size if partial.is_file() else 0
+    validator = validator_file.read_text() if offset and validator_file.is_file() else None
+    # Cookies only from this transfer's own answers (Drive's older flow sets its confirm code as one).
+    opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
+    for _ in range(_MAX_CONFIRM_PAGES + 1):
+        response = _open(opener, url, offset, validator)
+        if response is None:
+            partial.unlink(missing_ok=True)
+            offset, validator = 0, None
+            response = _open(opener, url, offset, validator)
+        with response:
+            start = _resume_offset(response, offset)
+            first = response.read(_CHUNK)
+            is_page = "html" in response.headers.get("Content-Type", "") or first.lstrip()[:1] == b"<"
+            if is_page and response.status != 206:  # a checkpoint (zip or pickle) never starts with "<"
+                page = (first + response.read(_MAX_PAGE_BYTES)).decode("utf-8", "replace")
+                url = _confirm_url(page, response.geturl()) or ""
+                if not url:
+                    raise TransferError(_page_problem(page, response.status))
+                continue
+            new_validator = response.headers.get("ETag") or response.headers.get("Last-Modified")
+            if new_validator:
+                atomic_write(validator_file, new_validator)
+            _stream(response, first, partial, start, label=dest.name, progress=progress)
+        os.replace(partial, dest)
+        validator_file.unlink(missing_ok=True)
+        return dest
+    raise TransferError(f"Google Drive answered with {_MAX_CONFIRM_PAGES + 1} confirmation pages in a row")
+
+
+# ----------------------------------------------------------------------------------------------
+# Registry models.
+
+
+def _manual_route(entry: dict[str, Any]) -> str:
+    return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _check_release_file(entry: dict[str, Any], path: Path) -> str:
+    """The file's sha256, after checking it against the pinned ``release_sha256``/``release_size_bytes``."""
+    sha, size = entry.get("release_sha256"), entry.get("release_size_bytes")
+    actual_size = path.stat().st_size
+    actual = _sha256(path)
+    if sha is not None and (actual != sha or actual_size != size):
+        path.unlink(missing_ok=True)
+        raise ChecksumError(
+            f"the release file of {entry['name']} from {entry['source']['release_url']} has sha256 {actual} "
+            f"({actual_size} bytes), but the manifest pins {sha} ({size} bytes); it was deleted. "
+            "Run the command again, or report it if the authors changed the file."
+        )
+    return actual
+
+
+def _record_release(entry: dict[str, Any], weights: Path, release_sha: str, release_size: int) -> None:
+    """Note where the cached safetensors came from in its JSON record; say how to pin an unpinned release."""
+    record_path = weights.with_suffix(".json")
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    url = entry["source"]["release_url"]
+    record.update(
+        imported_from=url,
+        release_url=url,
+        release_sha256=release_sha,
+        release_size_bytes=release_size,
+        release_pinned=entry.get("release_sha256") is not None,
+    )
+    atomic_write(record_path, json.dumps(record, indent=2))
+    if entry.get("release_sha256") is None:
+        pins = {
+            "release_sha256": release_sha,
+            "release_size_bytes": release_size,
+            "sha256": record.get("sha256", weights.stem),
+            "size_bytes": record.get("size_bytes", weights.stat().st_size),
+        }
+        print(
+            f"rsp-zoo: note: the release of {entry['name']} is not pinned yet. To pin it, put these fields "
+            f"in its weights_manifest.json entry: {json.dumps(pins)[1:-1]}",
+            file=sys.stderr,
+        )
+
+
+def fetch_release(
+    entry: dict[str, Any],
+    *,
+    importer: Callable[[str, Path], Path],
+    cached: Callable[[], Path | None],
+    progress: bool = True,
+) -> Path:
+    """Download a registry model's release file, verify it, import it; returns the cached safetensors.
+
+    Args:
+        entry: the model's manifest entry (``model_info(name)``) with a ``source.release_url``.
+        importer: the safe import into the cache (``hub.import_release``).
+        cached: the verified cached copy or None (asked again once this process holds the lock).
+        progress: a progress bar on stderr (shown only on a terminal).
+
+    Raises:
+        WeightsUnavailableError: offline, or the download failed (the message names the link and
+            the manual ``rsp-zoo import`` route).
+        ChecksumError: the file is not the pinned release (it is deleted).
+        CheckpointError: the file is unsafe or is not an RSP checkpoint of this architecture (deleted).
+    """
+    name, link = entry["name"], entry["source"]["release_url"]
+    if downloads_off():
+        raise WeightsUnavailableError(
+            f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
+            f"or {_manual_route(entry)}."
+        )
+    from filelock import FileLock
+
+    folder = cache_dir() / "downloads"
+    folder.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(folder / f"{name}.lock")):
+        done = cached()
+        if done is not None:  # another process fetched it while this one waited for the lock
+            return done
+        try:
+            path = fetch_file(download_url(link), folder / f"{name}.pth", progress=progress)
+        except TransferError as err:
+            raise WeightsUnavailableError(
+                f"could not download the release file of {name} from {link}: {err}. "
+                f"Run the command again, or {_manual_route(entry)}."
+            ) from err
+        try:
+            release_sha, release_size = _check_release_file(entry, path), path.stat().st_size
+            weights = importer(name, path)
+        finally:
+            path.unlink(missing_ok=True)  # only the safetensors is kept (the pickle is large and untrusted)
+        _record_release(entry, weights, release_sha, release_size)
+    return weights
+
+
+def release_status(entry: dict[str, Any], *, imported: bool) -> dict[str, Any] | None:
+    """The release of a model for ``rsp-zoo info``: its link, whether it is pinned, and its state.
+
+    Args:
+        entry: the model's manifest entry.
+        imported: whether a verified copy of the weights is cached.
+    """
+    link = entry["source"]["release_url"]
+    if not link:
+        return None
+    partial = cache_dir() / "downloads" / f".{entry['name']}.pth.partial"
+    if imported:
+        state = "imported"
+    elif partial.is_file():
+        state = f"partly downloaded ({partial.stat().st_size} bytes; the next load resumes)"
+    else:
+        state = "not yet fetched"
+    return {"url": link, "pinned": entry.get("release_sha256") is not None, "state": state}
