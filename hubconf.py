@@ -2,7 +2,8 @@
 
 One entry point per registry model, each a thin wrapper over :func:`rsp_zoo.load` (as dinov2's
 hubconf only re-exports its builders); everything else here is private, so the public callables
-are exactly the models.
+are exactly the models. As with ``rsp_zoo.load``, the first call of a release model (``vit_s16_k400``,
+``vit_b16_k400``) downloads the authors' file from its link, imports it and caches the encoder.
 """
 
 import rsp_zoo as _rsp_zoo

@@ -1,18 +1,23 @@
-"""Safe import of the authors' release checkpoints (SPEC: Optimisation, "Released checkpoints").
+"""Pure conversion of checkpoints into timm encoder state dicts, read without running code.
 
-Their ``.pth`` files are pickles of a dict: the full pre-training state under ``model`` (encoder,
-decoder, posterior, prior) plus ``optimizer``, ``epoch``, ``scaler`` and ``args`` (an
-``argparse.Namespace``). They are read with ``torch.load(weights_only=True)``, which only
-rebuilds tensors and plain containers (and, allowed here, ``argparse.Namespace``): a pickle that
-would run code is refused before anything runs. The encoder keys already follow timm's names;
-the pre-training-only keys are dropped by an explicit list, and the rest must fit the timm model
-exactly.
+The authors' release ``.pth`` files (paper Sec. 4, "Implementation details") are pickles of a
+dict: the full pre-training state under ``model`` (encoder, decoder, posterior, prior) plus
+``optimizer``, ``epoch``, ``scaler`` and ``args`` (an ``argparse.Namespace``). They are read with
+``torch.load(weights_only=True)``, which rebuilds only tensors and plain containers (and, allowed
+here, ``argparse.Namespace``). Safetensors files have their header checked here before the
+library parses them, so every broken file gives one clear sentence. The encoder keys already
+follow timm's names; the pre-training-only keys are dropped by an explicit list.
+
+Nothing here builds a model or writes a file: ``factory`` builds, ``hub`` stores.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import json
 import math
+import os
 import pickle
 import re
 from collections.abc import Mapping
@@ -23,10 +28,9 @@ import timm
 import torch
 
 from .errors import CheckpointError
-from .registry import model_info
 
-# Pre-training-only parts of the RSP model (SPEC): the decoder, its [MASK] token, posterior and prior
-# (``mae_decoder_``: the separate MAE decoder of that ablation, in checkpoints of training/pretrain.py).
+# Pre-training-only parts of the RSP model (paper Sec. 3): the decoder, its [MASK] token, posterior
+# and prior (``mae_decoder_``: the separate MAE decoder of that ablation, in training/pretrain.py checkpoints).
 PRETRAINING_ONLY_PREFIXES = ("decoder_", "mae_decoder_", "mask_token", "to_posterior.", "to_prior.")
 # Keys every encoder has; without them the architecture cannot even be read from the file.
 REQUIRED_ENCODER_KEYS = (
@@ -39,9 +43,151 @@ REQUIRED_ENCODER_KEYS = (
     "norm.weight",
     "norm.bias",
 )
+# The timm VisionTransformer kwargs a weights file (safetensors metadata, a Hub config.json) may set:
+# they shape the network and nothing else. Anything naming a weights source (pretrained_cfg,
+# pretrained_cfg_overlay, checkpoint_path, ...) would let the file choose other weights.
+ARCHITECTURE_KWARGS = frozenset(
+    {
+        "img_size",
+        "patch_size",
+        "in_chans",
+        "embed_dim",
+        "depth",
+        "num_heads",
+        "mlp_ratio",
+        "qkv_bias",
+        "qk_norm",
+        "init_values",
+        "class_token",
+        "reg_tokens",
+        "no_embed_class",
+        "pos_embed",
+        "pre_norm",
+        "final_norm",
+        "fc_norm",
+        "global_pool",
+        "dynamic_img_size",
+        "dynamic_img_pad",
+    }
+)
 # ViT sizes by width: (name, heads, depth) as in timm's vit_*_patch16_224.
 _VIT_SIZES = {192: ("tiny", 3, 12), 384: ("small", 6, 12), 768: ("base", 12, 12), 1024: ("large", 16, 24)}
 _ARGS_MODEL_RE = re.compile(r"vit_(tiny|small|base|large|huge)_patch(\d+)")
+# safetensors dtype codes -> bytes per element.
+_DTYPE_BYTES = {
+    "BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
+    "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8,
+}  # fmt: skip
+_MAX_HEADER_BYTES = 100 << 20  # the safetensors library's own limit
+
+
+def require_file(path: str | Path, what: str = "weights file") -> Path:
+    """``path`` if it is a readable regular file; else the OSError that says what it is instead."""
+    path = Path(path)
+    try:
+        os.stat(path)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise OSError(errno.ELOOP, f"{what} {path} is a symlink loop: point it at a real file") from None
+        if os.path.islink(path):
+            raise FileNotFoundError(f"{what} {path} is a broken symlink (to {os.readlink(path)})") from None
+        raise FileNotFoundError(f"{what} {path} does not exist") from None
+    if path.is_dir():
+        raise IsADirectoryError(f"{what} {path} is a directory: name the file inside it")
+    if not path.is_file():
+        raise CheckpointError(f"{what} {path} is not a regular file")
+    return path
+
+
+def check_model_kwargs(kwargs: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """``kwargs`` if every key is an architecture kwarg (``ARCHITECTURE_KWARGS``); else CheckpointError."""
+    refused = sorted(set(kwargs) - ARCHITECTURE_KWARGS)
+    if refused:
+        raise CheckpointError(
+            f"{source} sets the model kwargs {refused}, which a weights file may not set "
+            f"(allowed: {', '.join(sorted(ARCHITECTURE_KWARGS))}); remove them from the file's model_kwargs"
+        )
+    return dict(kwargs)
+
+
+def check_finite(tensors: Mapping[str, torch.Tensor], source: str) -> None:
+    """Raise CheckpointError naming the first floating-point tensor holding NaN or Inf."""
+    for key, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            kind = "NaN" if bool(torch.isnan(value).any()) else "Inf"
+            raise CheckpointError(f"{source}: tensor {key!r} is not finite (holds {kind}); these weights are broken")
+
+
+def _file_kind(head: bytes) -> str | None:
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (a torch.save checkpoint?)"
+    if head[:1] == b"\x80" and head[1:2] in {bytes([n]) for n in range(2, 6)}:
+        return "a Python pickle (a torch checkpoint?)"
+    return None
+
+
+def safetensors_header(path: str | Path) -> dict[str, Any]:
+    """The JSON header of a safetensors file, its tensor offsets checked against the file size.
+
+    Raises:
+        CheckpointError: one sentence saying what is wrong (empty, truncated, not JSON, bad offsets, ...).
+    """
+    path = require_file(path)
+    size = path.stat().st_size
+    bad = f"{path} is not a valid safetensors file"
+    with open(path, "rb") as handle:
+        head = handle.read(8)
+        kind = _file_kind(head)
+        if kind:
+            raise CheckpointError(f"{bad}: it is {kind}; import a .pth with `rsp-zoo import NAME FILE.pth`")
+        if len(head) < 8:
+            raise CheckpointError(f"{bad}: it has {size} bytes, too few for a header (empty or cut off)")
+        length = int.from_bytes(head, "little")
+        if length > min(size - 8, _MAX_HEADER_BYTES):
+            raise CheckpointError(f"{bad}: its header claims {length} bytes but the file has {size} (truncated?)")
+        try:
+            header = json.loads(handle.read(length))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise CheckpointError(f"{bad}: its header is not JSON ({err})") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{bad}: its header is a JSON {type(header).__name__}, not an object")
+    data_bytes, end = size - 8 - length, 0
+    for key, info in header.items():
+        if key == "__metadata__":
+            continue
+        ok = isinstance(info, dict) and info.get("dtype") in _DTYPE_BYTES and isinstance(info.get("shape"), list)
+        offsets = info.get("data_offsets") if ok else None
+        if not ok or not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(v, int) for v in offsets)):
+            raise CheckpointError(f"{bad}: tensor {key!r} has a malformed entry {str(info)[:80]}")
+        want = math.prod(info["shape"]) * _DTYPE_BYTES[info["dtype"]]
+        if offsets[1] - offsets[0] != want or offsets[0] < 0 or offsets[1] > data_bytes:
+            raise CheckpointError(
+                f"{bad}: tensor {key!r} claims bytes {offsets} of {data_bytes} data bytes (truncated or corrupt)"
+            )
+        end = max(end, offsets[1])
+    if end != data_bytes:
+        raise CheckpointError(f"{bad}: its tensors cover {end} of its {data_bytes} data bytes (truncated or padded)")
+    return header
+
+
+def safetensors_shapes(path: str | Path) -> tuple[dict[str, list[int]], dict[str, str]]:
+    """(tensor shapes, metadata) of a checked safetensors file, without reading the tensors."""
+    header = safetensors_header(path)
+    meta = header.pop("__metadata__", None) or {}
+    return {k: v["shape"] for k, v in header.items()}, {str(k): str(v) for k, v in meta.items()}
+
+
+def read_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """A checked safetensors file's tensors (CPU), refused if any is not finite."""
+    from safetensors.torch import load_file
+
+    safetensors_header(path)
+    try:
+        tensors = load_file(str(path), device="cpu")
+    except Exception as err:  # safetensors has its own error types; the header check caught the usual ones
+        raise CheckpointError(f"{path} is not a valid safetensors file ({' '.join(str(err).split())})") from None
+    check_finite(tensors, str(path))
+    return tensors
 
 
 def read_release(path: str | Path) -> dict[str, Any]:
@@ -53,9 +199,7 @@ def read_release(path: str | Path) -> dict[str, Any]:
         CheckpointError: the file is not a torch checkpoint, needs code to unpickle (the globals
             it asks for are named), or has no state dict.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    path = require_file(path, "checkpoint")
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
@@ -63,15 +207,15 @@ def read_release(path: str | Path) -> dict[str, Any]:
         unsafe = _unsafe_globals(path)
         if not unsafe:
             raise CheckpointError(
-                f"{path} is not a readable torch checkpoint ({_unpickler_reason(err)}); "
+                f"{path} is not a readable torch checkpoint ({_torch_reason(err)}); "
                 "is it the authors' .pth file, complete (not a partial download)?"
-            ) from err
+            ) from None
         raise CheckpointError(
             f"refused to load {path}: it needs {', '.join(unsafe)} to unpickle, which could run code. "
             "Only checkpoints holding tensors, plain containers and argparse.Namespace are read."
-        ) from err
-    except (RuntimeError, EOFError, OSError, ValueError) as err:
-        raise CheckpointError(f"{path} is not a readable torch checkpoint ({err})") from err
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"{path} is not a readable torch checkpoint ({_torch_reason(err)})") from None
     if isinstance(checkpoint, Mapping) and isinstance(checkpoint.get("model"), Mapping):
         return dict(checkpoint)
     if isinstance(checkpoint, Mapping) and checkpoint and all(isinstance(v, torch.Tensor) for v in checkpoint.values()):
@@ -80,13 +224,16 @@ def read_release(path: str | Path) -> dict[str, Any]:
     raise CheckpointError(f"{path} holds no state dict under 'model' (found {keys})")
 
 
-def _unpickler_reason(err: Exception) -> str:
-    # torch's message wraps the cause in advice to retry with weights_only=False, which would run
-    # the file's code: show the cause alone.
+def _torch_reason(err: Exception) -> str:
+    # torch wraps the cause in advice to retry with weights_only=False, which would run the file's
+    # code: keep the cause alone.
     text = str(err)
     if "WeightsUnpickler error:" in text:
-        return text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0].strip()
-    return text.splitlines()[0] if text else type(err).__name__
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    text = " ".join(text.split("Check the documentation", 1)[0].split())
+    if not text or "weights_only" in text:
+        return f"{type(err).__name__}; the file would need code to unpickle, which is refused"
+    return text[:300]
 
 
 def _unsafe_globals(path: Path) -> list[str]:
@@ -166,51 +313,23 @@ def infer_architecture(state_dict: Mapping[str, Any], architecture: str | None =
     return architecture, kwargs
 
 
-def import_release(name: str, pth_file: str | Path) -> Path:
-    """Import an authors' release checkpoint of a registry model into the zoo cache.
+def check_fits(
+    encoder: Mapping[str, torch.Tensor], architecture: str, model_kwargs: Mapping[str, Any], source: str
+) -> None:
+    """Raise CheckpointError unless ``encoder`` loads strictly (same keys and shapes) into the architecture.
 
-    The encoder is mapped onto the model's timm architecture with a strict load (a missing or
-    unexpected key is an error), then written as safetensors through ``hub.store_weights``.
-
-    Args:
-        name: the registry model the file is the release of (e.g. ``vit_s16_k400``).
-        pth_file: the downloaded release file.
-
-    Returns:
-        The safetensors file written into the cache (its name is its sha256).
-
-    Raises:
-        CheckpointError: unsafe or malformed file, or one that does not fit the architecture.
-        ChecksumError: the manifest records other weights for this model.
+    The model is built on the meta device: no memory, and the check needs only keys and shapes.
     """
-    from . import hub
-    from .factory import create_encoder
-
-    entry = model_info(name)
-    checkpoint = read_release(pth_file)
-    encoder = encoder_state_dict(checkpoint["model"])
-    named = architecture_from_args(checkpoint.get("args"))
-    if named is not None and named != entry["architecture"]:
+    kwargs = check_model_kwargs(model_kwargs, source)
+    with torch.device("meta"):
+        model = timm.create_model(architecture, pretrained=False, num_classes=0, **kwargs)
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    missing = sorted(set(expected) - set(encoder))
+    unexpected = sorted(set(encoder) - set(expected))
+    wrong = [k for k in expected.keys() & encoder.keys() if tuple(encoder[k].shape) != expected[k]]
+    if missing or unexpected or wrong:
+        shown = ", ".join(f"{k} {tuple(encoder[k].shape)} != {expected[k]}" for k in sorted(wrong)[:3])
         raise CheckpointError(
-            f"{pth_file} is a {named} checkpoint (args.model), but {entry['name']} is a {entry['architecture']}"
+            f"{source} does not fit {architecture} {dict(kwargs)}: missing keys {missing[:6]}, "
+            f"unexpected keys {unexpected[:6]}, wrong shapes [{shown}]"
         )
-    model = create_encoder(entry)
-    try:
-        result = model.load_state_dict(encoder, strict=False)
-    except RuntimeError as err:  # shape mismatches
-        raise CheckpointError(f"{pth_file} does not fit {entry['architecture']}: {err}") from err
-    if result.missing_keys or result.unexpected_keys:
-        raise CheckpointError(
-            f"{pth_file} does not fit {entry['architecture']}: missing encoder keys {result.missing_keys}, "
-            f"unexpected keys {result.unexpected_keys}"
-        )
-    args = checkpoint.get("args")
-    provenance = {
-        "imported_from": str(Path(pth_file).resolve()),
-        "source_sha256": hub.sha256_file(pth_file),
-        "epoch": checkpoint.get("epoch") if isinstance(checkpoint.get("epoch"), (int, float)) else None,
-        "args_model": getattr(args, "model", None),
-    }
-    metadata = {"format": "pt", "architecture": entry["architecture"]}
-    path, _, _ = hub.store_weights(entry["name"], model.state_dict(), metadata=metadata, provenance=provenance)
-    return path

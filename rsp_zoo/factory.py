@@ -1,6 +1,9 @@
 """``load()``: a registry entry (or a local file, or a Hub repo) becomes a timm VisionTransformer.
 
-The weights come from ``hub.py`` (verified) or from a file the caller names; the entry's
+``create_encoder`` is the one builder (``training/`` uses it too). The weights come from ``hub.py``
+(verified) or from a file the caller names, and are loaded here, strictly, from that file: timm
+is asked for the architecture only (``pretrained=False``), and a file may set architecture kwargs
+only (``convert.ARCHITECTURE_KWARGS``), so it cannot point timm at other weights. The entry's
 preprocessing travels with the model as ``model.pretrained_cfg`` (timm's way), so
 ``timm.data.resolve_model_data_config(model)`` + ``timm.data.create_transform(**cfg)`` and
 :func:`rsp_zoo.preprocess` agree. The cfg describes our weights only: ``file`` is the verified
@@ -19,7 +22,7 @@ import timm
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import hub
+from . import convert, hub
 from .errors import CheckpointError
 from .pos_embed import sincos_2d
 from .registry import DEFAULT_PREPROCESSING, model_info
@@ -27,15 +30,12 @@ from .registry import DEFAULT_PREPROCESSING, model_info
 _CHECKPOINT_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
 
 
-def pretrained_cfg_from_entry(
-    entry: dict[str, Any], *, file: str | Path | None = None, state_dict: dict[str, torch.Tensor] | None = None
-) -> dict[str, Any]:
+def pretrained_cfg_from_entry(entry: dict[str, Any], *, file: str | Path | None = None) -> dict[str, Any]:
     """A complete timm ``pretrained_cfg`` for an entry: its preprocessing, licence, and weights location.
 
     Args:
         entry: a manifest entry (``model_info(name)``) or a pseudo-entry built for a local file.
-        file: the verified weights file timm should load (``pretrained=True``).
-        state_dict: in-memory weights instead of a file.
+        file: the verified weights file the model was loaded from (None: random or in-memory weights).
     """
     source = entry.get("source") or {}
     hf = source.get("hf_hub")
@@ -45,7 +45,6 @@ def pretrained_cfg_from_entry(
         "architecture": entry["architecture"],
         "tag": entry.get("name"),
         "file": str(file) if file is not None else None,
-        "state_dict": state_dict,
         "source": "file" if file is not None else None,
         "input_size": tuple(entry["input_size"]),
         "mean": tuple(entry["mean"]),
@@ -65,34 +64,77 @@ def pretrained_cfg_from_entry(
 
 
 def fixed_sincos_pos_embed_(model: VisionTransformer) -> None:
-    """Overwrite ``model.pos_embed`` with the MAE-layout fixed sin-cos table (SPEC: Encoder)."""
+    """Overwrite ``model.pos_embed`` with the MAE-layout fixed 2-D sin-cos table (paper Sec. 4; ``docs/method.md``)."""
     grid_h, grid_w = model.patch_embed.grid_size
     table = sincos_2d(model.embed_dim, grid_h, grid_w, cls_token=model.num_prefix_tokens > 0)
     with torch.no_grad():
         model.pos_embed.copy_(table.to(model.pos_embed.dtype))
 
 
-def _create(
-    entry: dict[str, Any], cfg: dict[str, Any], pretrained: bool, timm_kwargs: dict[str, Any]
-) -> VisionTransformer:
-    kwargs = {"num_classes": 0, "dynamic_img_size": True, **entry["model_kwargs"], **timm_kwargs}
+def _build(entry: dict[str, Any], timm_kwargs: dict[str, Any], *, file: str | Path | None = None) -> VisionTransformer:
+    """The entry's timm ViT with random weights; the entry's ``model_kwargs`` must be architecture kwargs."""
+    source = f"the entry of {entry.get('name')}"
+    arch_kwargs = convert.check_model_kwargs(entry["model_kwargs"], source)
+    kwargs = {"num_classes": 0, "dynamic_img_size": True, **arch_kwargs, **timm_kwargs}
+    cfg = pretrained_cfg_from_entry(entry, file=file)
     try:
-        model = timm.create_model(entry["architecture"], pretrained=pretrained, pretrained_cfg=cfg, **kwargs)
-    except RuntimeError as err:  # timm's strict load_state_dict: missing/unexpected keys or shapes
-        raise CheckpointError(f"the weights do not fit {entry['architecture']} {kwargs}: {err}") from err
+        model = timm.create_model(entry["architecture"], pretrained=False, pretrained_cfg=cfg, **kwargs)
+    except (TypeError, RuntimeError) as err:  # a kwarg this architecture does not take, or shapes that disagree
+        raise ValueError(f"cannot build {entry['architecture']} with {kwargs}: {' '.join(str(err).split())}") from None
     if not isinstance(model, VisionTransformer):
         raise ValueError(f"architecture {entry['architecture']!r} is not a timm VisionTransformer")
-    # The cfg must not keep a second reference to in-memory weights once they are loaded.
-    model.pretrained_cfg.pop("state_dict", None)
-    # SPEC: the position embedding is fixed, never trained.
+    # The position embedding is fixed, never trained (paper Sec. 4).
     model.pos_embed.requires_grad_(False)
     return model
 
 
 def create_encoder(entry: dict[str, Any], **timm_kwargs: Any) -> VisionTransformer:
-    """Build the entry's timm ViT with random weights and the fixed sin-cos position table."""
-    model = _create(entry, pretrained_cfg_from_entry(entry), False, timm_kwargs)
+    """Build an entry's timm ViT with random weights and the fixed MAE-layout sin-cos position table.
+
+    This is the one encoder builder: ``load`` fills it with verified weights, and ``training/``
+    builds the encoder it pre-trains with it (``pos_embed`` has ``requires_grad=False``).
+
+    Args:
+        entry: a manifest entry, or any dict with ``architecture``, ``model_kwargs`` (architecture
+            kwargs only, see ``convert.ARCHITECTURE_KWARGS``) and the preprocessing fields.
+        **timm_kwargs: further ``timm.create_model`` kwargs from the caller (e.g. ``drop_path_rate``).
+    """
+    model = _build(entry, timm_kwargs)
     fixed_sincos_pos_embed_(model)
+    return model
+
+
+def load_weights_(model: VisionTransformer, tensors: Mapping[str, torch.Tensor], source: str) -> None:
+    """Load encoder weights strictly into ``model``; only a fresh classifier head may be missing.
+
+    The position table is resampled when the model was built for another input size.
+    """
+    from timm.models.vision_transformer import checkpoint_filter_fn
+
+    convert.check_finite(tensors, source)
+    state = checkpoint_filter_fn(dict(tensors), model)
+    fresh_head = {f"head.{k}" for k, _ in model.head.named_parameters()} if model.num_classes else set()
+    try:
+        result = model.load_state_dict(state, strict=not fresh_head)
+    except RuntimeError as err:  # missing/unexpected keys or wrong shapes
+        raise CheckpointError(f"{source} does not fit {model.default_cfg.get('architecture')}: {err}") from None
+    missing = set(result.missing_keys) - fresh_head if fresh_head else set()
+    if missing or (fresh_head and result.unexpected_keys):
+        raise CheckpointError(
+            f"{source} does not fit the model: missing keys {sorted(missing)[:6]}, "
+            f"unexpected keys {sorted(result.unexpected_keys)[:6]}"
+        )
+
+
+def _with_weights(
+    entry: dict[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+    source: str,
+    timm_kwargs: dict[str, Any],
+    file: Path | None = None,
+) -> VisionTransformer:
+    model = _build(entry, timm_kwargs, file=file)
+    load_weights_(model, tensors, source)
     return model
 
 
@@ -104,9 +146,7 @@ def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str
         name: what to call the model (its ``pretrained_cfg`` tag).
         architecture: the timm architecture when the file names it.
     """
-    from .convert import infer_architecture
-
-    arch, kwargs = infer_architecture(shapes, architecture)
+    arch, kwargs = convert.infer_architecture(shapes, architecture)
     img_size = kwargs.get("img_size", 224)
     proj = shapes["patch_embed.proj.weight"]  # (D, 3, patch, patch); present, infer_architecture checked
     patch = int((proj if isinstance(proj, (list, tuple)) else proj.shape)[-1])
@@ -123,64 +163,68 @@ def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str
 
 
 def _metadata_kwargs(meta: Mapping[str, str], path: Path) -> dict[str, Any]:
-    """The ``model_kwargs`` JSON a safetensors header may carry (written by training/export.py)."""
+    """The architecture kwargs a safetensors header may carry (``model_kwargs``, written by training/export.py)."""
     if "model_kwargs" not in meta:
         return {}
     try:
         kwargs = json.loads(meta["model_kwargs"])
     except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path}: its 'model_kwargs' metadata is not JSON ({err})") from err
+        raise CheckpointError(f"{path}: its 'model_kwargs' metadata is not JSON ({err})") from None
     if not isinstance(kwargs, dict):
         raise CheckpointError(f"{path}: its 'model_kwargs' metadata must be a JSON object, got {kwargs!r}")
-    return kwargs
+    return convert.check_model_kwargs(kwargs, str(path))
+
+
+def _release_entry(path: Path, checkpoint: dict[str, Any], state_dict: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """The pseudo entry of a ``.pth``: ``args.model`` fixes the architecture, its depth included."""
+    arch = convert.architecture_from_args(checkpoint.get("args"))
+    entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
+    model_config = checkpoint.get("model_config")
+    if arch is not None and not isinstance(model_config, Mapping):
+        # A file cut short must not load as a smaller model than the one it says it is.
+        entry["model_kwargs"].pop("depth", None)
+    # The head count shows in no tensor shape, and a non-standard width defeats the shape
+    # reading: a checkpoint of training/pretrain.py records both in its model_config.
+    if isinstance(model_config, Mapping):
+        for key in ("embed_dim", "depth", "num_heads"):
+            if isinstance(model_config.get(key), int):
+                entry["model_kwargs"][key] = model_config[key]
+    return entry
 
 
 def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
-    from . import convert
-
-    if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} does not exist")
+    path = convert.require_file(path)
     if path.suffix == ".safetensors":
-        from safetensors import safe_open
-
-        try:
-            with safe_open(path, "pt") as handle:
-                meta = handle.metadata() or {}
-                shapes = {k: handle.get_slice(k).get_shape() for k in handle.keys()}  # noqa: SIM118
-        except Exception as err:  # safetensors raises its own error types for a bad header
-            raise CheckpointError(f"{path} is not a readable safetensors file ({err})") from err
+        shapes, meta = convert.safetensors_shapes(path)
         entry = entry_for_weights(shapes, name=path.stem, architecture=meta.get("architecture"))
-        # training/export.py records the timm kwargs that shapes cannot tell (e.g. the number of heads).
+        # training/export.py records the kwargs that shapes cannot tell (e.g. the number of heads).
         entry["model_kwargs"].update(_metadata_kwargs(meta, path))
-        cfg = pretrained_cfg_from_entry(entry, file=path)
-    elif path.suffix in _CHECKPOINT_SUFFIXES:
+        if not pretrained:
+            return create_encoder(entry, **timm_kwargs)
+        return _with_weights(entry, convert.read_safetensors(path), str(path), timm_kwargs, file=path)
+    if path.suffix in _CHECKPOINT_SUFFIXES:
         checkpoint = convert.read_release(path)
         state_dict = convert.encoder_state_dict(checkpoint["model"])
-        arch = convert.architecture_from_args(checkpoint.get("args"))
-        entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
-        # The head count shows in no tensor shape, and a non-standard width defeats the shape
-        # reading: a checkpoint of training/pretrain.py records both in its model_config.
-        model_config = checkpoint.get("model_config")
-        if isinstance(model_config, Mapping):
-            for key in ("embed_dim", "depth", "num_heads"):
-                if isinstance(model_config.get(key), int):
-                    entry["model_kwargs"][key] = model_config[key]
-        cfg = pretrained_cfg_from_entry(entry, state_dict=state_dict)
-    else:
-        raise ValueError(
-            f"cannot load {path}: expected a .safetensors file or an authors' release checkpoint "
-            f"({', '.join(_CHECKPOINT_SUFFIXES)})"
-        )
-    return _create(entry, cfg, pretrained, timm_kwargs) if pretrained else create_encoder(entry, **timm_kwargs)
+        entry = _release_entry(path, checkpoint, state_dict)
+        if not pretrained:
+            return create_encoder(entry, **timm_kwargs)
+        return _with_weights(entry, state_dict, str(path), timm_kwargs)
+    raise ValueError(
+        f"cannot load {path}: expected a .safetensors file or an authors' release checkpoint "
+        f"({', '.join(_CHECKPOINT_SUFFIXES)})"
+    )
 
 
 def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
     weights, config = hub.resolve_hf_repo(spec)
     hub_cfg = config.get("pretrained_cfg", {})
+    model_args = config.get("model_args", {})
+    if not isinstance(model_args, dict) or not isinstance(hub_cfg, dict):
+        raise CheckpointError(f"{spec}: config.json's model_args and pretrained_cfg must be JSON objects")
     entry = {
         "name": spec,
         "architecture": config.get("architecture") or hub_cfg.get("architecture"),
-        "model_kwargs": dict(config.get("model_args", {})),
+        "model_kwargs": convert.check_model_kwargs(model_args, f"{spec}'s config.json"),
         "input_size": list(hub_cfg.get("input_size", (3, 224, 224))),
         **{k: hub_cfg.get(k, v) for k, v in DEFAULT_PREPROCESSING.items()},
         "license": hub_cfg.get("license"),
@@ -190,7 +234,7 @@ def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> V
         raise ValueError(f"{spec}: config.json names no architecture")
     if not pretrained:
         return create_encoder(entry, **timm_kwargs)
-    return _create(entry, pretrained_cfg_from_entry(entry, file=weights), True, timm_kwargs)
+    return _with_weights(entry, convert.read_safetensors(weights), f"{spec} weights", timm_kwargs, file=weights)
 
 
 def _is_path(name_or_path: str | os.PathLike[str]) -> bool:
@@ -217,7 +261,7 @@ def load(
             False gives the architecture with random weights and the fixed sin-cos position embedding.
         device: where to put the model (default: CPU).
         **timm_kwargs: passed to ``timm.create_model`` (e.g. ``img_size=448``: the position table is
-            resampled bicubically).
+            resampled bicubically). The weights always come from the verified file, never from timm.
 
     Returns:
         The encoder in eval mode; ``model(x)`` gives the [CLS] embedding after the final norm, and
@@ -226,7 +270,8 @@ def load(
     Raises:
         ValueError: unknown model name (with close matches) or unsupported file.
         FileNotFoundError: a named file does not exist.
-        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.convert``.
+        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.convert``
+            (a weights file that sets non-architecture kwargs, holds NaN/Inf, or does not fit, is refused).
     """
     if isinstance(name_or_path, str) and name_or_path.startswith(hub.HF_PREFIX):
         registered = hub.registry_name_for_hf(name_or_path)
@@ -239,8 +284,8 @@ def load(
     else:
         entry = model_info(str(name_or_path))
         if pretrained:
-            cfg = pretrained_cfg_from_entry(entry, file=hub.resolve_weights(entry))
-            model = _create(entry, cfg, True, timm_kwargs)
+            path = hub.resolve_weights(entry)
+            model = _with_weights(entry, convert.read_safetensors(path), str(path), timm_kwargs, file=path)
         else:
             model = create_encoder(entry, **timm_kwargs)
     return model.to(device or "cpu").eval()

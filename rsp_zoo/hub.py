@@ -1,8 +1,9 @@
-"""The one place weight files are resolved and verified.
+"""The one place weight files are resolved, verified and written into the cache.
 
 Sources, in the order they are tried:
 
-1. a file shipped inside the package (``source.package_file``), which needs no network;
+1. a file shipped inside the package (``source.package_file``), or a user model's own file
+   (``source.local_file``, see ``registry.add_user_model``), which need no network;
 2. the zoo cache, ``cache_dir()/weights/NAME/SHA256.safetensors``: files written by
    :func:`store_weights` (the release importer, ``rsp-zoo import``). Files are content-addressed,
    so a file's name is its own checksum;
@@ -10,10 +11,13 @@ Sources, in the order they are tried:
    ``huggingface_hub`` and its own cache (``$HF_HUB_CACHE``, ``$HF_HOME/hub``); ``HF_HUB_OFFLINE``
    is honoured.
 
-Every file is checked against its sha256 (and size) before it is used; a file with the wrong hash
-is deleted and refused. Writes go to a temporary name in the target folder and are renamed into
-place, so an interrupted write never leaves a file under its final name, and concurrent
-processes end with one good copy.
+Every file is checked against its sha256 (and size) before it is used. A cached file with the wrong
+hash is deleted (with its import record) and refused when weights are resolved; looking at the cache
+(``cached_path``: ``rsp-zoo list``/``info``/``verify``) never deletes, and a deletion never follows a
+link out of the cache. Writes go to a temporary name in the target folder and are renamed into
+place under a per-model lock, so an interrupted write never leaves a file under its final name, and
+of concurrent imports the last writer's file stays, with its record. Only ``resolve_weights`` uses
+the network; Hub failures are told apart (not found, rate limited, server error) and retried briefly.
 """
 
 from __future__ import annotations
@@ -23,31 +27,33 @@ import json
 import os
 import re
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .fileio import atomic_write
-from .registry import model_info, resolve_name
+from .hfhub import downloads_off, hf_cache_dir, hf_cached, hf_download
+from .registry import HOME_ENV, cache_dir, model_info, resolve_name
 
-HOME_ENV = "RSP_ZOO_HOME"
+if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
+    import torch
+
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks; the rename is still atomic
+    fcntl = None
+
+__all__ = ["HOME_ENV", "cache_dir", "cached_path", "download", "import_release", "resolve_weights", "store_weights"]
+
 HF_PREFIX = "hf-hub:"
+
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 _CHUNK = 1 << 20
 # (real path, size, mtime_ns, inode) -> sha256, so one process hashes a file once.
 _VERIFIED: dict[tuple[str, int, int, int], str] = {}
-
-
-def cache_dir() -> Path:
-    """The zoo's cache folder: ``$RSP_ZOO_HOME``, else ``$XDG_CACHE_HOME/rsp_zoo`` (``~/.cache/rsp_zoo``)."""
-    override = os.environ.get(HOME_ENV)
-    if override:
-        return Path(override).expanduser()
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rsp_zoo"
 
 
 def sha256_file(path: str | Path, *, use_memo: bool = True) -> str:
@@ -64,92 +70,34 @@ def sha256_file(path: str | Path, *, use_memo: bool = True) -> str:
     return _VERIFIED[key]
 
 
-def _check(path: Path, sha256: str, size: int | None, *, what: str, fix: str, delete: bool) -> Path:
-    """Return ``path`` if it has the expected sha256/size; otherwise delete it (when asked) and raise."""
+def _check(path: Path, sha256: str, size: int | None, *, what: str, fix: str, root: Path | None) -> Path:
+    """Return ``path`` if it has the expected sha256/size; otherwise remove it (when ``root`` is given) and raise.
+
+    ``root`` is the cache folder ``path`` belongs to: a link's target is removed only if it lies inside.
+    """
     actual_size = path.stat().st_size
     actual = sha256_file(path) if size is None or actual_size == size else None
     if actual == sha256:
         return path
     found = f"sha256 {actual}" if actual else f"{actual_size} bytes"
     expected = f"sha256 {sha256}" if actual else f"{size} bytes"
-    if delete:
-        _remove(path)
-    kept = "It was deleted. " if delete else ""
+    if root is not None:
+        _remove(path, root)
+    kept = "It was deleted. " if root is not None else ""
     raise ChecksumError(f"{what} {path} has {found}, expected {expected}. {kept}{fix}")
 
 
-def _remove(path: Path) -> None:
-    # A Hub snapshot entry is a symlink to a blob: remove both, or the bad blob would be linked again.
+def _remove(path: Path, root: Path) -> None:
+    """Delete a bad cache file and its import record; a link is unlinked itself, its target only inside ``root``.
+
+    A Hub snapshot entry is a link to a blob in the same cache: both go, or the bad blob would be linked again.
+    """
     target = Path(os.path.realpath(path))
-    for p in {path, target}:
-        try:
-            p.unlink()
-        except FileNotFoundError:
-            pass
-
-
-# ----------------------------------------------------------------------------------------------
-# Hugging Face Hub plumbing. huggingface_hub reads its environment at import time, so the
-# endpoint, cache and offline flag are read here at call time and passed explicitly.
-
-
-def hf_offline() -> bool:
-    """Whether Hub access is switched off (``HF_HUB_OFFLINE`` / ``TRANSFORMERS_OFFLINE``, read now)."""
-    from huggingface_hub import constants
-
-    flags = (os.environ.get("HF_HUB_OFFLINE"), os.environ.get("TRANSFORMERS_OFFLINE"))
-    return constants.HF_HUB_OFFLINE or any(f is not None and f.upper() in {"1", "ON", "YES", "TRUE"} for f in flags)
-
-
-def hf_cache_dir() -> str:
-    """The Hub cache ``huggingface_hub`` would use with the current environment."""
-    if os.environ.get("HF_HUB_CACHE"):
-        return os.environ["HF_HUB_CACHE"]
-    if os.environ.get("HF_HOME"):
-        return os.path.join(os.environ["HF_HOME"], "hub")
-    from huggingface_hub import constants
-
-    return constants.HF_HUB_CACHE
-
-
-def _hf_download(repo_id: str, filename: str, revision: str, *, local_only: bool, progress: bool) -> Path | None:
-    """``hf_hub_download`` with the call-time environment; None when ``local_only`` and not cached."""
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import LocalEntryNotFoundError
-
-    from .version import __version__
-
-    try:
-        path = hf_hub_download(
-            repo_id,
-            filename,
-            revision=revision,
-            cache_dir=hf_cache_dir(),
-            endpoint=os.environ.get("HF_ENDPOINT") or None,
-            local_files_only=local_only,
-            library_name="rsp-zoo",
-            library_version=__version__,
-            tqdm_class=None if progress else _QuietTqdm,
-        )
-    except LocalEntryNotFoundError:
-        if local_only:
-            return None
-        raise
-    return Path(path)
-
-
-def _quiet_tqdm_class() -> type:
-    from tqdm.auto import tqdm
-
-    class QuietTqdm(tqdm):  # type: ignore[misc, valid-type]
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            kwargs["disable"] = True
-            super().__init__(*args, **kwargs)
-
-    return QuietTqdm
-
-
-_QuietTqdm = _quiet_tqdm_class()
+    doomed = [path, path.with_suffix(".json")] if path.suffix == ".safetensors" else [path]
+    if path.is_symlink() and target.is_relative_to(os.path.realpath(root)):
+        doomed.append(target)
+    for p in doomed:
+        p.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -163,38 +111,58 @@ def _package_file(entry: dict[str, Any]) -> Path | None:
     return Path(str(resources.files("rsp_zoo").joinpath(rel)))
 
 
+def _zoo_folder(entry: dict[str, Any]) -> Path:
+    return cache_dir() / "weights" / entry["name"]
+
+
 def _zoo_candidates(entry: dict[str, Any]) -> list[Path]:
-    folder = cache_dir() / "weights" / entry["name"]
+    folder = _zoo_folder(entry)
     if entry["sha256"]:
         return [folder / f"{entry['sha256']}.safetensors"]
     files = [p for p in folder.glob("*.safetensors") if _SHA256_RE.fullmatch(p.stem)]
-    return sorted(files, key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    return sorted(files, key=lambda p: p.lstat().st_mtime_ns, reverse=True)
 
 
 def cached_path(name: str) -> Path | None:
-    """A verified local copy of a model's weights, or None when there is none (no network is used).
+    """A verified local copy of a model's weights, or None when there is none. No network, no deletion.
 
     Raises:
-        ChecksumError: a local copy exists but has the wrong hash (a cached one is deleted first).
+        ChecksumError: a local copy exists but has the wrong hash (it is left in place; loading removes it).
     """
-    return _cached(model_info(name))
+    return _cached(model_info(name), repair=False)
 
 
-def _cached(entry: dict[str, Any]) -> Path | None:
-    name, sha, size = entry["name"], entry["sha256"], entry["size_bytes"]
+def import_record(path: Path) -> dict[str, Any] | None:
+    """The JSON record ``store_weights`` wrote beside a cached file; None if there is none or it is unreadable."""
+    try:
+        record = json.loads(path.with_suffix(".json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _cached(entry: dict[str, Any], *, repair: bool) -> Path | None:
+    """The first verified local copy; with ``repair`` a bad cached copy is deleted, else only reported."""
+    name, sha, size, source = entry["name"], entry["sha256"], entry["size_bytes"], entry["source"]
     shipped = _package_file(entry)
     if shipped is not None and shipped.is_file():
-        return _check(shipped, sha, size, what=f"the file shipped for {name}", fix="Reinstall rsp-zoo.", delete=False)
+        return _check(shipped, sha, size, what=f"the file shipped for {name}", fix="Reinstall rsp-zoo.", root=None)
+    local = source.get("local_file")
+    if local and Path(local).is_file():
+        fix = f"Export {name} again, or remove it from {cache_dir() / 'user_manifest.json'}."
+        return _check(Path(local), sha, size, what=f"the file registered for {name}", fix=fix, root=None)
     for path in _zoo_candidates(entry):
         if path.is_file():
             fix = f"Import or download {name} again ({how_to_get(entry)})."
-            return _check(path, sha or path.stem, size, what=f"cached weights of {name}", fix=fix, delete=True)
-    hub = entry["source"]["hf_hub"]
+            root = cache_dir() if repair else None
+            return _check(path, sha or path.stem, size, what=f"cached weights of {name}", fix=fix, root=root)
+    hub = source["hf_hub"]
     if hub is not None:
-        path = _hf_download(hub["repo_id"], hub["filename"], hub["revision"], local_only=True, progress=False)
+        path = hf_cached(hub["repo_id"], hub["filename"], hub["revision"])
         if path is not None:
             fix = f"Run `rsp-zoo download {name}` to fetch it again."
-            return _check(path, sha, size, what=f"Hub-cached weights of {name}", fix=fix, delete=True)
+            root = Path(hf_cache_dir()) if repair else None
+            return _check(path, sha, size, what=f"Hub-cached weights of {name}", fix=fix, root=root)
     return None
 
 
@@ -205,6 +173,8 @@ def how_to_get(entry: dict[str, Any]) -> str:
     shipped = _package_file(entry)
     if shipped is not None and not shipped.is_file():
         ways.append(f"the file shipped with the package ({shipped}) is missing: reinstall rsp-zoo")
+    if source.get("local_file"):
+        ways.append(f"its file {source['local_file']} is missing: export it again")
     if source["hf_hub"] is not None:
         ways.append(f"`rsp-zoo download {name}` on a machine with network access")
     if source["release_url"]:
@@ -221,33 +191,31 @@ def resolve_weights(entry: dict[str, Any], *, progress: bool = True) -> Path:
     """A verified local weights file for a registry entry (``model_info(name)``), downloading if needed.
 
     Raises:
-        WeightsUnavailableError: not cached and it cannot be fetched (offline, or no hosted copy);
-            the message says what to do.
+        WeightsUnavailableError: not cached and it cannot be fetched (offline, not found, rate
+            limited, server error, no hosted copy); the message says which, and what to do.
         ChecksumError: the only copy has the wrong sha256 (it is deleted).
     """
-    path = _cached(entry)
+    path = _cached(entry, repair=True)
     if path is not None:
         return path
     name, hub = entry["name"], entry["source"]["hf_hub"]
+    if hub is None and entry["source"]["release_url"]:
+        from .release_download import fetch_release  # the authors' file from its link, then import_release
+
+        return fetch_release(
+            entry, importer=import_release, cached=lambda: _cached(entry, repair=True), progress=progress
+        )
     if hub is None:
         raise WeightsUnavailableError(f"no weights of {name} are available here: {how_to_get(entry)}.")
-    if hf_offline():
+    if downloads_off():
         raise WeightsUnavailableError(
-            f"{name} is not cached and HF_HUB_OFFLINE is set, so it cannot be downloaded: unset HF_HUB_OFFLINE, "
-            f"or {how_to_get(entry)} (the Hub cache is {hf_cache_dir()})."
+            f"{name} is not cached and downloads are off (RSP_ZOO_OFFLINE or HF_HUB_OFFLINE is set), so it cannot "
+            f"be downloaded: unset it, or {how_to_get(entry)} (the Hub cache is {hf_cache_dir()})."
         )
-    try:
-        path = _hf_download(hub["repo_id"], hub["filename"], hub["revision"], local_only=False, progress=progress)
-    except Exception as err:  # the network library's many failure types all mean "not fetched"
-        raise WeightsUnavailableError(
-            f"downloading {name} from {hub['repo_id']}@{hub['revision']} failed ({type(err).__name__}: {err}); "
-            "nothing was kept under the final name, run the command again to retry."
-        ) from err
-    assert path is not None
+    path = hf_download(hub["repo_id"], hub["filename"], hub["revision"], progress=progress)
     fix = "The download was corrupted or the Hub copy changed; run `rsp-zoo download` again or report it."
-    return _check(
-        path, entry["sha256"], entry["size_bytes"], what=f"downloaded weights of {name}", fix=fix, delete=True
-    )
+    what = f"downloaded weights of {name}"
+    return _check(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=Path(hf_cache_dir()))
 
 
 def download(name: str, *, progress: bool = True) -> Path:
@@ -279,16 +247,32 @@ def safetensors_bytes(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str
     return _canonical_header(save(tensors, metadata=dict(metadata or {"format": "pt"})))
 
 
-def _require_safetensors(path: Path, *, shown_as: Path) -> None:
-    """Delete ``path`` and raise CheckpointError unless it is a readable safetensors file."""
-    from safetensors import safe_open
+@contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """Hold the model folder's lock: renames into the folder and its clean-up happen one process at a time."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a+b") as handle:
+        if fcntl is not None:
+            fcntl.flock(handle, fcntl.LOCK_EX)  # released when the handle closes
+        yield
 
-    try:
-        with safe_open(path, "pt") as handle:
-            handle.keys()
-    except Exception as err:  # safetensors raises its own error types for a bad header
-        path.unlink(missing_ok=True)
-        raise CheckpointError(f"{shown_as} is not a readable safetensors file ({err})") from err
+
+def _incoming(folder: Path, weights: Mapping[str, torch.Tensor] | Path, metadata: Mapping[str, str] | None) -> Path:
+    """Write the weights under a private temporary name in ``folder``, checked (readable, finite)."""
+    from . import convert
+
+    tmp = folder / f".incoming-{os.getpid()}-{time.monotonic_ns()}.partial"
+    if isinstance(weights, Mapping):
+        convert.check_finite(weights, "the weights given")
+        return atomic_write(tmp, safetensors_bytes(weights, metadata))
+    convert.read_safetensors(weights)  # one-line refusal of a broken or non-finite file, before copying
+
+    def copy(handle: Any) -> None:
+        with open(weights, "rb") as src:
+            while chunk := src.read(_CHUNK):
+                handle.write(chunk)
+
+    return atomic_write(tmp, copy)
 
 
 def store_weights(
@@ -300,11 +284,14 @@ def store_weights(
 ) -> tuple[Path, str, int]:
     """Write a model's encoder weights into the zoo cache as safetensors, atomically.
 
+    Of concurrent calls for one model, each leaves a complete file and the last one's stays (the
+    others' files and records are removed as older copies): one good copy per model.
+
     Args:
         name: registry name (or alias) the weights belong to.
         weights: a timm-keyed state dict, or an existing ``.safetensors`` file to copy.
         metadata: safetensors header metadata (only with a state dict).
-        provenance: where the weights came from, written beside the file as JSON for humans.
+        provenance: where the weights came from, written beside the file as JSON (the import record).
 
     Returns:
         (path, sha256, size in bytes) of the stored file. When the manifest records a sha256 for
@@ -312,40 +299,80 @@ def store_weights(
 
     Raises:
         ChecksumError: the weights are not the ones the manifest records (nothing is kept).
+        CheckpointError: a file that is not valid safetensors, or weights holding NaN/Inf.
     """
     entry = model_info(name)
-    folder = cache_dir() / "weights" / entry["name"]
-    if isinstance(weights, Mapping):
-        blob = safetensors_bytes(weights, metadata)
-        sha, size = hashlib.sha256(blob).hexdigest(), len(blob)
-        path = atomic_write(folder / f"{sha}.safetensors", blob)
-    else:
-        digest = hashlib.sha256()
-
-        def copy(handle: Any) -> None:
-            with open(weights, "rb") as src:
-                while chunk := src.read(_CHUNK):
-                    digest.update(chunk)
-                    handle.write(chunk)
-
-        tmp = atomic_write(folder / f".incoming-{os.getpid()}-{time.monotonic_ns()}", copy)
-        _require_safetensors(tmp, shown_as=Path(weights))
-        sha, size = digest.hexdigest(), tmp.stat().st_size
+    folder = _zoo_folder(entry)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = _incoming(folder, weights if isinstance(weights, Mapping) else Path(weights), metadata)
+    try:
+        sha, size = sha256_file(tmp, use_memo=False), tmp.stat().st_size
+        if entry["sha256"] and sha != entry["sha256"]:
+            raise ChecksumError(
+                f"the weights given for {entry['name']} have sha256 {sha}, but the manifest records "
+                f"{entry['sha256']}: they are not the published weights ({how_to_get(entry)}). Nothing was kept."
+            )
         path = folder / f"{sha}.safetensors"
-        os.replace(tmp, path)
-    if entry["sha256"] and sha != entry["sha256"]:
-        path.unlink(missing_ok=True)
-        raise ChecksumError(
-            f"the weights given for {entry['name']} have sha256 {sha}, but the manifest records {entry['sha256']}: "
-            f"they are not the published weights ({how_to_get(entry)}). Nothing was kept."
-        )
-    record = {"name": entry["name"], "sha256": sha, "size_bytes": size, **(provenance or {})}
-    atomic_write(folder / f"{sha}.json", json.dumps(record, indent=2))
-    for old in folder.glob("*.safetensors"):  # one good copy per model
-        if old != path:
-            old.unlink(missing_ok=True)
-            old.with_suffix(".json").unlink(missing_ok=True)
+        record = {"name": entry["name"], "sha256": sha, "size_bytes": size, **(provenance or {})}
+        with _locked(folder):
+            if path.is_symlink():
+                path.unlink()
+            os.replace(tmp, path)
+            atomic_write(path.with_suffix(".json"), json.dumps(record, indent=2))
+            for old in folder.glob("*.safetensors"):  # one good copy per model: older ones go
+                if old != path:
+                    old.unlink(missing_ok=True)
+                    old.with_suffix(".json").unlink(missing_ok=True)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path, sha, size
+
+
+def import_release(name: str, file: str | Path) -> Path:
+    """Import the authors' release checkpoint (``.pth``) or an encoder ``.safetensors`` of a registry model.
+
+    The encoder is read without running code (``convert``), must hold only finite values and fit the
+    model's timm architecture exactly (no missing, extra or mis-shaped key), and is written into the
+    cache through :func:`store_weights` with an import record of where it came from.
+
+    Args:
+        name: the registry model the file is the release of (e.g. ``vit_s16_k400``).
+        file: the downloaded file.
+
+    Returns:
+        The safetensors file written into the cache (its name is its sha256).
+
+    Raises:
+        CheckpointError: unsafe or malformed file, non-finite weights, or one that does not fit.
+        ChecksumError: the manifest records other weights for this model.
+    """
+    from . import convert
+
+    entry = model_info(name)
+    file = convert.require_file(file, "release checkpoint")
+    if file.suffix == ".safetensors":
+        checkpoint: dict[str, Any] = {"model": convert.read_safetensors(file)}
+    else:
+        checkpoint = convert.read_release(file)
+    encoder = convert.encoder_state_dict(checkpoint["model"])
+    named = convert.architecture_from_args(checkpoint.get("args"))
+    if named is not None and named != entry["architecture"]:
+        raise CheckpointError(
+            f"{file} is a {named} checkpoint (args.model), but {entry['name']} is a {entry['architecture']}"
+        )
+    convert.check_finite(encoder, str(file))
+    convert.check_fits(encoder, entry["architecture"], entry["model_kwargs"], str(file))
+    # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype.
+    encoder = {k: v.float() if v.is_floating_point() else v for k, v in encoder.items()}
+    args = checkpoint.get("args")
+    provenance = {
+        "imported_from": str(file.resolve()),
+        "source_sha256": sha256_file(file),
+        "epoch": checkpoint.get("epoch") if isinstance(checkpoint.get("epoch"), (int, float)) else None,
+        "args_model": getattr(args, "model", None),
+    }
+    metadata = {"format": "pt", "architecture": entry["architecture"]}
+    return store_weights(entry["name"], encoder, metadata=metadata, provenance=provenance)[0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -385,18 +412,28 @@ def resolve_hf_repo(spec: str, *, progress: bool = True) -> tuple[Path, dict[str
     """
     repo_id, revision = parse_hf_name(spec)
     revision = revision or "main"
-    offline = hf_offline()
-    try:
-        config_path = _hf_download(repo_id, "config.json", revision, local_only=offline, progress=progress)
-        weights = _hf_download(repo_id, "model.safetensors", revision, local_only=offline, progress=progress)
-    except Exception as err:  # the network library's many failure types all mean "not fetched"
-        raise WeightsUnavailableError(f"could not fetch {spec} ({type(err).__name__}: {err})") from err
-    if config_path is None or weights is None:
-        raise WeightsUnavailableError(
-            f"{spec} is not in the Hub cache ({hf_cache_dir()}) and HF_HUB_OFFLINE is set: unset it to download."
-        )
+    if downloads_off():
+        config_path = hf_cached(repo_id, "config.json", revision)
+        weights = hf_cached(repo_id, "model.safetensors", revision)
+        if config_path is None or weights is None:
+            raise WeightsUnavailableError(
+                f"{spec} is not in the Hub cache ({hf_cache_dir()}) and HF_HUB_OFFLINE is set: unset it to download."
+            )
+    else:
+        try:
+            config_path = hf_download(repo_id, "config.json", revision, progress=progress)
+            weights = hf_download(repo_id, "model.safetensors", revision, progress=progress)
+        except WeightsUnavailableError as err:
+            raise WeightsUnavailableError(f"{spec}: {err}") from None
     blob_sha = Path(os.path.realpath(weights)).name
     if not _SHA256_RE.fullmatch(blob_sha):
         raise ChecksumError(f"the Hub gave no sha256 for {spec}'s model.safetensors, so it cannot be verified")
-    _check(weights, blob_sha, None, what=f"{spec} weights", fix="Load it again to re-download.", delete=True)
-    return weights, json.loads(config_path.read_text())
+    fix = "Load it again to re-download."
+    _check(weights, blob_sha, None, what=f"{spec} weights", fix=fix, root=Path(hf_cache_dir()))
+    try:
+        config = json.loads(config_path.read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"{spec}: its config.json is not valid JSON ({err})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{spec}: its config.json must be a JSON object")
+    return weights, config

@@ -2,14 +2,17 @@
 
 The manifest is data (as open_clip's pretrained table is): one entry per model naming its timm
 architecture, preprocessing, weight source, sha256, licence and the paper's numbers. Nothing
-here touches the network or the cache; ``hub.py`` resolves weights.
+here touches the network or the weights; ``hub.py`` resolves weights. A user's own models live in
+``cache_dir()/user_manifest.json`` (same schema, ``source.local_file``; written by :func:`add_user_model`),
+read after the package manifest, which they may not shadow.
 
 Entry fields (``ENTRY_SCHEMA``): ``architecture`` + ``model_kwargs`` (timm); ``input_size``,
 ``patch_size``, ``mean``, ``std``, ``interpolation``, ``crop_pct``, ``crop_mode`` (preprocessing,
 as timm's pretrained_cfg); ``source`` = {``hf_hub``: {repo_id, filename, revision} or null,
 ``package_file``: a path relative to the package or null, ``release_url``, ``release_note``};
 ``sha256`` / ``size_bytes`` of the safetensors file the zoo loads (null until someone produced
-it); ``license``; ``paper`` (reported numbers); ``recipe``; ``golden`` ([CLS] statistics of
+it); ``release_sha256`` / ``release_size_bytes`` of the authors' file behind ``release_url``
+(optional, null until pinned); ``license``; ``paper`` (reported numbers); ``recipe``; ``golden`` ([CLS] statistics of
 ``rsp_zoo.verify.golden_image``, see ``verify.golden_stats``, or null); optional ``aliases``.
 """
 
@@ -25,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
+HOME_ENV = "RSP_ZOO_HOME"
+USER_MANIFEST = "user_manifest.json"  # in cache_dir(): the user's own models (add_user_model)
 
 _SHA256_CHARS = set("0123456789abcdef")
 
@@ -49,6 +54,9 @@ ENTRY_SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
     "paper": ((dict, type(None)), True),
     "recipe": ((str,), True),
     "golden": ((dict, type(None)), True),
+    # The authors' release file itself (source.release_url), checked before it is imported; null until pinned.
+    "release_sha256": ((str, type(None)), False),
+    "release_size_bytes": ((int, type(None)), False),
 }
 SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {
     "hf_hub": (dict, type(None)),
@@ -56,15 +64,17 @@ SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {
     "release_url": (str, type(None)),
     "release_note": (str, type(None)),
 }
+# Only in user manifest entries: the absolute path of the user's own weights file.
+USER_SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {"local_file": (str, type(None))}
 HF_HUB_KEYS = ("repo_id", "filename", "revision")
 # The "golden" field: [CLS] statistics of rsp_zoo.verify's fixed synthetic image (see verify.golden_stats).
 GOLDEN_KEYS = ("image", "cls_mean", "cls_std", "cls_norm", "cls_head", "atol")
 
-# ImageNet normalisation (SPEC: Inputs), the one copy: the trainer normalises with it too.
+# ImageNet normalisation (paper Sec. 4), the one copy: the trainer normalises with it too.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-# Preprocessing of the RSP recipe (SPEC: Inputs), used for weight files that carry no manifest entry.
+# Preprocessing of the RSP recipe (paper Sec. 4), used for weight files that carry no manifest entry.
 DEFAULT_PREPROCESSING: dict[str, Any] = {
     "mean": list(IMAGENET_MEAN),
     "std": list(IMAGENET_STD),
@@ -78,8 +88,8 @@ class ManifestError(ValueError):
     """The manifest (or one entry of it) does not follow the schema."""
 
 
-def validate_entry(name: str, entry: dict[str, Any]) -> None:
-    """Raise ManifestError naming the first problem with one manifest entry."""
+def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> None:
+    """Raise ManifestError naming the first problem with one manifest entry (``user``: of the user manifest)."""
     if not isinstance(entry, dict):
         raise ManifestError(f"manifest entry {name!r} must be an object, got {type(entry).__name__}")
     for field, (types, required) in ENTRY_SCHEMA.items():
@@ -106,26 +116,30 @@ def validate_entry(name: str, entry: dict[str, Any]) -> None:
     if entry["patch_size"] <= 0 or any(v % entry["patch_size"] for v in entry["input_size"][1:]):
         raise ManifestError(f"manifest entry {name!r}: input size must be a multiple of patch_size")
     sha = entry["sha256"]
-    if sha is not None and (len(sha) != 64 or not set(sha) <= _SHA256_CHARS):
-        raise ManifestError(f"manifest entry {name!r}: sha256 must be 64 lower-case hex digits, got {sha!r}")
-    if (sha is None) != (entry["size_bytes"] is None):
-        raise ManifestError(f"manifest entry {name!r}: sha256 and size_bytes are known together or not at all")
+    for sha_field, size_field in (("sha256", "size_bytes"), ("release_sha256", "release_size_bytes")):
+        digest = entry.get(sha_field)
+        if digest is not None and (len(digest) != 64 or not set(digest) <= _SHA256_CHARS):
+            raise ManifestError(f"manifest entry {name!r}: {sha_field} is not 64 lower-case hex digits: {digest!r}")
+        if (digest is None) != (entry.get(size_field) is None):
+            raise ManifestError(f"manifest entry {name!r}: {sha_field} and {size_field} are known together or neither")
     source = entry["source"]
     for field, types in SOURCE_SCHEMA.items():
         if field not in source:
             raise ManifestError(f"manifest entry {name!r}: source lacks {field!r} (use null when there is none)")
         if not isinstance(source[field], types):
             raise ManifestError(f"manifest entry {name!r}: source.{field} has the wrong type")
-    if set(source) - set(SOURCE_SCHEMA):
-        raise ManifestError(
-            f"manifest entry {name!r}: unknown source fields {sorted(set(source) - set(SOURCE_SCHEMA))}"
-        )
+    allowed = {**SOURCE_SCHEMA, **(USER_SOURCE_SCHEMA if user else {})}
+    if set(source) - set(allowed):
+        raise ManifestError(f"manifest entry {name!r}: unknown source fields {sorted(set(source) - set(allowed))}")
+    local = source.get("local_file")
+    if local is not None and (not isinstance(local, str) or not os.path.isabs(local) or sha is None):
+        raise ManifestError(f"manifest entry {name!r}: source.local_file must be an absolute path, with its sha256")
     hub = source["hf_hub"]
     if hub is not None:
         missing = [k for k in HF_HUB_KEYS if not isinstance(hub.get(k), str) or not hub.get(k)]
         if missing:
             raise ManifestError(f"manifest entry {name!r}: source.hf_hub needs {missing} (a pinned revision)")
-    if (hub is not None or source["package_file"] is not None) and sha is None:
+    if (hub is not None or source["package_file"] is not None or local is not None) and sha is None:
         raise ManifestError(f"manifest entry {name!r}: a hosted or shipped file needs its sha256 and size_bytes")
     _validate_golden(name, entry["golden"])
 
@@ -143,8 +157,12 @@ def _validate_golden(name: str, golden: dict[str, Any] | None) -> None:
         raise ManifestError(f"manifest entry {name!r}: golden.image is a string, the other golden fields numbers")
 
 
-def validate_manifest(manifest: dict[str, Any]) -> None:
-    """Validate a whole manifest: its version, every entry, and that names and aliases are unique."""
+def validate_manifest(manifest: dict[str, Any], *, user: bool = False) -> None:
+    """Validate a whole manifest: its version, every entry, and that names and aliases are unique.
+
+    With ``user``, the user manifest: ``source.local_file`` is allowed, and no name or alias may be
+    one of the package manifest's.
+    """
     if (
         not isinstance(manifest, dict)
         or manifest.get("schema_version") != 1
@@ -152,11 +170,19 @@ def validate_manifest(manifest: dict[str, Any]) -> None:
     ):
         raise ManifestError("manifest must be an object with schema_version 1 and a 'models' object")
     seen: dict[str, str] = {}
+    if user:
+        for name, entry in _package_models().items():
+            seen.update({key: name for key in [name, *entry.get("aliases", [])]})
     for name, entry in manifest["models"].items():
-        validate_entry(name, entry)
+        validate_entry(name, entry, user=user)
         for key in [name, *entry.get("aliases", [])]:
             if key in seen:
-                raise ManifestError(f"model name or alias {key!r} is used by both {seen[key]!r} and {name!r}")
+                where = (
+                    " (a package model: user models may not shadow it)"
+                    if user and seen[key] in _package_models()
+                    else ""
+                )
+                raise ManifestError(f"model name or alias {key!r} is used by both {seen[key]!r} and {name!r}{where}")
             seen[key] = name
 
 
@@ -168,34 +194,93 @@ def manifest_path() -> Path:
     return Path(str(resources.files("rsp_zoo").joinpath("weights_manifest.json")))
 
 
-def _load_manifest(path: str) -> dict[str, Any]:
+def cache_dir() -> Path:
+    """The zoo's cache folder: ``$RSP_ZOO_HOME``, else ``$XDG_CACHE_HOME/rsp_zoo`` (``~/.cache/rsp_zoo``)."""
+    override = os.environ.get(HOME_ENV)
+    if override:
+        return Path(override).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rsp_zoo"
+
+
+def user_manifest_path() -> Path:
+    """The user's own models: ``cache_dir()/user_manifest.json`` (same schema; read after the package manifest)."""
+    return cache_dir() / USER_MANIFEST
+
+
+def _load_manifest(path: str, *, user: bool = False) -> dict[str, Any]:
     # Keyed on the file's size and mtime too, so an edited manifest is re-read (tests, `rsp-zoo import`).
     try:
         stat = os.stat(path)
     except FileNotFoundError as err:
+        if user:
+            return {"schema_version": 1, "models": {}}
         raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
-    return _load_manifest_cached(path, stat.st_mtime_ns, stat.st_size)
+    return _load_manifest_cached(path, stat.st_mtime_ns, stat.st_size, user)
 
 
 @lru_cache(maxsize=8)
-def _load_manifest_cached(path: str, mtime_ns: int, size: int) -> dict[str, Any]:
+def _load_manifest_cached(path: str, mtime_ns: int, size: int, user: bool) -> dict[str, Any]:
     try:
         manifest = json.loads(Path(path).read_text())
     except FileNotFoundError as err:
         raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
     except json.JSONDecodeError as err:
         raise ManifestError(f"manifest {path} is not valid JSON: {err}") from err
-    validate_manifest(manifest)
+    try:
+        validate_manifest(manifest, user=user)
+    except ManifestError as err:
+        if user:
+            raise ManifestError(f"user manifest {path}: {err}; fix or delete that file") from None
+        raise
     return manifest
 
 
 def manifest() -> dict[str, Any]:
-    """The validated manifest (a copy: callers may modify it)."""
+    """The validated package manifest (a copy: callers may modify it)."""
     return copy.deepcopy(_load_manifest(str(manifest_path())))
 
 
-def _models() -> dict[str, Any]:
+def _package_models() -> dict[str, Any]:
     return _load_manifest(str(manifest_path()))["models"]
+
+
+def _user_models() -> dict[str, Any]:
+    return _load_manifest(str(user_manifest_path()), user=True)["models"]
+
+
+def _models() -> dict[str, Any]:
+    return {**_package_models(), **_user_models()}
+
+
+def is_user_model(name: str) -> bool:
+    """Whether a registry name (or alias) comes from the user manifest rather than the package's."""
+    return resolve_name(name) in _user_models()
+
+
+def add_user_model(entry: dict[str, Any]) -> Path:
+    """Add (or replace) one of the user's own models in the user manifest, atomically.
+
+    Args:
+        entry: a manifest entry plus its ``name``; ``source.local_file`` names the absolute path of
+            its weights file, with the file's ``sha256`` and ``size_bytes``.
+
+    Returns:
+        The user manifest's path.
+
+    Raises:
+        ManifestError: the entry is invalid, or its name or an alias is a package model's.
+    """
+    from .fileio import atomic_write
+
+    entry = copy.deepcopy(entry)
+    name = entry.pop("name", None)
+    if not isinstance(name, str) or not name:
+        raise ManifestError("a user model entry needs a 'name' (a non-empty string)")
+    path = user_manifest_path()
+    current = copy.deepcopy(_load_manifest(str(path), user=True))
+    current["models"][name] = entry
+    validate_manifest(current, user=True)
+    return atomic_write(path, json.dumps(current, indent=2, sort_keys=True) + "\n")
 
 
 def list_models() -> list[str]:

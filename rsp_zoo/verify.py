@@ -83,6 +83,23 @@ class VerifyReport:
         return "\n".join(lines)
 
 
+def _hash_check(entry: dict[str, Any], path: Path, actual: str) -> tuple[bool, str]:
+    """(passed, what was compared with what): the manifest's sha256, the import record's, or only the file name."""
+    if entry["sha256"]:
+        return actual == entry["sha256"], f"{actual} (manifest: {entry['sha256']})"
+    record = hub.import_record(path)
+    if record is None:
+        detail = f"{actual}; no import record: only the file's own hash (its name) was checked, not where it came from"
+        return actual == path.stem, detail
+    recorded = record.get("sha256")
+    if recorded != actual:
+        return False, f"{actual} differs from the import record's {recorded} ({path.with_suffix('.json')})"
+    return (
+        actual == path.stem,
+        f"{actual} matches the import record ({path.with_suffix('.json')}; the manifest has none)",
+    )
+
+
 def verify(name: str) -> VerifyReport:
     """Re-hash a model's local weights and compare its golden [CLS] statistics with the manifest.
 
@@ -102,10 +119,9 @@ def verify(name: str) -> VerifyReport:
         return report
     report.path = path
     actual = hub.sha256_file(path, use_memo=False)  # re-read the bytes now, not a remembered hash
-    expected = entry["sha256"] or path.stem
-    origin = "manifest" if entry["sha256"] else "recorded at import (the manifest has none yet)"
-    report.checks.append(("sha256", actual == expected, f"{actual} ({origin}: {expected})"))
-    if actual != expected:
+    passed, detail = _hash_check(entry, path, actual)
+    report.checks.append(("sha256", passed, detail))
+    if not passed:
         return report
     try:
         stats = golden_stats(load(entry["name"]))

@@ -77,7 +77,7 @@ def test_bad_names_and_files_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="expected a .safetensors file"):
         rsp_zoo.load(tmp_path / "weights.npz")
     (tmp_path / "broken.safetensors").write_bytes(b"garbage")
-    with pytest.raises(CheckpointError, match="not a readable safetensors"):
+    with pytest.raises(CheckpointError, match="not a valid safetensors"):
         rsp_zoo.load(tmp_path / "broken.safetensors")
     state_dict = tiny_state_dict()
     del state_dict["norm.bias"]

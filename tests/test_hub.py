@@ -113,11 +113,12 @@ def test_transfer_cut_every_time_leaves_nothing_trusted(hosted, fake_hub, monkey
     assert hub.sha256_file(hub.download("tiny", progress=False)) == hosted.sha256
 
 
-def test_offline_not_cached_says_what_to_do(hosted, fake_hub, monkeypatch):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+@pytest.mark.parametrize("flag", ["HF_HUB_OFFLINE", "RSP_ZOO_OFFLINE"])
+def test_offline_not_cached_says_what_to_do(flag, hosted, fake_hub, monkeypatch):
+    monkeypatch.setenv(flag, "1")
     with pytest.raises(WeightsUnavailableError) as err:
         rsp_zoo.load("tiny")
-    assert "HF_HUB_OFFLINE" in str(err.value) and "rsp-zoo download tiny" in str(err.value)
+    assert flag in str(err.value) and "rsp-zoo download tiny" in str(err.value)
     assert fake_hub.gets == 0
 
 
@@ -206,9 +207,9 @@ def test_store_weights_is_content_addressed_and_checks_the_manifest(tmp_path, mo
     path2, sha2, _ = hub.store_weights("tiny", other)
     assert hub.cached_path("tiny") == path2 and not path.exists()
     (tmp_path / "junk.safetensors").write_bytes(b"junk")
-    with pytest.raises(CheckpointError, match="not a readable safetensors"):
+    with pytest.raises(CheckpointError, match="not a valid safetensors"):
         hub.store_weights("tiny", tmp_path / "junk.safetensors")
-    assert sorted(p.name for p in path2.parent.iterdir()) == sorted([path2.name, f"{sha2}.json"])
+    assert sorted(p.name for p in path2.parent.iterdir()) == sorted([".lock", path2.name, f"{sha2}.json"])
     # The manifest records other weights: refused, nothing kept.
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(sha256="f" * 64, size_bytes=len(blob)))
     with pytest.raises(ChecksumError, match="not the published weights"):

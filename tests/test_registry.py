@@ -122,3 +122,32 @@ def test_an_edited_manifest_is_read_again(tmp_path, monkeypatch):
     time.sleep(0.01)  # a distinct mtime on coarse-grained filesystems
     write_manifest(path, monkeypatch, one=tiny_entry(), two=tiny_entry())
     assert rsp_zoo.list_models() == ["one", "two"]
+
+
+def test_a_user_model_is_registered_outside_the_package_manifest(tmp_path, capsys):
+    import hashlib
+
+    from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict
+
+    import rsp_zoo
+    from rsp_zoo import cli
+
+    blob, sha = safetensors_bytes(tiny_state_dict(seed=3))
+    weights = tmp_path / "my_model.safetensors"
+    weights.write_bytes(blob)
+    source = {"hf_hub": None, "package_file": None, "release_url": None, "release_note": None}
+    entry = tiny_entry(source={**source, "local_file": str(weights)}, sha256=sha, size_bytes=len(blob))
+    path = registry.add_user_model({"name": "my_model", **entry})
+    assert path == registry.cache_dir() / "user_manifest.json"
+    assert hashlib.sha256(registry.manifest_path().read_bytes()).hexdigest()  # the package manifest is untouched
+    assert "my_model" in registry.list_models() and "my_model" not in registry.manifest()["models"]
+    assert registry.is_user_model("my_model") and not registry.is_user_model("vit_s16_k400")
+    model = rsp_zoo.load("my_model")
+    assert model.pretrained_cfg["file"] == str(weights)
+    assert cli.main(["verify", "my_model"]) == 0
+    assert cli.main(["list"]) == 0
+    assert "my_model (user)" in capsys.readouterr().out
+    with pytest.raises(registry.ManifestError, match="package model"):
+        registry.add_user_model({"name": "vit_s16_k400", **entry})
+    with pytest.raises(registry.ManifestError, match="local_file"):
+        registry.add_user_model({"name": "rel", **tiny_entry(source={**source, "local_file": "rel.safetensors"})})

@@ -53,7 +53,10 @@ def test_verify_catches_a_damaged_file_and_a_missing_one(stored):
     path.write_bytes(bytes(data))
     report = verify.verify("tiny")
     assert not report.ok and "sha256" in report.summary
-    report = verify.verify("tiny")  # the damaged copy was removed: now it is missing
+    assert path.exists()  # verify reports, never deletes
+    with pytest.raises(rsp_zoo.ChecksumError, match="deleted"):
+        rsp_zoo.load("tiny")  # loading removes the damaged copy: now it is missing
+    report = verify.verify("tiny")
     assert not report.ok and "not available locally" in report.summary
 
 

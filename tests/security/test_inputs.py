@@ -1,0 +1,176 @@
+"""Bad inputs to embed / preprocess / features: 16-bit images, truncated videos, empty batches, odd paths."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from _tiny_model import tiny_vit32
+from PIL import Image
+
+import rsp_zoo
+from rsp_zoo import video
+from rsp_zoo.embed import collect_inputs, embed
+from rsp_zoo.fileio import read_image
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return tiny_vit32()
+
+
+def _ramp16() -> np.ndarray:
+    """A 16-bit greyscale ramp over the whole range, 0..65535."""
+    return np.linspace(0, 65535, 48 * 64).round().astype(np.uint16).reshape(48, 64)
+
+
+# -- 16-bit images ----------------------------------------------------------------------------------
+
+
+def test_16bit_png_is_scaled_not_clipped(tmp_path):
+    path = tmp_path / "depth.png"
+    Image.fromarray(_ramp16()).save(path)
+    assert Image.open(path).mode == "I;16"
+    rgb = read_image(path)
+    assert rgb.shape == (48, 64, 3) and rgb.dtype == np.uint8
+    expected = np.round(_ramp16() / 257).astype(np.uint8)
+    np.testing.assert_array_equal(rgb[..., 0], expected)
+    assert (rgb == 255).mean() < 0.01  # clipping saturated 99.6% of these pixels
+
+
+@pytest.mark.parametrize("mode", ["I;16", "I"])
+def test_preprocess_scales_16bit_pil_images(tiny, mode):
+    values = _ramp16()
+    image = Image.fromarray(values if mode == "I;16" else values.astype(np.int32))
+    assert image.mode == mode
+    eight_bit = Image.fromarray(np.repeat(np.round(values / 257).astype(np.uint8)[..., None], 3, axis=-1))
+    prep = rsp_zoo.preprocess(tiny)
+    assert torch.equal(prep(image), prep(eight_bit))
+
+
+def test_embed_of_a_16bit_png_matches_its_8bit_version(tiny, tmp_path):
+    Image.fromarray(_ramp16()).save(tmp_path / "a16.png")
+    Image.fromarray(np.round(_ramp16() / 257).astype(np.uint8)).convert("RGB").save(tmp_path / "b8.png")
+    result = embed(tiny, [tmp_path], precision="fp32", progress=False)
+    np.testing.assert_allclose(result.array[0], result.array[1], atol=1e-6)
+
+
+def test_an_int32_image_beyond_16_bits_is_refused(tmp_path):
+    path = tmp_path / "wide.tif"
+    Image.fromarray(np.full((16, 16), 70000, np.int32)).save(path)
+    with pytest.raises(ValueError, match="is not 16-bit"):
+        read_image(path)
+
+
+# -- truncated videos -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def truncated_mp4(tmp_path_factory):
+    """An mp4 with its index first (as streaming encoders write it), cut at half its bytes."""
+    import av
+
+    folder = tmp_path_factory.mktemp("video")
+    whole = folder / "whole.mp4"
+    rng = np.random.default_rng(0)
+    with av.open(str(whole), "w", options={"movflags": "faststart"}) as container:
+        stream = container.add_stream("mpeg4", rate=25)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        for _ in range(60):
+            frame = av.VideoFrame.from_ndarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    cut = folder / "cut.mp4"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    return whole, cut
+
+
+def test_a_truncated_video_fails_by_default(tiny, truncated_mp4):
+    whole, cut = truncated_mp4
+    assert embed(tiny, [whole], precision="fp32", progress=False).array.shape[0] == 60
+    with pytest.raises(ValueError, match=r"cut.mp4.*truncated.*of the 60 frames.*--allow-partial"):
+        embed(tiny, [cut], precision="fp32", progress=False)
+
+
+def test_a_truncated_video_with_allow_partial_warns(tiny, truncated_mp4):
+    _, cut = truncated_mp4
+    with pytest.warns(video.PartialVideoWarning, match="of the 60 frames"):
+        result = embed(tiny, [cut], precision="fp32", allow_partial=True, progress=False)
+    assert 0 < result.array.shape[0] < 60
+
+
+def test_cli_reports_a_truncated_video_in_one_line(truncated_mp4, tmp_path):
+    _, cut = truncated_mp4
+    base = [sys.executable, "-m", "rsp_zoo", "embed", "vit_t16_skvideo", str(cut), "--random-init"]
+    base += ["--img-size", "32", "--no-progress", "--out"]
+    failed = subprocess.run([*base, str(tmp_path / "a.npy")], capture_output=True, text=True, timeout=300)
+    assert failed.returncode == 1 and not (tmp_path / "a.npy").exists()
+    assert failed.stderr.startswith("rsp-zoo: error: ") and "truncated" in failed.stderr
+    assert len(failed.stderr.strip().splitlines()) == 1
+    partial = subprocess.run(
+        [*base, str(tmp_path / "b.npy"), "--allow-partial"], capture_output=True, text=True, timeout=300
+    )
+    assert partial.returncode == 0, partial.stderr
+    assert "rsp-zoo: warning: " in partial.stderr and "truncated" in partial.stderr
+
+
+# -- empty batches ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "empty",
+    [torch.zeros(0, 3, 32, 32), torch.zeros(0, 32, 32, 3, dtype=torch.uint8), np.zeros((0, 32, 32, 3), np.uint8)],
+)
+def test_preprocess_of_an_empty_batch_is_a_value_error(tiny, empty):
+    with pytest.raises(ValueError, match="empty batch"):
+        rsp_zoo.preprocess(tiny)(empty)
+
+
+def test_features_of_an_empty_batch_is_a_value_error(tiny):
+    with pytest.raises(ValueError, match="empty batch"):
+        rsp_zoo.extract_features(tiny, torch.zeros(0, 3, 32, 32))
+
+
+def test_embed_of_no_inputs_is_a_value_error(tiny):
+    with pytest.raises(ValueError, match="no inputs given"):
+        embed(tiny, [], progress=False)
+
+
+# -- paths that are not files -----------------------------------------------------------------------
+
+
+def test_a_symlink_loop_is_named_as_such(tmp_path):
+    loop = tmp_path / "loop.png"
+    os.symlink(loop, loop)
+    with pytest.raises(FileNotFoundError, match="symlink loop"):
+        collect_inputs([loop])
+
+
+def test_a_broken_symlink_names_its_target(tmp_path):
+    link = tmp_path / "frame.png"
+    os.symlink(tmp_path / "gone.png", link)
+    with pytest.raises(FileNotFoundError, match="broken symlink.*gone.png"):
+        collect_inputs([link])
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs named pipes")
+def test_a_pipe_is_not_a_file(tmp_path):
+    pipe = tmp_path / "frames.png"
+    os.mkfifo(pipe)
+    with pytest.raises(ValueError, match="not a regular file or folder"):
+        collect_inputs([pipe])
+
+
+def test_cli_refuses_a_folder_as_the_output_file(tmp_path, capsys):
+    from rsp_zoo.cli import main
+
+    (tmp_path / "image.png").write_bytes(b"")
+    (tmp_path / "out.npy").mkdir()
+    assert main(["embed", "vit_t16_skvideo", str(tmp_path / "image.png"), "--out", str(tmp_path / "out.npy")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("rsp-zoo: error: ") and "is a folder" in err
