@@ -13,6 +13,7 @@ import torch
 from _common import sample_clip
 
 import rsp_zoo
+from rsp_zoo.fileio import read_image
 from rsp_zoo.video import read_frames
 
 
@@ -25,12 +26,10 @@ def main() -> None:
     model = rsp_zoo.load(args.model)  # a timm VisionTransformer in eval mode
     transform = rsp_zoo.preprocess(model)  # resize + centre crop + normalise, from model.pretrained_cfg
     if args.image:
-        from PIL import Image
-
-        image = np.asarray(Image.open(args.image).convert("RGB"))
+        image = read_image(args.image)  # (H, W, 3) uint8 RGB; 16-bit greyscale scaled, not clipped
     else:
         image = read_frames(sample_clip("bikes"), [0])[0]  # (H, W, 3) uint8
-    batch = transform(image)  # (1, 3, 224, 224) float
+    batch = transform(image)  # (1, 3, S, S) float, S the model's input size (112 for the default)
     with torch.inference_mode():
         features = rsp_zoo.extract_features(model, batch)
     cls = features.cls[0]  # (D,) the [CLS] embedding

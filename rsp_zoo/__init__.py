@@ -1,14 +1,50 @@
-"""rsp_zoo: pre-trained RSP encoders as timm ViTs, their preprocessing, and label propagation."""
+"""rsp_zoo: pre-trained RSP encoders as timm ViTs, their preprocessing, and label propagation.
 
-from . import hub
-from .errors import CheckpointError, ChecksumError, DatasetError, RspZooError, WeightsUnavailableError
-from .factory import load
-from .features import Features, extract_features
-from .preprocess import Preprocess, preprocess
-from .registry import list_models, model_info, resolve_name
+The public names are loaded on first use (PEP 562), so ``import rsp_zoo`` and the
+``rsp-zoo --help`` / ``list`` / ``info`` commands do not pay for importing torch and timm.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING, Any
+
 from .version import __version__
 
+if TYPE_CHECKING:
+    from . import hub
+    from .errors import CheckpointError, ChecksumError, DatasetError, RspZooError, WeightsUnavailableError
+    from .factory import load
+    from .features import Features, extract_features
+    from .preprocess import Preprocess, preprocess
+    from .registry import list_models, model_info, resolve_name
+
 DEFAULT_MODEL = "vit_t16_skvideo"
+
+# public name -> the submodule that defines it ("" for a submodule itself; the ones that were
+# imported eagerly before stay reachable as attributes after a bare `import rsp_zoo`)
+_LAZY = {
+    "hub": "",
+    "errors": "",
+    "factory": "",
+    "features": "",
+    "registry": "",
+    "CheckpointError": "errors",
+    "ChecksumError": "errors",
+    "DatasetError": "errors",
+    "RspZooError": "errors",
+    "WeightsUnavailableError": "errors",
+    "load": "factory",
+    "Features": "features",
+    "extract_features": "features",
+    "Preprocess": "preprocess",
+    "preprocess": "preprocess",
+    "list_models": "registry",
+    "model_info": "registry",
+    "resolve_name": "registry",
+}
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -28,3 +64,31 @@ __all__ = [
     "preprocess",
     "resolve_name",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = importlib.import_module(f".{module or name}", __name__)
+    if module:
+        value = getattr(value, name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """The package module. Importing a submodule binds it as a package attribute; the function
+    ``preprocess`` shares its module's name, and ``rsp_zoo.preprocess`` must stay the function."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "preprocess" and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

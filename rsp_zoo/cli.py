@@ -12,16 +12,12 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from collections.abc import Sequence
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
-if TYPE_CHECKING:  # the CLI imports torch, timm and numpy lazily, inside the commands
-    import numpy as np
-    from timm.models.vision_transformer import VisionTransformer
-
-from .cli_common import add_weights_options, device_name, format_table, positive_int
-from .eval.cli import add_eval_parser
+from .cli_common import format_table
+from .cli_encoder import add_embed_parser, add_export_parser
 
 PROG = "rsp-zoo"
 # Exceptions that describe a problem the user can fix; anything else is a bug and keeps its traceback.
@@ -47,6 +43,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 def _source_label(entry: dict[str, Any]) -> str:
     source = entry["source"]
+    if source.get("local_file"):
+        return "user file"
     if source["package_file"]:
         return "package"
     if source["hf_hub"]:
@@ -57,8 +55,40 @@ def _source_label(entry: dict[str, Any]) -> str:
     return "none yet"
 
 
+# timm's ViT sizes: width, depth (vit_<size>_patch<P>_<IMG>)
+_VIT_SIZES = {"tiny": (192, 12), "small": (384, 12), "base": (768, 12), "large": (1024, 24)}
+_VIT_COUNTED_KWARGS = {"img_size", "patch_size", "embed_dim", "depth", "mlp_ratio", "in_chans"}
+
+
+def _vit_param_count(architecture: str, model_kwargs: dict[str, Any]) -> int | None:
+    """Parameters of a headless timm ViT from its size and kwargs, without timm (None: not a plain ViT).
+
+    A block is norm1, qkv (with bias), proj, norm2 and the two MLP layers; around the blocks come
+    the patch projection, the [CLS] token, the learned position table ([CLS] included), the final norm.
+    """
+    import re
+
+    match = re.fullmatch(r"vit_(tiny|small|base|large)_patch(\d+)_(\d+)", architecture)
+    if match is None or not set(model_kwargs) <= _VIT_COUNTED_KWARGS:
+        return None
+    width, depth = _VIT_SIZES[match[1]]
+    kw = {"patch_size": int(match[2]), "img_size": int(match[3]), "embed_dim": width, "depth": depth, **model_kwargs}
+    dim, patch, img = kw["embed_dim"], kw["patch_size"], kw["img_size"]
+    height, width = (img, img) if isinstance(img, int) else img
+    hidden = int(dim * kw.get("mlp_ratio", 4.0))
+    attention = (dim * 3 * dim + 3 * dim) + (dim * dim + dim)  # qkv, proj
+    mlp = (dim * hidden + hidden) + (hidden * dim + dim)
+    block = 2 * dim + attention + 2 * dim + mlp  # with norm1, norm2
+    tokens = (height // patch) * (width // patch) + 1
+    patch_embed = kw.get("in_chans", 3) * patch * patch * dim + dim
+    return patch_embed + dim + tokens * dim + kw["depth"] * block + 2 * dim
+
+
 def _param_count(entry: dict[str, Any]) -> int:
-    """Parameters of the encoder, counted on the meta device (no memory, no weights)."""
+    """Parameters of the encoder: counted from the architecture, or by timm on the meta device (no weights)."""
+    count = _vit_param_count(entry["architecture"], entry["model_kwargs"])
+    if count is not None:
+        return count
     import timm
     import torch
 
@@ -80,12 +110,13 @@ def _cache_state(name: str) -> tuple[str | None, str]:
 
 
 def _model_row(name: str) -> dict[str, Any]:
-    from .registry import model_info
+    from .registry import is_user_model, model_info
 
     entry = model_info(name)
     path, state = _cache_state(name)
     return {
         "name": name,
+        "user": is_user_model(name),
         "architecture": entry["architecture"],
         "params": _param_count(entry),
         "cached": state == "cached",
@@ -106,20 +137,25 @@ def cmd_list(args: argparse.Namespace) -> int:
     for row in rows:
         row["params"] = f"{row['params'] / 1e6:.1f}M"
         row["cached"] = "yes" if row["cached"] else "no"
+        row["name"] += " (user)" if row["user"] else ""
     columns = ("name", "architecture", "params", "cached", "source")
     print(format_table(rows, columns, [c.upper() for c in columns]))
     return 0
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print a model's manifest entry with its cache path, state and the local file's sha256."""
+    """Print a model's manifest entry, its cache path, state and sha256, and its release (pinned, imported)."""
     from .hub import sha256_file
     from .registry import model_info
+    from .release_download import release_status
 
     entry = model_info(args.name)
     path, state = _cache_state(entry["name"])
     cache = {"state": state, "path": path, "sha256": sha256_file(path) if path else None}
     info = {**entry, "params": _param_count(entry), "cache": cache}
+    release = release_status(entry, imported=state == "cached")
+    if release is not None:
+        info["release"] = release
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -131,19 +167,33 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_download(args: argparse.Namespace) -> int:
-    """Fetch and verify a model's weights."""
+    """Fetch and verify a model's weights: the Hub copy, or the authors' release file, imported safely."""
     from . import hub
 
+    # stdout is the path alone (scripts read it); the release importer's notes go to stderr.
     print(hub.download(args.name, progress=not args.no_progress))
     return 0
 
 
-def cmd_import(args: argparse.Namespace) -> int:
-    """Convert the authors' release checkpoint into the zoo cache."""
-    from .convert import import_release
+def cmd_publish(args: argparse.Namespace) -> int:
+    """Write a model as a timm Hub folder (config.json, model.safetensors, README.md); --push uploads it."""
+    from .publish import publish, push
 
-    if not Path(args.file).is_file():
-        raise FileNotFoundError(f"release checkpoint {args.file!r} does not exist")
+    if args.push and not args.repo_id:
+        raise ValueError("--push needs --repo-id ORG/REPO (the Hub repo to upload to)")
+    folder = publish(args.name, args.out, repo_id=args.repo_id)
+    print(f"wrote {folder} (timm.create_model('hf-hub:{args.repo_id or 'ORG/REPO'}', pretrained=True) loads it)")
+    if args.push:
+        commit = push(folder, args.repo_id, private=args.private)
+        print(f"pushed to {args.repo_id} at commit {commit}; pin it in the manifest entry as")
+        print(json.dumps({"hf_hub": {"repo_id": args.repo_id, "filename": "model.safetensors", "revision": commit}}))
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Convert the authors' release checkpoint (or an encoder .safetensors) into the zoo cache."""
+    from .hub import import_release
+
     print(import_release(args.name, args.file))
     return 0
 
@@ -163,139 +213,23 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
-# embed / export
-
-
-def _load_model(args: argparse.Namespace) -> VisionTransformer:
-    """The model of ``args.name``, resized to ``--img-size`` when given (preprocessing follows)."""
-    import rsp_zoo
-
-    model = rsp_zoo.load(args.name, pretrained=args.pretrained, device=args.device)
-    if args.img_size:
-        patch = model.patch_embed.patch_size[0]
-        if args.img_size % patch:
-            raise ValueError(
-                f"--img-size {args.img_size} is not a multiple of the patch size {patch} (e.g. {patch * 4})"
-            )
-        # timm resamples the position table as eager inference would; the preprocessing reads input_size.
-        model.set_input_size(img_size=(args.img_size, args.img_size))
-        model.pretrained_cfg = {**model.pretrained_cfg, "input_size": (3, args.img_size, args.img_size)}
-    return model
-
-
-def cmd_embed(args: argparse.Namespace) -> int:
-    """Embed images / folders / videos and write .npy or .safetensors."""
-    from .embed import collect_inputs, embed, save_embeddings
-
-    out = Path(args.out)
-    if out.suffix.lower() not in (".npy", ".safetensors"):
-        raise ValueError(f"--out {args.out!r} must end in .npy or .safetensors")
-    inputs = collect_inputs(args.inputs)  # before loading the model: a typo fails fast
-    model = _load_model(args)
-    result = embed(
-        model,
-        inputs,
-        output=args.output,
-        batch_size=args.batch_size,
-        precision=args.precision,
-        backend=args.backend,
-        frame_step=args.frame_step,
-        max_frames=args.max_frames,
-        progress=not args.no_progress,
-    )
-    result.metadata["model"] = args.name
-    written = save_embeddings(result, out)
-    shape = "x".join(str(v) for v in result.array.shape)
-    print(
-        f"wrote {shape} {args.output} embeddings ({result.precision}, {result.backend}) "
-        f"of {len(inputs)} input(s) to {written[0]}"
-    )
-    for extra in written[1:]:
-        print(f"input order in {extra}")
-    return 0
-
-
-def _format_shape(shape: Sequence[int | str]) -> str:
-    return "[" + ", ".join(str(v) for v in shape) + "]"
-
-
-def cmd_export(args: argparse.Namespace) -> int:
-    """Export to ONNX and verify it in ONNX Runtime; exit 1 when the parity check fails."""
-    from .onnx_export import export_onnx
-
-    model = _load_model(args)
-    real = _real_frames(args.verify_input, model) if args.verify_input else None
-    report = export_onnx(
-        model,
-        args.onnx,
-        img_size=None,  # the model's input size (after --img-size)
-        dynamic_size=args.dynamic_size,
-        opset=args.opset,
-        fp16=args.fp16,
-        preprocess_in_graph=args.preprocess_in_graph,
-        verify=not args.no_verify,
-        real_frames=real,
-    )
-    dtype = "uint8" if report.preprocess_in_graph else "float32"
-    print(f"wrote {report.path} (opset {report.opset}, {'fp16' if report.fp16 else 'fp32'} weights)")
-    print(f"  input  {report.input_name}: {dtype} {_format_shape(report.input_shape)}")
-    for name, shape in report.output_shapes.items():
-        print(f"  output {name}: float32 {_format_shape(shape)}")
-    for note in report.notes:
-        print(f"  {note}")
-    if args.no_verify:
-        print("parity check skipped (--no-verify)")
-        return 0
-    for check in report.checks:
-        diffs = ", ".join(f"{k} {v:.2e}" for k, v in check.max_abs_diff.items())
-        print(
-            f"  onnxruntime vs PyTorch, {check.label:6s} batch {check.batch} {check.size[0]}x{check.size[1]}: {diffs}"
-        )
-    limit = f"{report.tolerance:.0e}" + (" x output scale" if report.fp16 else "")
-    verdict = "ok" if report.ok else "FAILED"
-    print(f"parity {verdict}: max abs diff {report.max_abs_diff:.2e} (limit {limit})")
-    return 0 if report.ok else 1
-
-
-def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
-    """Up to 7 frames of an image, folder or video, resized to the model's input size: uint8 (N, H, W, 3)."""
-    import numpy as np
-    from PIL import Image
-
-    from .embed import collect_inputs, iter_frames
-
-    height, width = model.patch_embed.img_size
-    frames = []
-    for _, frame in iter_frames(collect_inputs([path]), max_frames=7):
-        frames.append(np.asarray(Image.fromarray(frame).resize((width, height), Image.BILINEAR)))
-        if len(frames) == 7:
-            break
-    return np.stack(frames)
-
-
-# ----------------------------------------------------------------------------------------------
 # the parser
 
 
-def _add_model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
-    add_weights_options(parser)
-    parser.add_argument(
-        "--device", type=device_name, default=None, help="torch device, e.g. cpu or cuda (default: cpu)"
-    )
-    parser.add_argument(
-        "--img-size",
-        type=positive_int,
-        default=None,
-        help="input size (a multiple of the patch size; default the model's)",
-    )
+def _repo_id(text: str) -> str:
+    """argparse type of ``--repo-id``: ``ORG/REPO``."""
+    if text.count("/") != 1 or not all(text.split("/")):
+        raise argparse.ArgumentTypeError(f"expected ORG/REPO, got {text!r}")
+    return text
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``rsp-zoo`` argument parser with every subcommand."""
-    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
-    from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
-    from .runtime import INFERENCE_PRECISIONS as PRECISIONS
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``rsp-zoo`` argument parser.
+
+    Args:
+        command: build only this one of the torch-importing subcommands (``_HEAVY_COMMANDS``) in
+            full and list the others by name and help; None builds every subcommand.
+    """
     from .version import __version__
 
     parser = _Parser(prog=PROG, description="Pre-trained RSP encoders: list, fetch, verify, embed, export, evaluate.")
@@ -316,6 +250,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_download)
 
+    p = sub.add_parser("publish", help="write (and push) a timm Hub folder", description=cmd_publish.__doc__)
+    p.add_argument("name", metavar="NAME", help="a model name or alias")
+    p.add_argument("--out", required=True, metavar="DIR", help="the folder to write")
+    p.add_argument("--repo-id", metavar="ORG/REPO", type=_repo_id, help="the Hub repo (named in the model card)")
+    p.add_argument("--push", action="store_true", help="upload the folder to --repo-id (huggingface_hub's token)")
+    p.add_argument("--private", action="store_true", help="with --push: create the repo private")
+    p.set_defaults(func=cmd_publish)
+
     p = sub.add_parser("import", help="import the authors' release checkpoint", description=cmd_import.__doc__)
     p.add_argument("name", metavar="NAME", help="the registry model the checkpoint is (e.g. vit_s16_k400)")
     p.add_argument("file", metavar="FILE", help="the release .pth file")
@@ -326,80 +268,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser(
-        "embed",
-        help="embed images, folders and videos into .npy / .safetensors",
-        description="Embed images, folders of images and video files (every frame, or every --frame-step-th) "
-        "into one array in input order; the order is recorded in the file (safetensors metadata, or FILE.npy.json).",
-    )
-    _add_model_options(p)
-    p.add_argument("inputs", metavar="INPUT", nargs="+", help="image files, folders of images, video files")
-    p.add_argument("--out", required=True, help="output file: .npy or .safetensors")
-    p.add_argument(
-        "--output",
-        choices=OUTPUTS,
-        default="cls",
-        help="[CLS] vectors (default), patch tokens, or patch grid",
-    )
-    p.add_argument("--batch-size", type=positive_int, default=32, help="images per forward pass (default 32)")
-    p.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default="auto",
-        help="auto (default): bf16 autocast where the hardware has bf16 matrix units, else fp32; see docs/inference.md",
-    )
-    p.add_argument(
-        "--fp32", dest="precision", action="store_const", const="fp32", help="force float32 (same as --precision fp32)"
-    )
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="auto",
-        help=f"auto (default): ONNX Runtime for fp32 CPU jobs of {ONNX_MIN_IMAGES}+ images (faster), else PyTorch",
-    )
-    p.add_argument("--frame-step", type=positive_int, default=1, help="keep every n-th video frame (default 1)")
-    p.add_argument("--max-frames", type=positive_int, default=None, help="at most this many frames per video")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_embed)
-
-    p = sub.add_parser(
-        "export",
-        help="export to ONNX, verified in onnxruntime",
-        description="Export the encoder to ONNX (outputs `cls` and `patch_tokens`, dynamic batch) and check it in "
-        "ONNX Runtime against PyTorch on random and real images at batch 1 and 7; exits 1 when the max abs "
-        "difference exceeds 1e-4 (fp32).",
-    )
-    _add_model_options(p)
-    p.add_argument("--onnx", required=True, metavar="OUT", help="the .onnx file to write")
-    p.add_argument(
-        "--opset",
-        type=positive_int,
-        default=DEFAULT_OPSET,
-        help=f"ONNX opset (default {DEFAULT_OPSET}; --dynamic-size needs >= {MIN_DYNAMIC_SIZE_OPSET})",
-    )
-    p.add_argument(
-        "--dynamic-size", action="store_true", help="let height and width vary (multiples of the patch size)"
-    )
-    p.add_argument("--fp16", action="store_true", help="float16 weights and compute (float32 inputs/outputs)")
-    p.add_argument("--preprocess-in-graph", action="store_true", help="the graph takes uint8 (B, H, W, 3) RGB frames")
-    p.add_argument(
-        "--verify-input",
-        metavar="PATH",
-        help="image, folder or video for the real-image check (default: a sample clip)",
-    )
-    p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime parity check")
-    p.set_defaults(func=cmd_export)
-
-    add_eval_parser(sub)
+    for name, (help_text, add_parser) in _HEAVY_COMMANDS.items():
+        if command is None or command == name:
+            add_parser(sub, help_text)
+        else:
+            sub.add_parser(name, help=help_text, add_help=False)
     return parser
+
+
+def _add_eval_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
+    from .eval.cli import add_eval_parser
+
+    add_eval_parser(sub)  # words its own help
+
+
+def _add_data_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
+    from .eval.robot.cli import add_metaworld_davis_parser
+
+    p = sub.add_parser("data", help=help_text, description="Generate evaluation datasets.")
+    add_metaworld_davis_parser(p.add_subparsers(dest="data_command", metavar="DATASET", required=True))
+
+
+# Subcommands whose options come from modules that import torch: `rsp-zoo --help`, `list`, `info`
+# and the like build them as a name and a help line only, so they start without torch.
+_HEAVY_COMMANDS = {
+    "embed": ("embed images, folders and videos into .npy / .safetensors", add_embed_parser),
+    "export": ("export to ONNX, verified in onnxruntime", add_export_parser),
+    "eval": ("video label propagation benchmarks (DAVIS 2017, VIP, JHMDB)", _add_eval_parser),
+    "data": ("generate evaluation datasets", _add_data_parser),
+}
+
+
+def _chosen_command(argv: Sequence[str]) -> str:
+    """The subcommand word of a command line ("" when none): the first argument that is not an option."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
+def _show_warning(message: Warning | str, category: type[Warning], *_: Any, **__: Any) -> None:
+    print(f"{PROG}: warning: {message}", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 failed check or error, 2 usage error)."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_chosen_command(argv))
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return int(args.func(args) or 0)
     except BrokenPipeError:  # `rsp-zoo list | head`: the reader left, nothing is wrong
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keeps the interpreter's final flush quiet
         return 0

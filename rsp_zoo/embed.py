@@ -2,25 +2,30 @@
 
 ``rsp-zoo embed`` is a thin wrapper over :func:`embed` and :func:`save_embeddings`. Every row of
 the result is recorded as ``{"source": path, "frame": index or None}`` so the order survives
-the trip to disk: in a ``.safetensors`` file's metadata, or beside a ``.npy`` file in
-``FILE.npy.json``.
+the trip to disk: in a ``.safetensors`` file's metadata, or beside ``NAME.npy`` in
+``NAME.json``.
 
 The fastest accurate path is the default (docs/inference.md has the measurements):
 ``precision="auto"`` runs bfloat16 autocast where the hardware has bf16 matrix units (CUDA with
 bf16, x86 CPUs with AMX or AVX512-BF16) and float32 elsewhere; ``backend="auto"`` runs fp32 jobs
 of ``ONNX_MIN_IMAGES`` or more on a CPU in ONNX Runtime (exported and verified on the fly).
+Naming a backend settles the precision ``"auto"`` means: ONNX Runtime runs fp32, so
+``backend="onnxruntime"`` with ``precision="auto"`` is fp32 on any CPU; only an explicit
+``precision="bf16"`` with it is an error.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import importlib.util
 import json
+import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -28,11 +33,10 @@ from timm.models.vision_transformer import VisionTransformer
 
 from .errors import RspZooError
 from .features import extract_features
-from .fileio import atomic_write
+from .fileio import IMAGE_SUFFIXES, atomic_write, read_image
 from .runtime import autocast, inference_precision
 from .video import VIDEO_SUFFIXES
 
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif"})
 OUTPUTS = ("cls", "patch", "grid")
 BACKENDS = ("auto", "torch", "onnxruntime")
 ONNX_MIN_IMAGES = 64  # below this, the few seconds of ONNX export cost more than they save
@@ -68,8 +72,9 @@ def collect_inputs(paths: Iterable[str | Path]) -> list[InputFile]:
     """Expand the command-line inputs: files stay in order, a folder gives its images and videos sorted by name.
 
     Raises:
-        FileNotFoundError: for a path that does not exist.
-        ValueError: for a file that is neither an image nor a video, or a folder with neither.
+        FileNotFoundError: for a path that does not exist (a dangling or looping symlink is named as such).
+        ValueError: for a file that is neither an image nor a video, a folder with neither, or
+            something that is not a regular file (a device, a pipe).
     """
     found: list[InputFile] = []
     for raw in paths:
@@ -85,10 +90,24 @@ def collect_inputs(paths: Iterable[str | Path]) -> list[InputFile]:
                 raise ValueError(f"{str(path)!r} is neither an image nor a video ({_known_suffixes()})")
             found.append(InputFile(path, kind))
         else:
-            raise FileNotFoundError(f"input {str(path)!r} does not exist")
+            _not_a_file(path)
     if not found:
         raise ValueError("no inputs given: pass image files, folders of images, or video files")
     return found
+
+
+def _not_a_file(path: Path) -> NoReturn:
+    """Raise the error that says what ``path`` is, when it is neither a file nor a folder."""
+    try:
+        os.stat(path)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise FileNotFoundError(f"input {str(path)!r} is a symlink loop; point it at a file or folder") from None
+        if path.is_symlink():
+            target = os.readlink(path)
+            raise FileNotFoundError(f"input {str(path)!r} is a broken symlink: {target!r} does not exist") from None
+        raise FileNotFoundError(f"input {str(path)!r} does not exist") from None
+    raise ValueError(f"input {str(path)!r} is not a regular file or folder (a device, pipe or socket)")
 
 
 def _kind(path: Path) -> str | None:
@@ -100,19 +119,8 @@ def _known_suffixes() -> str:
     return f"images: {' '.join(sorted(IMAGE_SUFFIXES))}; videos: {' '.join(sorted(VIDEO_SUFFIXES))}"
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """An image file as an (H, W, 3) uint8 RGB array; ValueError naming the file if unreadable."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"))
-    except (UnidentifiedImageError, OSError) as err:
-        raise ValueError(f"cannot read image {str(path)!r}: {err}") from err
-
-
 def count_frames(inputs: Sequence[InputFile], *, frame_step: int = 1, max_frames: int | None = None) -> int:
-    """How many rows :func:`iter_frames` will yield (from the video headers; for the progress bar)."""
+    """How many rows :func:`iter_input_frames` will yield (from the video headers; for the progress bar)."""
     from .video import probe
 
     total = 0
@@ -125,8 +133,8 @@ def count_frames(inputs: Sequence[InputFile], *, frame_step: int = 1, max_frames
     return total
 
 
-def iter_frames(
-    inputs: Sequence[InputFile], *, frame_step: int = 1, max_frames: int | None = None
+def iter_input_frames(
+    inputs: Sequence[InputFile], *, frame_step: int = 1, max_frames: int | None = None, allow_partial: bool = False
 ) -> Iterator[tuple[dict[str, Any], np.ndarray]]:
     """Yield ``(record, (H, W, 3) uint8 frame)`` for every image and every ``frame_step``-th video frame.
 
@@ -134,6 +142,7 @@ def iter_frames(
         inputs: from :func:`collect_inputs`.
         frame_step: keep every n-th frame of each video.
         max_frames: at most this many frames per video.
+        allow_partial: keep the frames of a truncated video, with a warning (default: an error).
     """
     from . import video
 
@@ -141,34 +150,41 @@ def iter_frames(
         if item.kind == "image":
             yield {"source": str(item.path), "frame": None}, read_image(item.path)
             continue
-        for i, frame in enumerate(video.iter_frames(item.path, step=frame_step, max_frames=max_frames)):
+        decoded = video.iter_frames(item.path, step=frame_step, max_frames=max_frames, allow_partial=allow_partial)
+        for i, frame in enumerate(decoded):
             yield {"source": str(item.path), "frame": i * frame_step}, frame
 
 
-def resolve_backend(backend: str, precision: str, device: torch.device, num_images: int | None) -> str:
-    """The engine ``"auto"`` picks: ONNX Runtime for fp32 work of at least ``ONNX_MIN_IMAGES`` on a CPU.
+def resolve_engine(backend: str, precision: str, device: torch.device, num_images: int | None) -> tuple[str, str]:
+    """The ``(backend, precision)`` a job runs with.
 
-    On a CPU without bf16 units ONNX Runtime runs the fp32 encoder 2.5-3.5x faster than eager
-    PyTorch (docs/inference.md); exporting costs a few seconds, so small jobs stay in PyTorch.
+    A named backend settles what ``precision="auto"`` means: ONNX Runtime runs fp32 on the CPU, so
+    there ``"auto"`` is fp32 and only an explicit ``"bf16"`` is a clash. With ``backend="auto"`` the
+    precision is resolved for the device (:func:`rsp_zoo.runtime.inference_precision`), and fp32 work
+    of at least ``ONNX_MIN_IMAGES`` on a CPU goes to ONNX Runtime: on a CPU without bf16 units it
+    runs the fp32 encoder 2.5-3.5x faster than eager PyTorch (docs/inference.md), and exporting
+    costs a few seconds, so small jobs stay in PyTorch.
 
     Args:
         backend: ``"auto"``, ``"torch"`` or ``"onnxruntime"``.
-        precision: the resolved precision (``"fp32"`` or ``"bf16"``).
+        precision: ``"auto"``, ``"fp32"`` or ``"bf16"``.
         device: where the model is.
         num_images: how many images the job has (None: unknown, stays in PyTorch).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    resolved = inference_precision(precision, device)  # also rejects an unknown precision
     if backend == "onnxruntime":
-        if device.type != "cpu" or precision != "fp32":
-            raise ValueError(
-                f"the onnxruntime backend runs fp32 on the CPU; got {precision} on {device} (use --backend torch)"
-            )
-        return backend
+        if device.type != "cpu":
+            raise ValueError(f"the onnxruntime backend runs on the CPU, the model is on {device}; use --backend torch")
+        if precision == "bf16":
+            raise ValueError("the onnxruntime backend runs fp32, not bf16: drop --precision or use --backend torch")
+        return backend, "fp32"
     if backend == "torch":
-        return backend
-    usable = device.type == "cpu" and precision == "fp32" and importlib.util.find_spec("onnxruntime") is not None
-    return "onnxruntime" if usable and num_images is not None and num_images >= ONNX_MIN_IMAGES else "torch"
+        return backend, resolved
+    usable = device.type == "cpu" and resolved == "fp32" and importlib.util.find_spec("onnxruntime") is not None
+    many = num_images is not None and num_images >= ONNX_MIN_IMAGES
+    return ("onnxruntime" if usable and many else "torch"), resolved
 
 
 Runner = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -224,6 +240,7 @@ def embed(
     backend: str = "auto",
     frame_step: int = 1,
     max_frames: int | None = None,
+    allow_partial: bool = False,
     progress: bool = True,
 ) -> Embeddings:
     """Embed images and video frames with ``model``, batched, in input order.
@@ -234,10 +251,11 @@ def embed(
         output: ``"cls"`` ([CLS] vectors), ``"patch"`` (patch tokens, flattened) or ``"grid"``
             (patch tokens on the patch grid).
         batch_size: images per forward pass.
-        precision: ``"auto"``, ``"fp32"`` or ``"bf16"`` (see :func:`rsp_zoo.runtime.inference_precision`).
-        backend: ``"auto"``, ``"torch"`` or ``"onnxruntime"`` (see :func:`resolve_backend`).
+        precision: ``"auto"``, ``"fp32"`` or ``"bf16"``; backend: ``"auto"``, ``"torch"`` or
+            ``"onnxruntime"``. ``"auto"`` picks the fastest accurate pair (see :func:`resolve_engine`).
         frame_step: keep every n-th frame of each video.
         max_frames: at most this many frames per video.
+        allow_partial: embed what a truncated video holds, with a warning, instead of failing.
         progress: show a tqdm progress bar on stderr.
 
     Raises:
@@ -253,13 +271,15 @@ def embed(
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
     if frame_step < 1 or (max_frames is not None and max_frames < 1):
         raise ValueError(f"frame_step must be >= 1 and max_frames >= 1 or None, got {frame_step} and {max_frames}")
+    if not inputs:
+        raise ValueError("no inputs given: pass image files, folders of images, or video files")
     files = list(inputs) if all(isinstance(i, InputFile) for i in inputs) else collect_inputs(inputs)  # type: ignore[arg-type]
     device = next(model.parameters()).device
-    precision = inference_precision(precision, device)
     total = count_frames(files, frame_step=frame_step, max_frames=max_frames)
-    backend = resolve_backend(backend, precision, device, total)
+    backend, precision = resolve_engine(backend, precision, device, total)
     transform = make_preprocess(model)
 
+    frames = iter_input_frames(files, frame_step=frame_step, max_frames=max_frames, allow_partial=allow_partial)
     rows: list[np.ndarray] = []
     records: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="rsp_zoo_embed_") as scratch:
@@ -267,7 +287,7 @@ def embed(
             _onnx_runner(model, Path(scratch)) if backend == "onnxruntime" else _torch_runner(model, precision, device)
         )
         with tqdm(total=total, unit="img", desc="embed", disable=not progress) as bar:
-            for batch in _batched(iter_frames(files, frame_step=frame_step, max_frames=max_frames), batch_size):
+            for batch in _batched(frames, batch_size):
                 cls, grid = run(transform([frame for _, frame in batch]))
                 out = cls if output == "cls" else grid if output == "grid" else grid.flatten(1, 2)
                 rows.append(out.cpu().numpy())
@@ -294,8 +314,13 @@ def _header(result: Embeddings) -> dict[str, Any]:
     }
 
 
+def _sidecar(path: Path) -> Path:
+    """The JSON header beside a ``.npy`` file: ``embeddings.npy`` -> ``embeddings.json``."""
+    return path.with_suffix(".json")
+
+
 def save_embeddings(result: Embeddings, path: str | Path) -> list[Path]:
-    """Write ``result`` as ``.npy`` (+ ``FILE.npy.json`` with the input order) or ``.safetensors``.
+    """Write ``result`` as ``.npy`` (+ ``NAME.json`` with the header and input order) or ``.safetensors``.
 
     Returns the files written. Raises ValueError for another suffix.
     """
@@ -305,7 +330,7 @@ def save_embeddings(result: Embeddings, path: str | Path) -> list[Path]:
         raise ValueError(f"output file {str(path)!r} must end in .npy or .safetensors")
     header = _header(result)
     if suffix == ".npy":
-        sidecar = path.with_name(path.name + ".json")
+        sidecar = _sidecar(path)
         atomic_write(path, functools.partial(np.save, arr=result.array))
         atomic_write(sidecar, json.dumps(header, indent=1) + "\n")
         return [path, sidecar]
@@ -321,7 +346,7 @@ def load_embeddings(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     """Read what :func:`save_embeddings` wrote: (array, header with ``inputs``, ``output``, ...)."""
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        return np.load(path), json.loads(path.with_name(path.name + ".json").read_text())
+        return np.load(path, allow_pickle=False), json.loads(_sidecar(path).read_text())
     from safetensors import safe_open
 
     with safe_open(str(path), framework="np") as handle:

@@ -1,4 +1,4 @@
-"""The one feature function downstream code needs: [CLS], a patch-token grid, chosen layers."""
+"""Encoder features for downstream code: [CLS], a patch-token grid, chosen layers."""
 
 from __future__ import annotations
 
@@ -31,6 +31,8 @@ def _check_images(model: VisionTransformer, images: torch.Tensor) -> tuple[int, 
         raise ValueError(f"expected a tensor batch (use rsp_zoo.preprocess(model)), got {type(images).__name__}")
     if images.ndim != 4 or images.shape[1] != 3:
         raise ValueError(f"expected a (B, 3, H, W) batch with 3 (RGB) channels, got shape {tuple(images.shape)}")
+    if images.shape[0] == 0:
+        raise ValueError(f"got an empty batch (shape {tuple(images.shape)}): pass at least one image")
     if not images.is_floating_point():
         raise ValueError(f"expected a normalised float batch, got dtype {images.dtype} (use rsp_zoo.preprocess(model))")
     height, width = images.shape[-2:]

@@ -13,13 +13,17 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:  # NumPy and PIL are imported by the image functions: the writer serves torch-free commands
+    import numpy as np
+    import PIL.Image
 
 Writer = Callable[[IO[bytes]], Any]
 # Image files the zoo reads (``embed`` inputs, benchmark frames).
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif"})
+# PIL modes of 16-bit greyscale (a 16-bit PNG opens as I;16 or, in older Pillow, as 32-bit I).
+SIXTEEN_BIT_MODES = frozenset({"I;16", "I;16L", "I;16B", "I;16N", "I"})
 
 
 def _umask() -> int:
@@ -73,12 +77,44 @@ def atomic_write(path: str | os.PathLike[str], content: bytes | str | Writer) ->
     return path
 
 
+def pil_to_rgb(image: PIL.Image.Image) -> PIL.Image.Image:
+    """An 8-bit RGB copy of a PIL image; 16-bit greyscale is scaled to 0-255, not clipped.
+
+    ``Image.convert("RGB")`` clips 16-bit values (modes ``I;16*``, and ``I`` as 16-bit PNGs may
+    open) at 255, which saturates almost every pixel; they are rescaled here (65535 -> 255).
+
+    Raises:
+        ValueError: for a 32-bit ``I`` image with values outside 0-65535, or a float (``F``) image,
+            whose range is unknown.
+    """
+    import numpy as np
+    from PIL import Image
+
+    if image.mode == "RGB":
+        return image
+    if image.mode in SIXTEEN_BIT_MODES:
+        values = np.asarray(image).astype(np.int64)
+        if values.size and (values.min() < 0 or values.max() > 65535):
+            raise ValueError(
+                f"a mode {image.mode!r} image with values in [{values.min()}, {values.max()}] is not 16-bit: "
+                "scale it to 0-255 yourself and pass an RGB image"
+            )
+        grey = ((values + 128) // 257).astype(np.uint8)  # round(v * 255 / 65535)
+        return Image.fromarray(np.repeat(grey[..., None], 3, axis=-1))
+    if image.mode == "F":
+        raise ValueError("a float (mode 'F') image has no known range: scale it to 0-255 and pass an RGB image")
+    return image.convert("RGB")
+
+
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """An image file as an (H, W, 3) uint8 RGB array; ValueError naming the file if it cannot be decoded."""
+    """An image file as an (H, W, 3) uint8 RGB array (see :func:`pil_to_rgb`); ValueError naming a bad file."""
+    import numpy as np
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"))
+            return np.asarray(pil_to_rgb(image))
     except (UnidentifiedImageError, OSError) as err:
         raise ValueError(f"cannot read image {str(path)!r}: {err}; replace or re-extract this file") from err
+    except ValueError as err:
+        raise ValueError(f"image {str(path)!r}: {err}") from err

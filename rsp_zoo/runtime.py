@@ -43,13 +43,14 @@ def inference_precision(precision: str, device: torch.device) -> str:
 
 
 def training_precision(precision: str, device: torch.device) -> str:
-    """``auto``: bf16 on a GPU that supports it, else fp16 on GPU; fp32 on CPU (bf16 is opt-in there)."""
+    """``auto``: bf16 on a GPU that supports it, else fp16 on GPU; on CPU bf16 with bf16 matrix units, else fp32."""
     if precision not in TRAINING_PRECISIONS:
         raise ValueError(f"--precision must be one of {', '.join(TRAINING_PRECISIONS)}; got {precision!r}")
     if precision == "auto":
         if device.type == "cuda":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-        return "fp32"
+        # Emulated bf16 (AVX2 only) is several times slower than fp32: never picked there.
+        return "bf16" if device.type == "cpu" and cpu_has_native_bf16() else "fp32"
     if precision == "fp16" and device.type != "cuda":
         raise ValueError("--precision fp16 needs a GPU (it uses a grad scaler); use bf16 or fp32 on CPU")
     return precision

@@ -7,6 +7,7 @@ frames of a long video costs two short decodes, not the whole file.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
@@ -14,10 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-# File suffixes read as video, the one list: `rsp-zoo embed` inputs and the trainer's video index.
+# File suffixes read as video (`rsp-zoo embed` inputs, the trainer's video index).
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 # Decoding forward is cheaper than a seek (which restarts at a keyframe) for short gaps.
 _SEEK_MIN_GAP = 24
+
+
+class PartialVideoWarning(UserWarning):
+    """A video ended before the frame count its header lists, and partial videos were allowed."""
 
 
 @dataclass(frozen=True)
@@ -152,24 +157,31 @@ def read_frames(path: str | Path, indices: Sequence[int]) -> np.ndarray:
     return np.stack([found[int(i)] for i in indices])
 
 
-def iter_frames(path: str | Path, *, step: int = 1, max_frames: int | None = None) -> Iterator[np.ndarray]:
+def iter_frames(
+    path: str | Path, *, step: int = 1, max_frames: int | None = None, allow_partial: bool = False
+) -> Iterator[np.ndarray]:
     """Yield every ``step``-th frame of a video as an (H, W, 3) uint8 RGB array, up to ``max_frames``.
 
+    A file cut short (an interrupted download or copy) still opens when its index comes first, and
+    the decoder then simply stops early; so when the stream ends before the frame count its
+    header states, that is an error (``allow_partial=True``: a :class:`PartialVideoWarning`).
+
     Raises:
-        ValueError: naming the file, for a bad ``step``/``max_frames``, or a video that cannot be
-            opened or yields no frames.
+        ValueError: naming the file, for a bad ``step``/``max_frames``, a video that cannot be
+            opened, yields no frames, fails to decode, or ends before its header's frame count.
     """
     if step < 1:
         raise ValueError(f"iter_frames: step must be >= 1, got {step}")
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"iter_frames: max_frames must be >= 1 or None, got {max_frames}")
     container = _open(path)
-    yielded = 0
+    yielded = decoded = 0
     try:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        for i, frame in enumerate(container.decode(stream)):
-            if i % step:
+        expected = int(stream.frames or 0)  # 0: the container states no count (webm, some mkv)
+        for decoded, frame in enumerate(container.decode(stream), start=1):
+            if (decoded - 1) % step:
                 continue
             yield frame.to_ndarray(format="rgb24")
             yielded += 1
@@ -183,6 +195,11 @@ def iter_frames(path: str | Path, *, step: int = 1, max_frames: int | None = Non
         container.close()
     if yielded == 0:
         raise ValueError(f"video {str(path)!r} yielded no frames")
+    if decoded < expected:
+        message = f"video {str(path)!r} is truncated: it ends after {decoded} of the {expected} frames its header lists"
+        if not allow_partial:
+            raise ValueError(f"{message}; re-download or re-encode it, or allow the partial video (--allow-partial)")
+        warnings.warn(f"{message}; using the {decoded} decoded frames", PartialVideoWarning, stacklevel=2)
 
 
 def sample_clips() -> list[Path]:

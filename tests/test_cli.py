@@ -138,3 +138,100 @@ def test_verify_reports_a_missing_model_as_a_failed_check(capsys):
     assert main(["verify", "vit_s16_k400", "--json"]) == 1
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] is False and report["checks"][0]["check"] == "weights"
+
+
+_NO_TORCH_PROBE = """
+import sys
+import rsp_zoo.cli
+try:
+    status = rsp_zoo.cli.main(sys.argv[1:])
+except SystemExit as stop:  # --help and --version exit through argparse
+    status = stop.code
+heavy = sorted(m for m in ("torch", "timm", "torchvision", "numpy") if m in sys.modules)
+assert status == 0, status
+assert not heavy, f"imported {heavy}"
+"""
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--help"],
+        ["--version"],
+        ["list"],
+        ["list", "--json"],
+        ["info", "vit_s16_k400"],
+    ],
+)
+def test_light_commands_do_not_import_torch(argv):
+    result = subprocess.run([sys.executable, "-c", _NO_TORCH_PROBE, *argv], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
+def test_heavy_subcommands_are_listed_without_being_built(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("embed", "export", "eval", "data"):
+        assert f"    {command} " in out, out
+    full = build_parser()._subparsers._group_actions[0].choices  # noqa: SLF001
+    light = build_parser("list")._subparsers._group_actions[0].choices  # noqa: SLF001
+    assert set(full) == set(light)
+    assert light["embed"]._actions == [] and len(full["embed"]._actions) > 5  # noqa: SLF001
+
+
+@pytest.mark.parametrize(
+    ("architecture", "kwargs"),
+    [
+        ("vit_tiny_patch16_224", {"img_size": 112, "depth": 6}),
+        ("vit_small_patch16_224", {}),
+        ("vit_base_patch16_224", {"img_size": (96, 160)}),
+        ("vit_small_patch16_224", {"embed_dim": 240, "mlp_ratio": 3.0, "patch_size": 8, "in_chans": 1}),
+    ],
+)
+def test_param_count_without_timm_matches_timm(architecture, kwargs):
+    import timm
+    import torch
+
+    from rsp_zoo.cli import _param_count, _vit_param_count
+
+    with torch.device("meta"):
+        model = timm.create_model(architecture, pretrained=False, num_classes=0, **kwargs)
+    assert _vit_param_count(architecture, kwargs) == sum(p.numel() for p in model.parameters())
+    # Anything the formula does not model goes to timm.
+    assert _vit_param_count(architecture, {**kwargs, "reg_tokens": 4}) is None
+    entry = {"architecture": architecture, "model_kwargs": {**kwargs, "class_token": False, "global_pool": "avg"}}
+    with torch.device("meta"):
+        plain = timm.create_model(architecture, pretrained=False, num_classes=0, **entry["model_kwargs"])
+    assert _param_count(entry) == sum(p.numel() for p in plain.parameters())
+
+
+def test_every_registry_model_param_count_matches_timm():
+    import timm
+    import torch
+
+    from rsp_zoo.cli import _vit_param_count
+
+    for name in rsp_zoo.list_models():
+        entry = rsp_zoo.model_info(name)
+        with torch.device("meta"):
+            model = timm.create_model(entry["architecture"], pretrained=False, num_classes=0, **entry["model_kwargs"])
+        assert _vit_param_count(entry["architecture"], entry["model_kwargs"]) == sum(
+            p.numel() for p in model.parameters()
+        ), name
+
+
+def test_import_rsp_zoo_is_lazy_and_keeps_its_names():
+    probe = (
+        "import sys, rsp_zoo\n"
+        "assert 'torch' not in sys.modules and 'timm' not in sys.modules, 'import rsp_zoo imported torch'\n"
+        "assert set(rsp_zoo.__all__) <= set(dir(rsp_zoo))\n"
+        "import rsp_zoo.preprocess\n"  # binding the submodule must not shadow the function
+        "assert callable(rsp_zoo.preprocess) and rsp_zoo.preprocess.__name__ == 'preprocess'\n"
+        "assert all(getattr(rsp_zoo, name) is not None for name in rsp_zoo.__all__)\n"
+        "from rsp_zoo import load, Features, ChecksumError\n"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    with pytest.raises(AttributeError, match="no attribute 'lod'"):
+        rsp_zoo.lod  # noqa: B018

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _tiny_model import tiny_vit32
 from PIL import Image
 
 import rsp_zoo
@@ -15,7 +16,7 @@ from rsp_zoo.embed import (
     collect_inputs,
     embed,
     load_embeddings,
-    resolve_backend,
+    resolve_engine,
     save_embeddings,
 )
 from rsp_zoo.runtime import inference_precision as resolve_precision
@@ -24,11 +25,7 @@ from rsp_zoo.video import read_frames
 
 @pytest.fixture(scope="module")
 def tiny():
-    torch.manual_seed(0)
-    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
-    model.set_input_size(img_size=(32, 32))
-    model.pretrained_cfg = {**model.pretrained_cfg, "input_size": (3, 32, 32)}
-    return model
+    return tiny_vit32()
 
 
 @pytest.fixture
@@ -100,25 +97,47 @@ def test_resolve_precision(monkeypatch):
         resolve_precision("fp8", cpu)
 
 
-def test_onnxruntime_backend_matches_pytorch(tiny, image_folder):
+@pytest.fixture(params=[True, False], ids=["native-bf16-cpu", "fp32-only-cpu"])
+def bf16_cpu(request, monkeypatch) -> bool:
+    """Run the test as on a CPU with bf16 units (AMX / AVX512-BF16) and as on one without."""
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: request.param)
+    return request.param
+
+
+def test_onnxruntime_backend_matches_pytorch(tiny, image_folder, bf16_cpu):
     eager = embed(tiny, [image_folder], output="grid", backend="torch", precision="fp32", progress=False)
+    # precision "auto" with a named ONNX backend means fp32 on either CPU: no error.
     onnx = embed(tiny, [image_folder], output="grid", backend="onnxruntime", batch_size=2, progress=False)
-    assert (eager.backend, onnx.backend) == ("torch", "onnxruntime")
+    assert (eager.backend, onnx.backend, onnx.precision) == ("torch", "onnxruntime", "fp32")
     np.testing.assert_allclose(onnx.array, eager.array, atol=1e-4)
     assert onnx.records == eager.records
 
 
-def test_resolve_backend():
+def test_auto_precision_follows_the_cpu(tiny, image_folder, bf16_cpu):
+    result = embed(tiny, [image_folder], backend="torch", progress=False)
+    assert result.precision == ("bf16" if bf16_cpu else "fp32")
+
+
+def test_resolve_engine(bf16_cpu):
     cpu = torch.device("cpu")
     many = embed_module.ONNX_MIN_IMAGES
-    assert resolve_backend("auto", "fp32", cpu, many) == "onnxruntime"
-    assert resolve_backend("auto", "fp32", cpu, many - 1) == "torch"  # export would cost more than it saves
-    assert resolve_backend("auto", "bf16", cpu, many) == "torch"
-    assert resolve_backend("torch", "fp32", cpu, many) == "torch"
-    with pytest.raises(ValueError, match="runs fp32 on the CPU"):
-        resolve_backend("onnxruntime", "bf16", cpu, many)
+    auto = "bf16" if bf16_cpu else "fp32"
+    # auto/auto: bf16 in PyTorch where the CPU has bf16 units, else fp32 in ONNX Runtime for big jobs.
+    assert resolve_engine("auto", "auto", cpu, many) == (("torch", "bf16") if bf16_cpu else ("onnxruntime", "fp32"))
+    assert resolve_engine("auto", "auto", cpu, many - 1) == ("torch", auto)  # export would cost more than it saves
+    assert resolve_engine("auto", "fp32", cpu, many) == ("onnxruntime", "fp32")
+    assert resolve_engine("auto", "bf16", cpu, many) == ("torch", "bf16")
+    assert resolve_engine("torch", "auto", cpu, many) == ("torch", auto)
+    assert resolve_engine("onnxruntime", "auto", cpu, 1) == ("onnxruntime", "fp32")
+    assert resolve_engine("onnxruntime", "fp32", cpu, None) == ("onnxruntime", "fp32")
+    with pytest.raises(ValueError, match="runs fp32, not bf16"):
+        resolve_engine("onnxruntime", "bf16", cpu, many)
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        resolve_engine("onnxruntime", "auto", torch.device("meta"), many)
     with pytest.raises(ValueError, match="backend must be one of"):
-        resolve_backend("tensorrt", "fp32", cpu, many)
+        resolve_engine("tensorrt", "fp32", cpu, many)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_engine("onnxruntime", "fp8", cpu, many)
 
 
 @pytest.mark.parametrize("suffix", [".npy", ".safetensors"])
@@ -128,6 +147,8 @@ def test_save_and_load_round_trip(tmp_path, suffix):
     result = Embeddings(array, records, "cls", "fp32", metadata={"model": "vit_t16_skvideo"})
     written = save_embeddings(result, tmp_path / f"sub/emb{suffix}")
     assert written[0].is_file() and len(written) == (2 if suffix == ".npy" else 1)
+    if suffix == ".npy":  # emb.npy's header is emb.json, not emb.npy.json
+        assert written[1] == tmp_path / "sub/emb.json"
     loaded, header = load_embeddings(written[0])
     np.testing.assert_array_equal(loaded, array)
     assert header["inputs"] == records and header["model"] == "vit_t16_skvideo" and header["shape"] == [3, 8]

@@ -66,6 +66,15 @@ def test_demo_main_job(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["frames"] == 3 and 0.0 <= summary["J_mean"] <= 1.0
     assert np.load(tmp_path / "embeddings.npy").shape == (3, 192)
-    header = json.loads((tmp_path / "embeddings.npy.json").read_text())
+    header = json.loads((tmp_path / "embeddings.json").read_text())
     assert [r["frame"] for r in header["inputs"]] == [0, 4, 8]
     assert (tmp_path / "overlay.png").is_file()
+
+
+def test_readme_first_snippet_runs_and_prints_the_shapes_it_states():
+    readme = (ROOT / "README.md").read_text()
+    snippet = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    result = subprocess.run([sys.executable, "-c", snippet], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    stated = [line.split("# ", 1)[1].split(":", 1)[0] for line in snippet.splitlines() if line.startswith("print(")]
+    assert result.stdout.split("\n")[:2] == [s.replace("(", "torch.Size([").replace(")", "])") for s in stated]

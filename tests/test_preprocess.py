@@ -56,6 +56,11 @@ def test_pil_and_uint8_arrays_are_exactly_timm_create_transform(model, frames):
     assert torch.equal(prep([image, frames[1]]), video[:2])
 
 
+def grey_levels(batch: torch.Tensor, reference: torch.Tensor, std: tuple[float, ...]) -> torch.Tensor:
+    """|batch - reference| in 0-255 grey levels (both normalised with ``std``)."""
+    return (batch - reference).abs() * torch.as_tensor(std).view(1, 3, 1, 1) * 255
+
+
 @pytest.mark.parametrize("interpolation", ["bicubic", "bilinear"])
 @pytest.mark.parametrize("layout", ["chw", "hwc", "bchw", "thwc"])
 def test_tensors_in_any_layout_match_the_pil_pipeline(frames, layout, interpolation, tmp_path, monkeypatch):
@@ -72,18 +77,19 @@ def test_tensors_in_any_layout_match_the_pil_pipeline(frames, layout, interpolat
     out = prep(inputs)
     reference = prep(frames[: out.shape[0]])
     assert out.shape == reference.shape and out.dtype == torch.float32
-    # uint8 tensors are resampled with PIL's own filter and 8-bit rounding: the same numbers.
-    assert torch.equal(out, reference)
-    # Float tensors skip the 8-bit rounding between the two passes: within about one grey level.
-    grey_levels = (prep(inputs.float() / 255) - reference).abs() * 0.229 * 255
-    assert grey_levels.max() < 1.5
+    # uint8 and [0, 1] float tensors are one path; torch's antialiased filter is within a few grey levels of PIL's.
+    assert torch.allclose(prep(inputs.float() / 255), out, atol=1e-5)
+    diff = grey_levels(out, reference, prep.normalize.std)
+    assert diff.mean() < 0.5 and diff.max() < 6
 
 
 @pytest.mark.parametrize("shape", [(20, 24), (37, 91), (300, 200)])
-def test_tensor_resampling_matches_pil_when_upsampling_and_downsampling(model, shape):
+def test_tensor_resampling_is_close_to_pil_when_upsampling_and_downsampling(model, shape):
     image = np.random.default_rng(0).integers(0, 256, (*shape, 3), dtype=np.uint8)  # noise: the worst case
-    prep = rsp_zoo.preprocess(model)
-    assert torch.equal(prep(torch.from_numpy(image)), prep(image))
+    prep = rsp_zoo.preprocess(model)  # bilinear
+    diff = grey_levels(prep(torch.from_numpy(image)), prep(image), prep.normalize.std)
+    # Without antialiasing, downsampling noise is off by ~60 grey levels on average.
+    assert diff.mean() < 0.5 and diff.max() < 1.5
 
 
 def test_input_range_is_explicit_never_guessed(model, frames):
@@ -126,6 +132,7 @@ def test_no_resize_keeps_the_size_and_normalises(model):
         (torch.full((3, 32, 32), float("inf")), "NaN or infinite"),
         (np.zeros((8, 40, 3), np.uint8), "smaller than one 16x16 patch"),
         (Image.new("L", (32, 32)), "convert\\('RGB'\\)"),
+        (Image.new("F", (32, 32)), "no known range"),
         ("image.png", "cannot preprocess a str"),
         ([], "empty"),
     ],

@@ -1,0 +1,221 @@
+"""The ``rsp-zoo`` subcommands that run the encoder: ``embed`` and ``export``.
+
+Their parsers take option choices from modules that import torch, so :mod:`rsp_zoo.cli` builds
+them only when one of them is the command; this module itself imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    from timm.models.vision_transformer import VisionTransformer
+
+from .cli_common import add_weights_options, device_name, positive_int
+
+
+def _load_model(args: argparse.Namespace) -> VisionTransformer:
+    """The model of ``args.name``, resized to ``--img-size`` when given (preprocessing follows)."""
+    import rsp_zoo
+
+    model = rsp_zoo.load(args.name, pretrained=args.pretrained, device=args.device)
+    if args.img_size:
+        patch = model.patch_embed.patch_size[0]
+        if args.img_size % patch:
+            raise ValueError(
+                f"--img-size {args.img_size} is not a multiple of the patch size {patch} (e.g. {patch * 4})"
+            )
+        # timm resamples the position table as eager inference would; the preprocessing reads input_size.
+        model.set_input_size(img_size=(args.img_size, args.img_size))
+        model.pretrained_cfg = {**model.pretrained_cfg, "input_size": (3, args.img_size, args.img_size)}
+    return model
+
+
+def cmd_embed(args: argparse.Namespace) -> int:
+    """Embed images / folders / videos and write .npy or .safetensors."""
+    from .embed import collect_inputs, embed, save_embeddings
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".npy", ".safetensors"):
+        raise ValueError(f"--out {args.out!r} must end in .npy or .safetensors")
+    if out.is_dir():
+        raise ValueError(f"--out {args.out!r} is a folder: name the file to write, e.g. {str(out / 'emb.npy')!r}")
+    inputs = collect_inputs(args.inputs)  # before loading the model: a typo fails fast
+    model = _load_model(args)
+    result = embed(
+        model,
+        inputs,
+        output=args.output,
+        batch_size=args.batch_size,
+        precision=args.precision,
+        backend=args.backend,
+        frame_step=args.frame_step,
+        max_frames=args.max_frames,
+        allow_partial=args.allow_partial,
+        progress=not args.no_progress,
+    )
+    result.metadata["model"] = args.name
+    written = save_embeddings(result, out)
+    shape = "x".join(str(v) for v in result.array.shape)
+    print(
+        f"wrote {shape} {args.output} embeddings ({result.precision}, {result.backend}) "
+        f"of {len(inputs)} input(s) to {written[0]}"
+    )
+    for extra in written[1:]:
+        print(f"input order in {extra}")
+    return 0
+
+
+def _format_shape(shape: Sequence[int | str]) -> str:
+    return "[" + ", ".join(str(v) for v in shape) + "]"
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export to ONNX and verify it in ONNX Runtime; exit 1 when the parity check fails."""
+    from .onnx_export import export_onnx
+
+    model = _load_model(args)
+    real = _real_frames(args.verify_input, model) if args.verify_input else None
+    report = export_onnx(
+        model,
+        args.onnx,
+        img_size=None,  # the model's input size (after --img-size)
+        dynamic_size=args.dynamic_size,
+        opset=args.opset,
+        fp16=args.fp16,
+        preprocess_in_graph=args.preprocess_in_graph,
+        verify=not args.no_verify,
+        real_frames=real,
+    )
+    dtype = "uint8" if report.preprocess_in_graph else "float32"
+    print(f"wrote {report.path} (opset {report.opset}, {'fp16' if report.fp16 else 'fp32'} weights)")
+    print(f"  input  {report.input_name}: {dtype} {_format_shape(report.input_shape)}")
+    for name, shape in report.output_shapes.items():
+        print(f"  output {name}: float32 {_format_shape(shape)}")
+    for note in report.notes:
+        print(f"  {note}")
+    if args.no_verify:
+        print("parity check skipped (--no-verify)")
+        return 0
+    for check in report.checks:
+        diffs = ", ".join(f"{k} {v:.2e}" for k, v in check.max_abs_diff.items())
+        print(
+            f"  onnxruntime vs PyTorch, {check.label:6s} batch {check.batch} {check.size[0]}x{check.size[1]}: {diffs}"
+        )
+    limit = f"{report.tolerance:.0e}" + (" x output scale" if report.fp16 else "")
+    verdict = "ok" if report.ok else "FAILED"
+    print(f"parity {verdict}: max abs diff {report.max_abs_diff:.2e} (limit {limit})")
+    return 0 if report.ok else 1
+
+
+def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
+    """Up to 7 frames of an image, folder or video, resized to the model's input size: uint8 (N, H, W, 3)."""
+    import numpy as np
+    from PIL import Image
+
+    from .embed import collect_inputs, iter_input_frames
+
+    height, width = model.patch_embed.img_size
+    frames = []
+    for _, frame in iter_input_frames(collect_inputs([path]), max_frames=7):
+        frames.append(np.asarray(Image.fromarray(frame).resize((width, height), Image.BILINEAR)))
+        if len(frames) == 7:
+            break
+    return np.stack(frames)
+
+
+def _add_model_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
+    add_weights_options(parser)
+    parser.add_argument(
+        "--device", type=device_name, default=None, help="torch device, e.g. cpu or cuda (default: cpu)"
+    )
+    parser.add_argument(
+        "--img-size",
+        type=positive_int,
+        default=None,
+        help="input size (a multiple of the patch size; default the model's)",
+    )
+
+
+def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
+    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
+    from .runtime import INFERENCE_PRECISIONS as PRECISIONS
+
+    p = sub.add_parser(
+        "embed",
+        help=help_text,
+        description="Embed images, folders of images and video files (every frame, or every --frame-step-th) "
+        "into one array in input order; the order is recorded in the file (safetensors metadata, or NAME.json "
+        "beside NAME.npy). A video that ends before its header's frame count fails (see --allow-partial).",
+    )
+    _add_model_options(p)
+    p.add_argument("inputs", metavar="INPUT", nargs="+", help="image files, folders of images, video files")
+    p.add_argument("--out", required=True, help="output file: .npy or .safetensors")
+    p.add_argument(
+        "--output",
+        choices=OUTPUTS,
+        default="cls",
+        help="[CLS] vectors (default), patch tokens, or patch grid",
+    )
+    p.add_argument("--batch-size", type=positive_int, default=32, help="images per forward pass (default 32)")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="auto (default): bf16 autocast where the hardware has bf16 matrix units, else fp32; see docs/inference.md",
+    )
+    p.add_argument(
+        "--fp32", dest="precision", action="store_const", const="fp32", help="force float32 (same as --precision fp32)"
+    )
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help=f"auto (default): ONNX Runtime for fp32 CPU jobs of {ONNX_MIN_IMAGES}+ images (faster), else PyTorch",
+    )
+    p.add_argument("--frame-step", type=positive_int, default=1, help="keep every n-th video frame (default 1)")
+    p.add_argument("--max-frames", type=positive_int, default=None, help="at most this many frames per video")
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="embed the frames of a truncated video (with a warning) instead of failing",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_embed)
+
+
+def add_export_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
+    from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
+
+    p = sub.add_parser(
+        "export",
+        help=help_text,
+        description="Export the encoder to ONNX (outputs `cls` and `patch_tokens`, dynamic batch) and check it in "
+        "ONNX Runtime against PyTorch on random and real images at batch 1 and 7; exits 1 when the max abs "
+        "difference exceeds 1e-4 (fp32).",
+    )
+    _add_model_options(p)
+    p.add_argument("--onnx", required=True, metavar="OUT", help="the .onnx file to write")
+    p.add_argument(
+        "--opset",
+        type=positive_int,
+        default=DEFAULT_OPSET,
+        help=f"ONNX opset (default {DEFAULT_OPSET}; --dynamic-size needs >= {MIN_DYNAMIC_SIZE_OPSET})",
+    )
+    p.add_argument(
+        "--dynamic-size", action="store_true", help="let height and width vary (multiples of the patch size)"
+    )
+    p.add_argument("--fp16", action="store_true", help="float16 weights and compute (float32 inputs/outputs)")
+    p.add_argument("--preprocess-in-graph", action="store_true", help="the graph takes uint8 (B, H, W, 3) RGB frames")
+    p.add_argument(
+        "--verify-input",
+        metavar="PATH",
+        help="image, folder or video for the real-image check (default: a sample clip)",
+    )
+    p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime parity check")
+    p.set_defaults(func=cmd_export)
