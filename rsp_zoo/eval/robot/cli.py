@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ...cli_common import positive_int
 from .env import TASKS
 from .protocol import PROTOCOLS
 
@@ -30,7 +31,7 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
     _add_common(p, "run folder; rerunning with the same settings resumes")
     p.add_argument("--model", required=True, help="registry name or weights file")
     p.add_argument("--protocol", default="quick", choices=sorted(PROTOCOLS), help="default: quick")
-    p.add_argument("--seeds", type=int, default=None, help="training/evaluation seeds (default: the protocol's)")
+    p.add_argument("--seeds", type=positive_int, default=None, help="how many seeds (default: the protocol's)")
     p.add_argument("--demo-cache", default=None, help="demo cache folder (default: OUT/demos)")
     p.add_argument("--no-baseline", action="store_true", help="skip the random-init twin")
     p.set_defaults(func=cmd_metaworld)
@@ -67,9 +68,11 @@ def add_metaworld_davis_parser(data: argparse._SubParsersAction) -> argparse.Arg
         "indexed-PNG Annotations from MuJoCo's segmentation, ImageSets); `rsp-zoo eval davis --data DIR` reads them.",
     )
     _add_common(p, "dataset root to write (finished sequences are kept: a cut export resumes)")
-    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help=f"frames per sequence (default {DEFAULT_FRAMES})")
     p.add_argument(
-        "--height", type=int, default=DEFAULT_HEIGHT, help=f"frame height, >= 480 (default {DEFAULT_HEIGHT})"
+        "--frames", type=positive_int, default=DEFAULT_FRAMES, help=f"frames per sequence (default {DEFAULT_FRAMES})"
+    )
+    p.add_argument(
+        "--height", type=positive_int, default=DEFAULT_HEIGHT, help=f"frame height, >= 480 (default {DEFAULT_HEIGHT})"
     )
     p.add_argument("--seed", type=int, default=0, help="layout seed")
     p.set_defaults(func=cmd_metaworld_davis)
