@@ -45,8 +45,24 @@ def setup_distributed(device: str, timeout_s: float = 600.0) -> DistInfo:
     if world > 1 and not dist.is_initialized():
         # A finite timeout: a peer that died mid-collective ends the others instead of hanging them.
         backend = "nccl" if dev.type == "cuda" else "gloo"
-        dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
+        timeout = datetime.timedelta(seconds=timeout_s)
+        store = restart_store(timeout)
+        ranks = {"rank": rank, "world_size": world} if store is not None else {}
+        dist.init_process_group(backend=backend, timeout=timeout, store=store, **ranks)
     return DistInfo(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def restart_store(timeout: datetime.timedelta) -> dist.Store | None:
+    """torchrun's agent store under a prefix of its own per restart, or None outside torchrun's shared store.
+
+    The agent serves one store for all of a run's restarts and ``env://`` adds no per-restart prefix, so
+    a restarted group reads the dead group's addresses: gloo then fails with "connection refused" or
+    waits in ``init_process_group`` past its timeout (torch 2.14, ``--max-restarts`` >= 1).
+    """
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != "True":
+        return None
+    client = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), is_master=False, timeout=timeout)
+    return dist.PrefixStore(f"rsp_zoo/restart_{os.environ.get('TORCHELASTIC_RESTART_COUNT', '0')}", client)
 
 
 def param_checksum(model: torch.nn.Module) -> float:
