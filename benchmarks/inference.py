@@ -1,15 +1,20 @@
-"""Encoder inference speed on this machine: eager fp32, bf16 autocast, torch.compile, ONNX Runtime.
+"""Encoder inference speed and accuracy on this CPU, per path, against eager fp32 in the same run.
 
-For each path and batch size: images/s, the ratio to eager fp32, and the accuracy against eager
-fp32 ([CLS] max abs difference and minimum cosine). Beside them, the physical limit: this
-machine's measured matmul FLOP/s (fp32 and bf16) over the model's FLOPs per image.
+Paths (benchmarks/inference_paths.py): eager fp32, bf16 autocast, bf16 weights (the model cast
+to bfloat16), bf16 weights + torch.compile (inductor, freezing), ONNX Runtime fp32 and int8
+(dynamic quantisation). For each path and batch size: images/s, the ratio to eager fp32, ms per
+batch (at batch 1: the latency per frame) and the setup time (export, quantisation, compile).
+Accuracy per path: the lowest [CLS] cosine to eager fp32 over real frames and the change of J&F
+on generated label-propagation videos. Beside them, the physical limit: this machine's measured
+matmul FLOP/s over the model's FLOPs per image.
 
-    python benchmarks/inference.py            # ViT-S/16 at 224, batch 1 and 32
+    python benchmarks/inference.py            # ViT-S/16 at 224, batch 1 and 32 (about 15 minutes)
     python benchmarks/inference.py --quick    # fewer iterations, batch 1 and 8 (a smoke run)
     python benchmarks/inference.py --json out/bench_inference.json
 
-The weights do not change the speed: the registry architecture is built with random weights,
-so the benchmark runs offline. Run it on an idle machine; numbers on a shared CPU are noisy.
+Speed does not depend on the weights: the architecture is built with random weights, so the
+benchmark runs offline; accuracy is measured on it and on vit_t16_skvideo with its weights. Run
+it on an idle machine; numbers on a shared CPU are noisy (the load average is printed).
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import platform
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -28,7 +35,18 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 import rsp_zoo
-from rsp_zoo.onnx_export import export_onnx
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from inference_paths import (  # noqa: E402 (a sibling script, found through the path set above)
+    COMPILED,
+    ENGINE_PATHS,
+    PATH_NAMES,
+    build_path,
+    jf_mean,
+    make_sequences,
+    min_cls_cosine,
+    real_frames,
+)
 
 
 def matmul_flops_per_s(dtype: torch.dtype, size: int, seconds: float) -> float:
@@ -88,69 +106,105 @@ def time_path(
     return x.shape[0] / float(np.median(times))
 
 
-def build_paths(model: torch.nn.Module, size: int, skip_compile: bool) -> dict[str, Callable | str]:
-    """name -> callable(batch) -> [CLS] (B, D) float32, or a string saying why the path is unavailable."""
+def cpu_name() -> str:
+    """The CPU's model name and the class that decides the inference path (bf16 units or not)."""
+    from rsp_zoo import runtime
 
-    def eager(x: torch.Tensor) -> torch.Tensor:
-        with torch.inference_mode():
-            return model.forward_features(x)[:, 0]
-
-    def bf16(x: torch.Tensor) -> torch.Tensor:
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-            return model.forward_features(x)[:, 0].float()
-
-    paths: dict[str, Callable | str] = {"eager fp32": eager, "bf16 autocast": bf16}
-    if skip_compile:
-        paths["torch.compile"] = "skipped (--skip-compile)"
-    else:
-        try:
-            compiled = torch.compile(model.forward_features)
-            with torch.inference_mode():
-                compiled(torch.randn(1, 3, size, size))  # compile now, so a failure shows here
-            paths["torch.compile"] = lambda x: _no_grad(compiled, x)[:, 0]
-        except Exception as err:  # inductor needs a C++ compiler; any failure means "not available"
-            paths["torch.compile"] = f"unavailable ({type(err).__name__}: {str(err).splitlines()[0][:80]})"
-    try:
-        import onnxruntime as ort
-
-        folder = Path(tempfile.mkdtemp(prefix="rsp_bench_"))
-        report = export_onnx(model, folder / "encoder.onnx", img_size=size, verify=False)
-        session = ort.InferenceSession(str(report.path), providers=["CPUExecutionProvider"])
-        paths["onnxruntime fp32"] = lambda x: torch.from_numpy(session.run(["cls"], {"images": x.numpy()})[0])
-    except Exception as err:  # missing onnxruntime, export failure
-        paths["onnxruntime fp32"] = f"unavailable ({type(err).__name__}: {err})"
-    return paths
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    kind = "AMX/AVX512-BF16" if runtime.cpu_has_native_bf16() else "no bf16 units (AVX2)"
+    return f"{model}, {os.cpu_count()} cores, {kind}"
 
 
-def _no_grad(fn: Callable, x: torch.Tensor) -> torch.Tensor:
-    with torch.inference_mode():
-        return fn(x)
+def measure_speed(
+    model: torch.nn.Module, names: list[str], batch_sizes: list[int], size: int, timing: dict[str, float]
+) -> list[dict]:
+    """images/s, ms per batch, setup seconds (export, quantisation, compile: the first call) per path and batch."""
+    results = []
+    for batch in batch_sizes:
+        x = torch.randn(batch, 3, size, size)
+        base = None
+        for name in names:
+            start = time.perf_counter()
+            try:
+                run = build_path(name, model)
+                run(x)
+            except Exception as err:  # inductor needs a C++ compiler, ORT may be missing: "unavailable"
+                results.append({"path": name, "batch": batch, "note": f"unavailable ({type(err).__name__}: {err})"})
+                continue
+            setup = time.perf_counter() - start
+            rate = time_path(run, x, int(timing["iters"]), int(timing["warmup"]), timing["max_seconds"])
+            base = rate if base is None else base
+            row = {"path": name, "batch": batch, "images_per_s": rate, "ratio": rate / base}
+            results.append({**row, "ms_per_batch": 1e3 * batch / rate, "setup_s": setup})
+            print(f"  {name:30s} batch {batch:3d}: {rate:7.1f} img/s, {rate / base:5.2f}x", flush=True)
+    return results
 
 
-def accuracy(reference: torch.Tensor, got: torch.Tensor) -> dict[str, float]:
-    """[CLS] max abs difference and minimum cosine similarity against the fp32 reference."""
-    cosine = torch.nn.functional.cosine_similarity(reference.float(), got.float(), dim=1)
-    return {"max_abs_diff": float((reference - got).abs().max()), "min_cosine": float(cosine.min())}
+def measure_accuracy(model: torch.nn.Module, names: list[str], frames: int, sequences: int) -> dict[str, dict]:
+    """Per path: lowest [CLS] cosine to eager fp32 on real frames; J&F (points) and its change on generated videos."""
+    size = tuple(model.pretrained_cfg["input_size"][1:])
+    patch = model.patch_embed.patch_size[0]
+    x = real_frames(frames, size, model)  # type: ignore[arg-type]
+    reference = build_path("eager fp32", model)
+    out: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory(prefix="rsp_bench_seq_") as root:
+        data = make_sequences(Path(root), sequences, num_frames=8)
+        for name in names:
+            run = build_path(name, model)
+            entry = out[name] = {"min_cosine": min_cls_cosine(reference, run, x)}
+            entry["jf"] = jf_mean(run, patch, Path(data), short_side=224)
+            print(f"  {name:30s} [CLS] cosine {entry['min_cosine']:.5f}, J&F {entry['jf']:.2f}", flush=True)
+    base = out["eager fp32"]["jf"]
+    for entry in out.values():
+        if "jf" in entry:
+            entry["jf_change"] = entry["jf"] - base
+    return out
+
+
+def default_path() -> str:
+    """The path rsp_zoo.engine picks on this CPU, by its benchmark name."""
+    from rsp_zoo.engine import fastest_engine
+
+    picked = fastest_engine(torch.device("cpu"))
+    return next(name for name, engine in ENGINE_PATHS.items() if engine == picked)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", default="vit_s16_k400", help="a registry name (default ViT-S/16)")
+    parser.add_argument("--model", default="vit_s16_k400", help="a registry name (default ViT-S/16, random init)")
     parser.add_argument("--img-size", type=int, default=224)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=None, help="default 1 32 (--quick: 1 8)")
     parser.add_argument("--iters", type=int, default=None, help="timed calls per path (default 5; --quick: 2)")
     parser.add_argument("--max-seconds", type=float, default=None, help="timing budget per path (default 30; quick 8)")
     parser.add_argument("--quick", action="store_true", help="a short smoke run")
     parser.add_argument("--skip-compile", action="store_true", help="leave out torch.compile (its compile is slow)")
+    parser.add_argument(
+        "--accuracy-models",
+        nargs="*",
+        default=None,
+        help="registry names for the accuracy check (default: the random-init --model and vit_t16_skvideo "
+        "with its weights; --quick: vit_t16_skvideo); none to skip",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--json", help="also write the results to this JSON file")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     batch_sizes = args.batch_sizes or ([1, 8] if args.quick else [1, 32])
-    iters = args.iters or (2 if args.quick else 5)
-    warmup = 1 if args.quick else 2
-    max_seconds = args.max_seconds or (8.0 if args.quick else 30.0)
+    timing = {
+        "iters": args.iters or (2 if args.quick else 5),
+        "warmup": 1 if args.quick else 3,
+        "max_seconds": args.max_seconds or (8.0 if args.quick else 30.0),
+    }
+    names = [n for n in PATH_NAMES if not (args.skip_compile and n == COMPILED)]
+    accuracy_models = args.accuracy_models
+    if accuracy_models is None:
+        accuracy_models = ["vit_t16_skvideo"] if args.quick else [args.model, "vit_t16_skvideo"]
 
     torch.manual_seed(0)
     model = rsp_zoo.load(args.model, pretrained=False)
@@ -162,51 +216,59 @@ def main() -> None:
         "bf16 torch": matmul_flops_per_s(torch.bfloat16, gemm, seconds),
         "fp32 onnxruntime": onnxruntime_matmul_flops_per_s(gemm, seconds),
     }
-    print(f"{args.model} at {args.img_size}: {flops / 1e9:.2f} GFLOP/image; torch threads {torch.get_num_threads()}")
-    print(f"CPU: {platform.processor() or platform.machine()}, capability {torch.backends.cpu.get_cpu_capability()}")
+    cpu = cpu_name()
+    threads = torch.get_num_threads()
+    print(f"{args.model} (random init) at {args.img_size}: {flops / 1e9:.2f} GFLOP/image; threads {threads}")
+    print(f"CPU: {cpu}; load average {os.getloadavg()[0]:.2f}; default path here: {default_path()}")
     for kind, rate in ceiling.items():
         if rate is not None:
             print(f"matmul {kind}: {rate / 1e9:.0f} GFLOP/s -> ceiling {rate / flops:.1f} images/s")
-
-    paths = build_paths(model, args.img_size, args.skip_compile)
-    results = []
-    for batch in batch_sizes:
-        x = torch.randn(batch, 3, args.img_size, args.img_size)
-        reference = None
-        base = None
-        for name, run in paths.items():
-            if isinstance(run, str):
-                results.append({"path": name, "batch": batch, "note": run})
-                continue
-            rate = time_path(run, x, iters, warmup, max_seconds)
-            out = run(x)
-            reference = out if reference is None else reference
-            base = rate if base is None else base
-            results.append(
-                {"path": name, "batch": batch, "images_per_s": rate, "ratio": rate / base, **accuracy(reference, out)}
-            )
-
-    print(f"\n{'path':18s} {'batch':>5s} {'img/s':>8s} {'x fp32':>7s} {'max|diff|':>10s} {'min cos':>8s}")
-    for row in results:
-        if "note" in row:
-            print(f"{row['path']:18s} {row['batch']:5d}  {row['note']}")
-            continue
-        print(
-            f"{row['path']:18s} {row['batch']:5d} {row['images_per_s']:8.1f} {row['ratio']:7.2f} "
-            f"{row['max_abs_diff']:10.2e} {row['min_cosine']:8.5f}"
+    results = measure_speed(model, names, batch_sizes, args.img_size, timing)
+    accuracy = {}
+    for name in accuracy_models:
+        print(f"accuracy of {name}:", flush=True)
+        torch.manual_seed(0)
+        acc_model = rsp_zoo.load(name, pretrained=name != args.model)
+        frames, sequences = (8, 2) if args.quick else (32, 4)
+        accuracy[f"{name} ({'random init' if name == args.model else 'weights'})"] = measure_accuracy(
+            acc_model, names, frames, sequences
         )
+    load = os.getloadavg()
+    print_tables(results, accuracy, cpu)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "model": args.model,
             "img_size": args.img_size,
+            "cpu": cpu,
+            "default_path": default_path(),
+            "load_average": load,
             "flops_per_image": flops,
             "matmul_flops_per_s": ceiling,
             "threads": torch.get_num_threads(),
             "results": results,
+            "accuracy": accuracy,
         }
         Path(args.json).write_text(json.dumps(payload, indent=1) + "\n")
         print(f"wrote {args.json}")
+
+
+def print_tables(results: list[dict], accuracy: dict[str, dict], cpu: str) -> None:
+    print(f"\nspeed on {cpu}")
+    print(f"{'path':30s} {'batch':>5s} {'img/s':>8s} {'x fp32':>7s} {'ms/batch':>9s} {'setup s':>8s}")
+    for row in results:
+        if "note" in row:
+            print(f"{row['path']:30s} {row['batch']:5d}  {row['note']}")
+            continue
+        print(
+            f"{row['path']:30s} {row['batch']:5d} {row['images_per_s']:8.1f} {row['ratio']:7.2f} "
+            f"{row['ms_per_batch']:9.1f} {row['setup_s']:8.1f}"
+        )
+    for model, paths in accuracy.items():
+        print(f"\naccuracy against eager fp32, {model}")
+        print(f"{'path':30s} {'min [CLS] cos':>13s} {'J&F':>7s} {'change':>7s}")
+        for name, entry in paths.items():
+            print(f"{name:30s} {entry['min_cosine']:13.5f} {entry['jf']:7.2f} {entry['jf_change']:+7.2f}")
 
 
 if __name__ == "__main__":

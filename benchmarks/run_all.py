@@ -39,19 +39,33 @@ def run_benchmark(name: str, extra: list[str], out_dir: Path) -> tuple[Any, floa
     return json.loads(result.read_text()), usage.ru_maxrss / 2**20  # KiB -> GiB (Linux)
 
 
+def _accuracy_note(data: dict[str, Any], path: str) -> str:
+    """The path's accuracy against eager fp32 for each model checked: [CLS] cosine and J&F change."""
+    parts = []
+    for model, paths in data.get("accuracy", {}).items():
+        entry = paths.get(path, {})
+        if "min_cosine" not in entry:
+            continue
+        parts.append(f"{model}: cos {entry['min_cosine']:.5f}, J&F {entry['jf_change']:+.2f}")
+    return "; ".join(parts)
+
+
 def inference_rows(data: dict[str, Any], peak: float) -> list[dict[str, Any]]:
     rows = []
     for r in data["results"]:
         if "note" in r or r["path"] == "eager fp32":
             continue
         base = next(b for b in data["results"] if b["batch"] == r["batch"] and b["path"] == "eager fp32")
+        default = " (default on this CPU)" if r["path"] == data.get("default_path") else ""
+        latency = f", {r['ms_per_batch']:.1f} ms/frame" if r["batch"] == 1 else ""
+        base_latency = f", {base['ms_per_batch']:.1f} ms/frame" if r["batch"] == 1 else ""
         rows.append(
             {
                 "benchmark": "inference",
-                "measurement": f"{data['model']} {r['path']}, batch {r['batch']} "
-                f"(max abs diff {r['max_abs_diff']:.1e})",
-                "value": f"{r['images_per_s']:.1f} img/s",
-                "baseline": f"eager fp32 {base['images_per_s']:.1f} img/s",
+                "measurement": f"{data['model']} {r['path']}{default}, batch {r['batch']}, setup {r['setup_s']:.0f} s "
+                f"[{data.get('cpu', '?')}] ({_accuracy_note(data, r['path'])})",
+                "value": f"{r['images_per_s']:.1f} img/s{latency}",
+                "baseline": f"eager fp32 {base['images_per_s']:.1f} img/s{base_latency}",
                 "ratio": r["ratio"],
                 "peak": peak,
             }

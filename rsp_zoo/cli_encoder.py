@@ -15,6 +15,8 @@ if TYPE_CHECKING:
     import numpy as np
     from timm.models.vision_transformer import VisionTransformer
 
+    from .onnx_export import ExportReport
+
 from .cli_common import add_weights_options, device_name, positive_int
 
 
@@ -62,9 +64,11 @@ def cmd_embed(args: argparse.Namespace) -> int:
     written = save_embeddings(result, out)
     shape = "x".join(str(v) for v in result.array.shape)
     print(
-        f"wrote {shape} {args.output} embeddings ({result.precision}, {result.backend}) "
+        f"wrote {shape} {args.output} embeddings ({result.backend} {result.precision}) "
         f"of {len(inputs)} input(s) to {written[0]}"
     )
+    for check in result.metadata.get("checks", []):
+        print(f"  verified {check}")
     for extra in written[1:]:
         print(f"input order in {extra}")
     return 0
@@ -78,11 +82,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export to ONNX and verify it in ONNX Runtime; exit 1 when the parity check fails."""
     from .onnx_export import export_onnx
 
+    if args.int8 and (args.fp16 or args.dynamic_size):
+        raise ValueError("--int8 quantises a fixed-size fp32 graph: drop --fp16 and --dynamic-size")
     model = _load_model(args)
     real = _real_frames(args.verify_input, model) if args.verify_input else None
+    target = Path(args.onnx)
     report = export_onnx(
         model,
-        args.onnx,
+        target.with_name(target.stem + ".fp32.onnx") if args.int8 else target,
         img_size=None,  # the model's input size (after --img-size)
         dynamic_size=args.dynamic_size,
         opset=args.opset,
@@ -100,16 +107,39 @@ def cmd_export(args: argparse.Namespace) -> int:
         print(f"  {note}")
     if args.no_verify:
         print("parity check skipped (--no-verify)")
-        return 0
-    for check in report.checks:
-        diffs = ", ".join(f"{k} {v:.2e}" for k, v in check.max_abs_diff.items())
-        print(
-            f"  onnxruntime vs PyTorch, {check.label:6s} batch {check.batch} {check.size[0]}x{check.size[1]}: {diffs}"
-        )
-    limit = f"{report.tolerance:.0e}" + (" x output scale" if report.fp16 else "")
-    verdict = "ok" if report.ok else "FAILED"
-    print(f"parity {verdict}: max abs diff {report.max_abs_diff:.2e} (limit {limit})")
-    return 0 if report.ok else 1
+    else:
+        for check in report.checks:
+            diffs = ", ".join(f"{k} {v:.2e}" for k, v in check.max_abs_diff.items())
+            size = f"{check.size[0]}x{check.size[1]}"
+            print(f"  onnxruntime vs PyTorch, {check.label:6s} batch {check.batch} {size}: {diffs}")
+        limit = f"{report.tolerance:.0e}" + (" x output scale" if report.fp16 else "")
+        print(f"parity {'ok' if report.ok else 'FAILED'}: max abs diff {report.max_abs_diff:.2e} (limit {limit})")
+        if not report.ok:
+            return 1
+    return _quantize(args, model, report, real, target) if args.int8 else 0
+
+
+def _quantize(
+    args: argparse.Namespace, model: VisionTransformer, report: ExportReport, real: np.ndarray | None, target: Path
+) -> int:
+    """``export --int8``: quantise the verified fp32 graph to ``target`` and check it against fp32."""
+    from .onnx_quantize import quantize_int8
+
+    size = tuple(model.patch_embed.img_size)
+    quant = quantize_int8(
+        model,
+        report.path,
+        target,
+        img_size=size,
+        preprocess_in_graph=args.preprocess_in_graph,
+        real_frames=real,
+        verify=not args.no_verify,
+    )
+    print(f"wrote {quant.path} (int8 weights, dynamic int8 activations; fp32 graph kept at {report.path})")
+    for note in quant.notes:
+        print(f"  {note}")
+    print("int8 check skipped (--no-verify)" if args.no_verify else quant.summary())
+    return 0 if args.no_verify or quant.ok else 1
 
 
 def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
@@ -143,8 +173,8 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
 
 
 def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from .embed import BACKENDS, ONNX_MIN_IMAGES, OUTPUTS
-    from .runtime import INFERENCE_PRECISIONS as PRECISIONS
+    from .embed import ONNX_MIN_IMAGES, OUTPUTS
+    from .engine import BACKENDS, PRECISIONS
 
     p = sub.add_parser(
         "embed",
@@ -167,7 +197,8 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         "--precision",
         choices=PRECISIONS,
         default="auto",
-        help="auto (default): bf16 autocast where the hardware has bf16 matrix units, else fp32; see docs/inference.md",
+        help="auto (default): the fastest verified path for this CPU: bf16 weights where the hardware has bf16 "
+        f"matrix units, else int8 ONNX Runtime for jobs of {ONNX_MIN_IMAGES}+ images; see docs/inference.md",
     )
     p.add_argument(
         "--fp32", dest="precision", action="store_const", const="fp32", help="force float32 (same as --precision fp32)"
@@ -176,7 +207,7 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         "--backend",
         choices=BACKENDS,
         default="auto",
-        help=f"auto (default): ONNX Runtime for fp32 CPU jobs of {ONNX_MIN_IMAGES}+ images (faster), else PyTorch",
+        help="auto (default): follows --precision (int8 runs in onnxruntime, bf16 in torch)",
     )
     p.add_argument("--frame-step", type=positive_int, default=1, help="keep every n-th video frame (default 1)")
     p.add_argument("--max-frames", type=positive_int, default=None, help="at most this many frames per video")
@@ -211,6 +242,12 @@ def add_export_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         "--dynamic-size", action="store_true", help="let height and width vary (multiples of the patch size)"
     )
     p.add_argument("--fp16", action="store_true", help="float16 weights and compute (float32 inputs/outputs)")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="write the dynamically quantised int8 graph at OUT (the fp32 graph beside it as OUT.fp32.onnx), "
+        "checked by [CLS] and patch-token cosine against PyTorch fp32 on real frames; exits 1 below the tolerance",
+    )
     p.add_argument("--preprocess-in-graph", action="store_true", help="the graph takes uint8 (B, H, W, 3) RGB frames")
     p.add_argument(
         "--verify-input",

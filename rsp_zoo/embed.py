@@ -5,24 +5,20 @@ the result is recorded as ``{"source": path, "frame": index or None}`` so the or
 the trip to disk: in a ``.safetensors`` file's metadata, or beside ``NAME.npy`` in
 ``NAME.json``.
 
-The fastest accurate path is the default (docs/inference.md has the measurements):
-``precision="auto"`` runs bfloat16 autocast where the hardware has bf16 matrix units (CUDA with
-bf16, x86 CPUs with AMX or AVX512-BF16) and float32 elsewhere; ``backend="auto"`` runs fp32 jobs
-of ``ONNX_MIN_IMAGES`` or more on a CPU in ONNX Runtime (exported and verified on the fly).
-Naming a backend settles the precision ``"auto"`` means: ONNX Runtime runs fp32, so
-``backend="onnxruntime"`` with ``precision="auto"`` is fp32 on any CPU; only an explicit
-``precision="bf16"`` with it is an error.
+The fastest verified path is the default (:mod:`rsp_zoo.engine`; docs/inference.md has the
+measurements): bf16 weights in PyTorch where the hardware has bf16 matrix units (CUDA with bf16,
+x86 CPUs with AMX or AVX512-BF16); elsewhere, for jobs of ``ONNX_MIN_IMAGES`` or more, an int8
+ONNX Runtime graph exported, quantised and checked against fp32 on the fly. The result records
+which path ran (``backend``, ``precision``) and the checks of its graphs.
 """
 
 from __future__ import annotations
 
 import errno
 import functools
-import importlib.util
 import json
 import os
-import tempfile
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
@@ -31,15 +27,12 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from .errors import RspZooError
-from .features import extract_features
+from .engine import Encoder, check_engine
 from .fileio import IMAGE_SUFFIXES, atomic_write, read_image
-from .runtime import autocast, inference_precision
 from .video import VIDEO_SUFFIXES
 
 OUTPUTS = ("cls", "patch", "grid")
-BACKENDS = ("auto", "torch", "onnxruntime")
-ONNX_MIN_IMAGES = 64  # below this, the few seconds of ONNX export cost more than they save
+ONNX_MIN_IMAGES = 64  # below this, the few seconds of export, quantisation and check cost more than they save
 
 
 @dataclass(frozen=True)
@@ -156,67 +149,25 @@ def iter_input_frames(
 
 
 def resolve_engine(backend: str, precision: str, device: torch.device, num_images: int | None) -> tuple[str, str]:
-    """The ``(backend, precision)`` a job runs with.
+    """The ``(backend, precision)`` a job runs with: :func:`rsp_zoo.engine.check_engine`, sized for the job.
 
-    A named backend settles what ``precision="auto"`` means: ONNX Runtime runs fp32 on the CPU, so
-    there ``"auto"`` is fp32 and only an explicit ``"bf16"`` is a clash. With ``backend="auto"`` the
-    precision is resolved for the device (:func:`rsp_zoo.runtime.inference_precision`), and fp32 work
-    of at least ``ONNX_MIN_IMAGES`` on a CPU goes to ONNX Runtime: on a CPU without bf16 units it
-    runs the fp32 encoder 2.5-3.5x faster than eager PyTorch (docs/inference.md), and exporting
-    costs a few seconds, so small jobs stay in PyTorch.
+    With both ``"auto"`` the engine is the fastest verified one for the device
+    (:func:`rsp_zoo.engine.fastest_engine`: bf16 weights in PyTorch on CPUs with bf16 units, int8
+    ONNX Runtime elsewhere), except that a job of fewer than ``ONNX_MIN_IMAGES`` (or of unknown
+    size) stays in eager fp32 PyTorch: exporting, quantising and verifying the graph takes a few
+    seconds, more than such a job saves.
 
     Args:
         backend: ``"auto"``, ``"torch"`` or ``"onnxruntime"``.
-        precision: ``"auto"``, ``"fp32"`` or ``"bf16"``.
+        precision: ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``.
         device: where the model is.
-        num_images: how many images the job has (None: unknown, stays in PyTorch).
+        num_images: how many images the job has (None: unknown).
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    resolved = inference_precision(precision, device)  # also rejects an unknown precision
-    if backend == "onnxruntime":
-        if device.type != "cpu":
-            raise ValueError(f"the onnxruntime backend runs on the CPU, the model is on {device}; use --backend torch")
-        if precision == "bf16":
-            raise ValueError("the onnxruntime backend runs fp32, not bf16: drop --precision or use --backend torch")
-        return backend, "fp32"
-    if backend == "torch":
-        return backend, resolved
-    usable = device.type == "cpu" and resolved == "fp32" and importlib.util.find_spec("onnxruntime") is not None
-    many = num_images is not None and num_images >= ONNX_MIN_IMAGES
-    return ("onnxruntime" if usable and many else "torch"), resolved
-
-
-Runner = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-
-
-def _torch_runner(model: VisionTransformer, precision: str, device: torch.device) -> Runner:
-    def run(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with torch.inference_mode(), autocast(precision, device):
-            feats = extract_features(model, images.to(device))
-        return feats.cls.float(), feats.patch_grid.float()
-
-    return run
-
-
-def _onnx_runner(model: VisionTransformer, folder: Path) -> Runner:
-    """Export ``model`` at its input size (verified on a small batch) and run it in ONNX Runtime."""
-    import onnxruntime as ort
-
-    from .onnx_export import export_onnx
-
-    report = export_onnx(model, folder / "encoder.onnx", batch_sizes=(2,))
-    if not report.ok:  # never hand back numbers that differ from PyTorch's
-        raise RspZooError(f"the ONNX graph differs from PyTorch by {report.max_abs_diff:.1e}; use --backend torch")
-    session = ort.InferenceSession(str(report.path), providers=["CPUExecutionProvider"])
-    patch = model.patch_embed.patch_size[0]
-
-    def run(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        cls, tokens = session.run(["cls", "patch_tokens"], {"images": images.cpu().numpy()})
-        grid = (images.shape[-2] // patch, images.shape[-1] // patch)
-        return torch.from_numpy(cls), torch.from_numpy(tokens).reshape(tokens.shape[0], *grid, tokens.shape[-1])
-
-    return run
+    resolved = check_engine(backend, precision, device)
+    few = num_images is None or num_images < ONNX_MIN_IMAGES
+    if backend == "auto" and precision == "auto" and resolved[0] == "onnxruntime" and few:
+        return "torch", "fp32"
+    return resolved
 
 
 def _batched(items: Iterator[Any], size: int) -> Iterator[list[Any]]:
@@ -251,8 +202,8 @@ def embed(
         output: ``"cls"`` ([CLS] vectors), ``"patch"`` (patch tokens, flattened) or ``"grid"``
             (patch tokens on the patch grid).
         batch_size: images per forward pass.
-        precision: ``"auto"``, ``"fp32"`` or ``"bf16"``; backend: ``"auto"``, ``"torch"`` or
-            ``"onnxruntime"``. ``"auto"`` picks the fastest accurate pair (see :func:`resolve_engine`).
+        precision: ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``; backend: ``"auto"``, ``"torch"`` or
+            ``"onnxruntime"``. ``"auto"`` picks the fastest verified pair (see :func:`resolve_engine`).
         frame_step: keep every n-th frame of each video.
         max_frames: at most this many frames per video.
         allow_partial: embed what a truncated video holds, with a warning, instead of failing.
@@ -282,24 +233,24 @@ def embed(
     frames = iter_input_frames(files, frame_step=frame_step, max_frames=max_frames, allow_partial=allow_partial)
     rows: list[np.ndarray] = []
     records: list[dict[str, Any]] = []
-    with tempfile.TemporaryDirectory(prefix="rsp_zoo_embed_") as scratch:
-        run = (
-            _onnx_runner(model, Path(scratch)) if backend == "onnxruntime" else _torch_runner(model, precision, device)
-        )
-        with tqdm(total=total, unit="img", desc="embed", disable=not progress) as bar:
-            for batch in _batched(frames, batch_size):
-                cls, grid = run(transform([frame for _, frame in batch]))
-                out = cls if output == "cls" else grid if output == "grid" else grid.flatten(1, 2)
-                rows.append(out.cpu().numpy())
-                records.extend(record for record, _ in batch)
-                bar.update(len(batch))
+    run = Encoder(model, backend, precision)
+    with tqdm(total=total, unit="img", desc=f"embed ({run.label})", disable=not progress) as bar:
+        for batch in _batched(frames, batch_size):
+            cls, grid = run(transform([frame for _, frame in batch]))
+            out = cls if output == "cls" else grid if output == "grid" else grid.flatten(1, 2)
+            rows.append(out.cpu().numpy())
+            records.extend(record for record, _ in batch)
+            bar.update(len(batch))
     return Embeddings(
         array=np.concatenate(rows),
         records=records,
         output=output,
         precision=precision,
         backend=backend,
-        metadata={"model": str(model.pretrained_cfg.get("tag") or model.pretrained_cfg.get("architecture"))},
+        metadata={
+            "model": str(model.pretrained_cfg.get("tag") or model.pretrained_cfg.get("architecture")),
+            "checks": run.checks,
+        },
     )
 
 

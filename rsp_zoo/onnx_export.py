@@ -261,7 +261,6 @@ def export_onnx(
         raise ValueError(f"--dynamic-size needs opset {MIN_DYNAMIC_SIZE_OPSET} or later, got {opset}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-
     if dynamic_size:
         if not model.dynamic_img_size:
             raise ValueError("dynamic-size export needs a model built with dynamic_img_size=True (rsp_zoo.load does)")
@@ -269,11 +268,43 @@ def export_onnx(
     else:
         source = fixed_size_copy(model, size)
     wrapper = ExportableEncoder(source, preprocess_in_graph=preprocess_in_graph, fp16=fp16).eval()
-
     input_name = "frames" if preprocess_in_graph else "images"
+    _trace_to_onnx(wrapper, path, size, opset=opset, dynamic_size=dynamic_size, input_name=input_name)
+
+    patch = source.patch_embed.patch_size[0]
+    grid = (size[0] // patch) * (size[1] // patch)
+    dim = source.embed_dim
+    in_shape: list[int | str] = ["batch", *(["height", "width"] if dynamic_size else list(size))]
+    in_shape = [in_shape[0], *in_shape[1:], 3] if preprocess_in_graph else [in_shape[0], 3, *in_shape[1:]]
+    report = ExportReport(
+        path=path,
+        opset=opset,
+        fp16=fp16,
+        preprocess_in_graph=preprocess_in_graph,
+        dynamic_size=dynamic_size,
+        input_name=input_name,
+        input_shape=in_shape,
+        output_shapes={"cls": ["batch", dim], "patch_tokens": ["batch", "tokens" if dynamic_size else grid, dim]},
+        tolerance=FP16_RELATIVE_TOLERANCE if fp16 else FP32_TOLERANCE,
+    )
+    if verify:
+        _verify(model, report, size, real_frames, batch_sizes)
+    return report
+
+
+def _trace_to_onnx(
+    wrapper: ExportableEncoder,
+    path: Path,
+    size: tuple[int, int],
+    *,
+    opset: int,
+    dynamic_size: bool,
+    input_name: str,
+) -> None:
+    """Trace ``wrapper`` into ``path``: dynamic batch, and dynamic height and width with ``dynamic_size``."""
     batch_axis = {0: "batch"}
     if dynamic_size:
-        spatial = {1: "height", 2: "width"} if preprocess_in_graph else {2: "height", 3: "width"}
+        spatial = {1: "height", 2: "width"} if wrapper.preprocess_in_graph else {2: "height", 3: "width"}
         dynamic_axes = {
             input_name: {**batch_axis, **spatial},
             "cls": batch_axis,
@@ -283,12 +314,13 @@ def export_onnx(
         dynamic_axes = {input_name: batch_axis, "cls": batch_axis, "patch_tokens": batch_axis}
 
     trace_size = size
-    patch = source.patch_embed.patch_size[0]
-    if dynamic_size and (size[0] // patch, size[1] // patch) == tuple(source.patch_embed.grid_size):
+    encoder = wrapper.model
+    patch = encoder.patch_embed.patch_size[0]
+    if dynamic_size and (size[0] // patch, size[1] // patch) == tuple(encoder.patch_embed.grid_size):
         # timm skips the resampling when the grid is the model's own: a Python branch the tracer
         # would bake into the graph. Tracing one patch taller keeps the resampling in the graph.
         trace_size = (size[0] + patch, size[1])
-    example = _example_input(trace_size, 2, preprocess_in_graph, seed=0)
+    example = _example_input(trace_size, 2, wrapper.preprocess_in_graph, seed=0)
     if dynamic_size:
         torch.onnx.register_custom_op_symbolic("aten::_upsample_bicubic2d_aa", _aa_bicubic_symbolic, opset)
     try:
@@ -309,25 +341,6 @@ def export_onnx(
     finally:
         if dynamic_size:
             torch.onnx.unregister_custom_op_symbolic("aten::_upsample_bicubic2d_aa", opset)
-
-    grid = (size[0] // patch) * (size[1] // patch)
-    dim = source.embed_dim
-    in_shape: list[int | str] = ["batch", *(["height", "width"] if dynamic_size else list(size))]
-    in_shape = [in_shape[0], *in_shape[1:], 3] if preprocess_in_graph else [in_shape[0], 3, *in_shape[1:]]
-    report = ExportReport(
-        path=path,
-        opset=opset,
-        fp16=fp16,
-        preprocess_in_graph=preprocess_in_graph,
-        dynamic_size=dynamic_size,
-        input_name=input_name,
-        input_shape=in_shape,
-        output_shapes={"cls": ["batch", dim], "patch_tokens": ["batch", "tokens" if dynamic_size else grid, dim]},
-        tolerance=FP16_RELATIVE_TOLERANCE if fp16 else FP32_TOLERANCE,
-    )
-    if verify:
-        _verify(model, report, size, real_frames, batch_sizes)
-    return report
 
 
 def _verify(

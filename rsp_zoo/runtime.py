@@ -17,16 +17,26 @@ INFERENCE_PRECISIONS = ("auto", "fp32", "bf16")
 TRAINING_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 # CPU flags (Linux /proc/cpuinfo) of bf16 matrix hardware.
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+# CPU flags of int8 dot-product units (ONNX Runtime's int8 GEMMs use them without saturation).
+INT8_DOT_CPU_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
 
 
 @lru_cache(maxsize=1)
+def _cpu_flags() -> frozenset[str]:
+    try:
+        return frozenset(Path("/proc/cpuinfo").read_text().split())
+    except OSError:  # not Linux: no cheap way to tell, stay with the paths that need nothing
+        return frozenset()
+
+
 def cpu_has_native_bf16() -> bool:
     """Whether this CPU has bf16 matrix units (AMX or AVX512-BF16)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:  # not Linux: no cheap way to tell, stay with fp32
-        return False
-    return any(flag in flags.split() for flag in BF16_CPU_FLAGS)
+    return any(flag in _cpu_flags() for flag in BF16_CPU_FLAGS)
+
+
+def cpu_has_int8_dot() -> bool:
+    """Whether this CPU has int8 dot-product units (AMX-INT8, AVX512-VNNI or AVX-VNNI)."""
+    return any(flag in _cpu_flags() for flag in INT8_DOT_CPU_FLAGS)
 
 
 def inference_precision(precision: str, device: torch.device) -> str:

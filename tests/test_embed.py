@@ -106,8 +106,9 @@ def bf16_cpu(request, monkeypatch) -> bool:
 
 def test_onnxruntime_backend_matches_pytorch(tiny, image_folder, bf16_cpu):
     eager = embed(tiny, [image_folder], output="grid", backend="torch", precision="fp32", progress=False)
-    # precision "auto" with a named ONNX backend means fp32 on either CPU: no error.
-    onnx = embed(tiny, [image_folder], output="grid", backend="onnxruntime", batch_size=2, progress=False)
+    onnx = embed(
+        tiny, [image_folder], output="grid", backend="onnxruntime", precision="fp32", batch_size=2, progress=False
+    )
     assert (eager.backend, onnx.backend, onnx.precision) == ("torch", "onnxruntime", "fp32")
     np.testing.assert_allclose(onnx.array, eager.array, atol=1e-4)
     assert onnx.records == eager.records
@@ -122,22 +123,45 @@ def test_resolve_engine(bf16_cpu):
     cpu = torch.device("cpu")
     many = embed_module.ONNX_MIN_IMAGES
     auto = "bf16" if bf16_cpu else "fp32"
-    # auto/auto: bf16 in PyTorch where the CPU has bf16 units, else fp32 in ONNX Runtime for big jobs.
-    assert resolve_engine("auto", "auto", cpu, many) == (("torch", "bf16") if bf16_cpu else ("onnxruntime", "fp32"))
-    assert resolve_engine("auto", "auto", cpu, many - 1) == ("torch", auto)  # export would cost more than it saves
-    assert resolve_engine("auto", "fp32", cpu, many) == ("onnxruntime", "fp32")
+    # auto/auto: bf16 weights in PyTorch where the CPU has bf16 units, else int8 ONNX Runtime for big jobs.
+    assert resolve_engine("auto", "auto", cpu, many) == (("torch", "bf16") if bf16_cpu else ("onnxruntime", "int8"))
+    assert resolve_engine("auto", "auto", cpu, many - 1) == ("torch", auto)  # the export would cost more than it saves
+    assert resolve_engine("auto", "auto", cpu, None) == ("torch", auto)
+    assert resolve_engine("auto", "fp32", cpu, many) == ("torch", "fp32")
     assert resolve_engine("auto", "bf16", cpu, many) == ("torch", "bf16")
+    assert resolve_engine("auto", "int8", cpu, 1) == ("onnxruntime", "int8")  # asked for: whatever the size
     assert resolve_engine("torch", "auto", cpu, many) == ("torch", auto)
-    assert resolve_engine("onnxruntime", "auto", cpu, 1) == ("onnxruntime", "fp32")
+    assert resolve_engine("onnxruntime", "auto", cpu, 1) == ("onnxruntime", "int8")
     assert resolve_engine("onnxruntime", "fp32", cpu, None) == ("onnxruntime", "fp32")
-    with pytest.raises(ValueError, match="runs fp32, not bf16"):
+    with pytest.raises(ValueError, match="runs fp32 or int8, not bf16"):
         resolve_engine("onnxruntime", "bf16", cpu, many)
+    with pytest.raises(ValueError, match="runs fp32 or bf16, not int8"):
+        resolve_engine("torch", "int8", cpu, many)
     with pytest.raises(ValueError, match="runs on the CPU"):
         resolve_engine("onnxruntime", "auto", torch.device("meta"), many)
     with pytest.raises(ValueError, match="backend must be one of"):
         resolve_engine("tensorrt", "fp32", cpu, many)
     with pytest.raises(ValueError, match="precision must be one of"):
         resolve_engine("onnxruntime", "fp8", cpu, many)
+
+
+def test_int8_backend_is_verified_and_reported(tiny, image_folder, bf16_cpu):
+    eager = embed(tiny, [image_folder], backend="torch", precision="fp32", progress=False)
+    int8 = embed(tiny, [image_folder], precision="int8", batch_size=2, progress=False)
+    assert (int8.backend, int8.precision) == ("onnxruntime", "int8")
+    assert any("int8 vs fp32 cosine" in check and check.endswith("ok") for check in int8.metadata["checks"])
+    cosine = torch.nn.functional.cosine_similarity(torch.from_numpy(int8.array), torch.from_numpy(eager.array))
+    assert float(cosine.min()) > 0.99
+    assert not np.array_equal(int8.array, eager.array)  # it did run the quantised graph
+
+
+def test_bf16_backend_casts_the_weights_not_the_callers_model(tiny, image_folder):
+    eager = embed(tiny, [image_folder], backend="torch", precision="fp32", progress=False)
+    bf16 = embed(tiny, [image_folder], backend="torch", precision="bf16", progress=False)
+    assert next(tiny.parameters()).dtype == torch.float32
+    assert bf16.array.dtype == np.float32 and not np.array_equal(bf16.array, eager.array)
+    cosine = torch.nn.functional.cosine_similarity(torch.from_numpy(bf16.array), torch.from_numpy(eager.array))
+    assert float(cosine.min()) > 0.99
 
 
 @pytest.mark.parametrize("suffix", [".npy", ".safetensors"])

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ...features import extract_features
+from ...engine import Encoder, check_engine
 from ...fileio import atomic_write
 from . import report
 from .demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos
@@ -39,26 +39,35 @@ EMBED_BATCH = 250
 
 @dataclass
 class EncoderRunner:
-    """A frozen encoder with its preprocessing: uint8 frames in, [CLS] out."""
+    """A frozen encoder with its preprocessing: uint8 frames in, [CLS] out, through ``engine``."""
 
     model: nn.Module
     transform: Callable[[Any], torch.Tensor]
+    engine: Encoder
 
     @torch.inference_mode()
     def __call__(self, frames: np.ndarray) -> torch.Tensor:
         """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
-        return extract_features(self.model, self.transform(torch.from_numpy(frames))).cls.float()
+        return self.engine(self.transform(torch.from_numpy(frames)))[0]
 
 
-def load_encoders(model: str, *, baseline: bool = True, init_seed: int = 0) -> dict[str, EncoderRunner]:
-    """The model and (``baseline``) its random-init twin, the same architecture with seeded random weights."""
+def load_encoders(
+    model: str, *, baseline: bool = True, init_seed: int = 0, engine: tuple[str, str] = ("auto", "auto")
+) -> dict[str, EncoderRunner]:
+    """The model and (``baseline``) its random-init twin, the same architecture with seeded random weights.
+
+    ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.engine.check_engine`; the default
+    is the fastest verified path for this CPU (a rollout encodes one frame per env and step, so
+    the seconds of building it are repaid within the first episodes).
+    """
     import rsp_zoo
 
     runners = {}
     for tag in ENCODERS if baseline else ENCODERS[:1]:
         torch.manual_seed(init_seed)  # the random twin is the same network on every run
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
-        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder))
+        backend, precision = check_engine(*engine, next(encoder.parameters()).device)
+        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), Encoder(encoder, backend, precision))
     return runners
 
 
@@ -210,6 +219,9 @@ def run_metaworld(
     out = Path(out)
     started = time.perf_counter()
     runners = load_encoders(model, baseline=baseline)
+    engine = runners["pretrained"].engine.label
+    if progress:
+        tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
     if protocol.size is None:
         protocol = replace(protocol, size=resize_size(runners["pretrained"].model))
     settings = {"model": str(model), "protocol": asdict(protocol)}
@@ -235,6 +247,7 @@ def run_metaworld(
                 env.close()
     summary = report.summarize(out, model=str(model), tasks=tasks, protocol=protocol, encoders=list(runners))
     summary["wall_s_this_invocation"] = round(time.perf_counter() - started, 1)
+    summary["engine"] = engine
     report.write_report(out, summary)
     return summary
 
@@ -284,6 +297,8 @@ def _run_seed(
     best = max(per_epoch, key=lambda e: (per_epoch[e], -int(e)))
     return {
         "encoder": tag,
+        "engine": runner.engine.label,
+        "engine_checks": runner.engine.checks,
         "task": task,
         "seed": seed,
         "success_by_epoch": per_epoch,

@@ -1,0 +1,98 @@
+"""The inference path per CPU kind, the int8 graph's own check, and `rsp-zoo export --int8`."""
+
+from __future__ import annotations
+
+import onnx
+import pytest
+import torch
+from _tiny_model import tiny_vit32
+
+from rsp_zoo import engine as engine_module
+from rsp_zoo import onnx_quantize, runtime
+from rsp_zoo.cli import main
+from rsp_zoo.engine import Encoder, check_engine, fastest_engine
+from rsp_zoo.errors import RspZooError
+from rsp_zoo.features import extract_features
+from rsp_zoo.onnx_export import export_onnx
+from rsp_zoo.onnx_quantize import quantize_int8
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return tiny_vit32()
+
+
+@pytest.mark.parametrize("bf16_units", [True, False], ids=["amx-cpu", "avx2-cpu"])
+def test_fastest_engine_follows_the_cpu(monkeypatch, bf16_units):
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
+    assert fastest_engine(CPU) == (("torch", "bf16") if bf16_units else ("onnxruntime", "int8"))
+    assert check_engine("auto", "auto", CPU) == fastest_engine(CPU)
+    # Without onnxruntime installed, an AVX2 CPU stays in exact eager PyTorch.
+    monkeypatch.setattr(engine_module.importlib.util, "find_spec", lambda name: None)
+    assert fastest_engine(CPU) == (("torch", "bf16") if bf16_units else ("torch", "fp32"))
+
+
+@pytest.mark.parametrize("int8_dot", [True, False], ids=["vnni-cpu", "avx2-cpu"])
+def test_int8_graph_is_verified_with_reduce_range_where_needed(tiny, tmp_path, monkeypatch, int8_dot):
+    monkeypatch.setattr(runtime, "cpu_has_int8_dot", lambda: int8_dot)
+    fp32 = export_onnx(tiny, tmp_path / "m.onnx", verify=False)
+    report = quantize_int8(tiny, fp32.path, tmp_path / "m.int8.onnx", img_size=(32, 32))
+    assert report.reduce_range is not int8_dot  # 7-bit weights where u8s8 kernels could saturate
+    assert report.ok and set(report.min_cosine) == {"cls", "patch_tokens"}, report.summary()
+    assert "MatMulInteger" in {n.op_type for n in onnx.load(str(report.path)).graph.node}
+    monkeypatch.setitem(onnx_quantize.INT8_MIN_COSINE, "cls", 1.01)  # no quantised graph can meet it
+    strict = quantize_int8(tiny, fp32.path, tmp_path / "strict.onnx", img_size=(32, 32))
+    assert not strict.ok and "FAILED" in strict.summary()
+
+
+def test_encoder_refuses_an_int8_graph_that_fails_its_check(tiny, monkeypatch):
+    monkeypatch.setitem(onnx_quantize.INT8_MIN_COSINE, "cls", 1.01)
+    with pytest.raises(RspZooError, match="int8 graph strays from fp32"):
+        Encoder(tiny, "onnxruntime", "int8")(torch.randn(2, 3, 32, 32))
+
+
+@pytest.mark.parametrize(
+    ("backend", "precision"), [("torch", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32")]
+)
+def test_encoder_paths_agree_with_eager_fp32_at_any_size(tiny, backend, precision):
+    run = Encoder(tiny, backend, precision)
+    for size in ((32, 32), (48, 64)):  # the ONNX paths build one verified graph per size
+        x = torch.randn(3, 3, *size)
+        with torch.inference_mode():
+            expected = extract_features(tiny, x)
+        cls, grid = run(x)
+        assert grid.shape == expected.patch_grid.shape and cls.dtype == torch.float32
+        cosine = torch.nn.functional.cosine_similarity(cls, expected.cls)
+        assert float(cosine.min()) > (0.999999 if precision == "fp32" else 0.99)
+    assert run.label == f"{backend} {precision}"
+    assert len(run.checks) == (0 if backend == "torch" else 2 if precision == "fp32" else 4)
+
+
+def test_export_int8_command_writes_and_checks_the_quantised_graph(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "enc.onnx"
+    argv = ["export", "vit_t16_skvideo", "--random-init", "--img-size", "32", "--onnx", str(out), "--int8"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "parity ok" in printed and "int8 vs fp32 cosine" in printed and printed.rstrip().endswith("ok")
+    assert "MatMulInteger" in {n.op_type for n in onnx.load(str(out)).graph.node}
+    assert (tmp_path / "enc.fp32.onnx").is_file()
+    monkeypatch.setitem(onnx_quantize.INT8_MIN_COSINE, "patch_tokens", 1.01)
+    assert main(argv) == 1
+    assert capsys.readouterr().out.rstrip().endswith("FAILED")
+    assert main([*argv, "--no-verify"]) == 0  # still quantised, only the check skipped
+    assert "int8 check skipped" in capsys.readouterr().out
+    assert main([*argv, "--fp16"]) != 0
+    assert "rsp-zoo: error: --int8 quantises a fixed-size fp32 graph: drop --fp16" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bf16_units", [True, False], ids=["amx-cpu", "avx2-cpu"])
+def test_probe_encoders_run_the_fastest_path_for_the_cpu(monkeypatch, bf16_units):
+    from rsp_zoo.eval.robot.probe import load_encoders
+
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
+    runners = load_encoders("vit_t16_skvideo", baseline=False)
+    assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "onnxruntime int8")
+    exact = load_encoders("vit_t16_skvideo", baseline=False, engine=("torch", "fp32"))
+    assert exact["pretrained"].engine.label == "torch fp32"
