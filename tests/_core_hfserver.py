@@ -13,6 +13,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 
@@ -94,18 +95,7 @@ class FakeHub:
                     (206, {"Content-Range": f"bytes {start}-{len(body) - 1}/{len(body)}"}) if start else (200, {})
                 )
                 self._headers(hosted, status, len(part), extra)
-                cut = hosted.cuts_left > 0
-                if cut:
-                    hosted.cuts_left -= 1
-                    part = part[: len(part) // 2]
-                for offset in range(0, len(part), 1 << 16):
-                    self.wfile.write(part[offset : offset + (1 << 16)])
-                    if hosted.delay_s:
-                        time.sleep(hosted.delay_s)
-                if cut:  # drop the connection with the body unfinished
-                    self.wfile.flush()
-                    self.close_connection = True
-                    self.connection.shutdown(2)
+                send_body(self, part, hosted, chunk=1 << 16)
 
         self._server, self.endpoint = serve(Handler)
         return self
@@ -126,3 +116,24 @@ def shut_down(server: ThreadingHTTPServer | None) -> None:
     if server is not None:
         server.shutdown()
         server.server_close()
+
+
+def send_body(handler: BaseHTTPRequestHandler, part: bytes, hosted: Any, *, chunk: int) -> bool:
+    """Write a response body in chunks, as a slow or broken server would.
+
+    ``hosted.cuts_left`` > 0: send half the body, drop the connection and count the cut down;
+    ``hosted.delay_s``: sleep after every chunk. Returns whether the body was cut.
+    """
+    cut = hosted.cuts_left > 0
+    if cut:
+        hosted.cuts_left -= 1
+        part = part[: len(part) // 2]
+    for offset in range(0, len(part), chunk):
+        handler.wfile.write(part[offset : offset + chunk])
+        if hosted.delay_s:
+            time.sleep(hosted.delay_s)
+    if cut:  # drop the connection with the body unfinished
+        handler.wfile.flush()
+        handler.close_connection = True
+        handler.connection.shutdown(2)
+    return cut

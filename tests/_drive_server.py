@@ -22,6 +22,8 @@ import uuid
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+from _core_hfserver import send_body
+
 CONFIRM_PAGE = """<!DOCTYPE html><html><head><title>Google Drive - Virus scan warning</title></head><body>
 <p>Google Drive can't scan this file for viruses.</p><p>{name} is too large for Google to scan.</p>
 <form id="download-form" action="{action}" method="get">
@@ -128,19 +130,8 @@ class FakeDrive:
                 if start:
                     self.send_header("Content-Range", f"bytes {start}-{len(body) - 1}/{len(body)}")
                 self.end_headers()
-                cut = hosted.cuts_left > 0
-                if cut:
-                    hosted.cuts_left -= 1
-                    part = part[: len(part) // 2]
-                for offset in range(0, len(part), 1 << 14):
-                    self.wfile.write(part[offset : offset + (1 << 14)])
-                    if hosted.delay_s:
-                        time.sleep(hosted.delay_s)
+                send_body(self, part, hosted, chunk=1 << 14)
                 drive.last_body_sent_at = time.time()
-                if cut:  # drop the connection with the body unfinished
-                    self.wfile.flush()
-                    self.close_connection = True
-                    self.connection.shutdown(2)
 
         self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._server.daemon_threads = True
