@@ -1,8 +1,9 @@
 """Features for a robot policy: a batch of video frames -> one [CLS] vector per frame.
 
 A policy consumes the encoder's [CLS] embedding of each camera frame. This reads frames of a real
-clip, embeds them in one batch (bf16 autocast where the CPU/GPU has bf16 matrix units, else fp32:
-see docs/inference.md) and prints how similar consecutive frames are.
+clip, embeds them in one batch through the fastest verified path for this machine (bf16 weights
+where the CPU/GPU has bf16 matrix units, else int8 ONNX Runtime: see docs/inference.md) and prints
+how similar consecutive frames are.
 
     python examples/robot_features.py --frames 16
 """
@@ -16,7 +17,7 @@ import torch
 from _common import sample_clip
 
 import rsp_zoo
-from rsp_zoo.runtime import autocast, inference_precision
+from rsp_zoo.engine import Encoder, fastest_engine
 from rsp_zoo.video import probe, read_frames
 
 
@@ -34,12 +35,10 @@ def main() -> None:
     frames = read_frames(clip, indices)  # (T, H, W, 3) uint8, as a camera delivers them
 
     model = rsp_zoo.load(args.model)
-    device = torch.device("cpu")
-    precision = inference_precision("auto", device)
-    with torch.inference_mode(), autocast(precision, device):
-        cls = rsp_zoo.extract_features(model, rsp_zoo.preprocess(model)(frames)).cls.float()  # (T, D)
+    encoder = Encoder(model, *fastest_engine(torch.device("cpu")))
+    cls, _ = encoder(rsp_zoo.preprocess(model)(frames))  # (T, D) float32
 
-    print(f"{len(frames)} frames of {clip.name} -> features {tuple(cls.shape)} ({precision})")
+    print(f"{len(frames)} frames of {clip.name} -> features {tuple(cls.shape)} ({encoder.label})")
     unit = torch.nn.functional.normalize(cls, dim=1)
     similarity = (unit[1:] * unit[:-1]).sum(1)
     print(f"cosine similarity of consecutive frames: mean {similarity.mean():.3f}, min {similarity.min():.3f}")
