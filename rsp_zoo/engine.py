@@ -33,16 +33,15 @@ BACKEND_PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8")
 
 
 def fastest_engine(device: torch.device) -> tuple[str, str]:
-    """The fastest verified (backend, precision) for ``device``, decided by the detected hardware."""
-    if device.type == "cuda":
-        return "torch", "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    if device.type != "cpu":
-        return "torch", "fp32"
-    if runtime.cpu_has_native_bf16():
-        return "torch", "bf16"
-    if importlib.util.find_spec("onnxruntime") is not None:
+    """The fastest verified (backend, precision) for ``device``, decided by the detected hardware.
+
+    bf16 weights in PyTorch where :func:`rsp_zoo.runtime.inference_precision` finds bf16 units;
+    on a CPU without them, int8 ONNX Runtime when it is installed, else eager fp32.
+    """
+    precision = runtime.inference_precision("auto", device)
+    if device.type == "cpu" and precision == "fp32" and importlib.util.find_spec("onnxruntime") is not None:
         return "onnxruntime", "int8"
-    return "torch", "fp32"
+    return "torch", precision
 
 
 def check_engine(backend: str, precision: str, device: torch.device) -> tuple[str, str]:
