@@ -9,9 +9,11 @@ and an existing file under the final name is left untouched.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -118,3 +120,31 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
         raise ValueError(f"cannot read image {str(path)!r}: {err}; replace or re-extract this file") from err
     except ValueError as err:
         raise ValueError(f"image {str(path)!r}: {err}") from err
+
+
+# (real path, size, mtime_ns, inode) -> sha256, so one process hashes a file once.
+_SHA256_MEMO: dict[tuple[str, int, int, int], str] = {}
+
+
+def sha256_file(path: str | os.PathLike[str], *, use_memo: bool = True) -> str:
+    """Hex sha256 of a file; remembered per (path, size, mtime) within the process unless ``use_memo=False``."""
+    stat = os.stat(path)
+    key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns, stat.st_ino)
+    if use_memo and key in _SHA256_MEMO:
+        return _SHA256_MEMO[key]
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 20):
+            digest.update(chunk)
+    _SHA256_MEMO[key] = digest.hexdigest()
+    return _SHA256_MEMO[key]
+
+
+@contextmanager
+def locked(lock_file: str | os.PathLike[str]) -> Iterator[None]:
+    """Hold an inter-process lock on ``lock_file`` (created if missing, left in place) for the block."""
+    from filelock import FileLock
+
+    Path(lock_file).parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(lock_file)):
+        yield

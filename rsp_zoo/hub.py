@@ -22,29 +22,23 @@ the network; Hub failures are told apart (not found, rate limited, server error)
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
 import time
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
+from contextlib import AbstractContextManager
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
-from .fileio import atomic_write
+from .fileio import atomic_write, locked, sha256_file
 from .hfhub import downloads_off, hf_cache_dir, hf_cached, hf_download
 from .registry import HOME_ENV, cache_dir, model_info, resolve_name
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
     import torch
-
-try:
-    import fcntl
-except ImportError:  # Windows: no advisory locks; the rename is still atomic
-    fcntl = None
 
 __all__ = ["HOME_ENV", "cache_dir", "cached_path", "download", "import_release", "resolve_weights", "store_weights"]
 
@@ -52,22 +46,6 @@ HF_PREFIX = "hf-hub:"
 
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 _CHUNK = 1 << 20
-# (real path, size, mtime_ns, inode) -> sha256, so one process hashes a file once.
-_VERIFIED: dict[tuple[str, int, int, int], str] = {}
-
-
-def sha256_file(path: str | Path, *, use_memo: bool = True) -> str:
-    """Hex sha256 of a file; remembered per (path, size, mtime) within the process unless ``use_memo=False``."""
-    stat = os.stat(path)
-    key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns, stat.st_ino)
-    if use_memo and key in _VERIFIED:
-        return _VERIFIED[key]
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    _VERIFIED[key] = digest.hexdigest()
-    return _VERIFIED[key]
 
 
 def _check(path: Path, sha256: str, size: int | None, *, what: str, fix: str, root: Path | None) -> Path:
@@ -247,14 +225,9 @@ def safetensors_bytes(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str
     return _canonical_header(save(tensors, metadata=dict(metadata or {"format": "pt"})))
 
 
-@contextmanager
-def _locked(folder: Path) -> Iterator[None]:
+def _locked(folder: Path) -> AbstractContextManager[None]:
     """Hold the model folder's lock: renames into the folder and its clean-up happen one process at a time."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "a+b") as handle:
-        if fcntl is not None:
-            fcntl.flock(handle, fcntl.LOCK_EX)  # released when the handle closes
-        yield
+    return locked(folder / ".lock")
 
 
 def _incoming(folder: Path, weights: Mapping[str, torch.Tensor] | Path, metadata: Mapping[str, str] | None) -> Path:

@@ -17,7 +17,6 @@ use its result.
 
 from __future__ import annotations
 
-import hashlib
 import html
 import http.client
 import http.cookiejar
@@ -34,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ChecksumError, RspZooError, WeightsUnavailableError
-from .fileio import atomic_write
+from .fileio import atomic_write, locked, sha256_file
 from .hfhub import OFFLINE_ENV, downloads_off
 from .registry import cache_dir
 
@@ -241,19 +240,11 @@ def _manual_route(entry: dict[str, Any]) -> str:
     return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _check_release_file(entry: dict[str, Any], path: Path) -> str:
     """The file's sha256, after checking it against the pinned ``release_sha256``/``release_size_bytes``."""
     sha, size = entry.get("release_sha256"), entry.get("release_size_bytes")
     actual_size = path.stat().st_size
-    actual = _sha256(path)
+    actual = sha256_file(path, use_memo=False)
     if sha is not None and (actual != sha or actual_size != size):
         path.unlink(missing_ok=True)
         raise ChecksumError(
@@ -318,11 +309,9 @@ def fetch_release(
             f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
             f"or {_manual_route(entry)}."
         )
-    from filelock import FileLock
-
     folder = cache_dir() / "downloads"
     folder.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(folder / f"{name}.lock")):
+    with locked(folder / f"{name}.lock"):
         done = cached()
         if done is not None:  # another process fetched it while this one waited for the lock
             return done
