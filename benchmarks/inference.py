@@ -13,7 +13,7 @@ matmul FLOP/s over the model's FLOPs per image.
     python benchmarks/inference.py --json out/bench_inference.json
 
 Speed does not depend on the weights: the architecture is built with random weights, so the
-benchmark runs offline; accuracy is measured on it and on vit_t16_skvideo with its weights. Run
+benchmark runs offline; accuracy is measured on it and on vit_t16_metaworld with its weights. Run
 it on an idle machine; numbers on a shared CPU are noisy (the load average is printed).
 """
 
@@ -187,8 +187,8 @@ def main() -> None:
         "--accuracy-models",
         nargs="*",
         default=None,
-        help="registry names for the accuracy check (default: the random-init --model and vit_t16_skvideo "
-        "with its weights; --quick: vit_t16_skvideo); none to skip",
+        help="registry names for the accuracy check (default: the random-init --model and vit_t16_metaworld "
+        "with its weights; --quick: vit_t16_metaworld); none to skip",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--json", help="also write the results to this JSON file")
@@ -204,7 +204,7 @@ def main() -> None:
     names = [n for n in PATH_NAMES if not (args.skip_compile and n == COMPILED)]
     accuracy_models = args.accuracy_models
     if accuracy_models is None:
-        accuracy_models = ["vit_t16_skvideo"] if args.quick else [args.model, "vit_t16_skvideo"]
+        accuracy_models = ["vit_t16_metaworld"] if args.quick else [args.model, "vit_t16_metaworld"]
 
     torch.manual_seed(0)
     model = rsp_zoo.load(args.model, pretrained=False)

@@ -1,6 +1,6 @@
 """How far torch's antialiased resize lands from PIL's, in pixels and in embeddings.
 
-    python benchmarks/resize_parity.py [--model vit_t16_skvideo] [--frames 8]
+    python benchmarks/resize_parity.py [--model vit_t16_metaworld] [--frames 8]
 
 ``rsp_zoo.preprocess`` resizes uint8 tensors with a port of PIL's resampler, so tensors and PIL
 images give the same batch. This script measures what the simpler alternative, torchvision's

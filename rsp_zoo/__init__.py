@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from .preprocess import Preprocess, preprocess
     from .registry import list_models, model_info, resolve_name
 
-DEFAULT_MODEL = "vit_t16_skvideo"
+DEFAULT_MODEL = "vit_t16_metaworld"
 
 # public name -> the submodule that defines it ("" for a submodule itself; the ones that were
 # imported eagerly before stay reachable as attributes after a bare `import rsp_zoo`)

@@ -10,7 +10,7 @@ import rsp_zoo
 
 def tiny_vit32() -> VisionTransformer:
     torch.manual_seed(0)
-    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    model = rsp_zoo.load("vit_t16_metaworld", pretrained=False)
     model.set_input_size(img_size=(32, 32))
     model.pretrained_cfg = {**model.pretrained_cfg, "input_size": (3, 32, 32)}
     return model

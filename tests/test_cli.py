@@ -41,9 +41,9 @@ def test_list_json_from_console_script():
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)
     assert [r["name"] for r in rows] == rsp_zoo.list_models()
-    tiny = next(r for r in rows if r["name"] == "vit_t16_skvideo")
+    tiny = next(r for r in rows if r["name"] == "vit_t16_metaworld")
     assert tiny["architecture"] == "vit_tiny_patch16_224"
-    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    model = rsp_zoo.load("vit_t16_metaworld", pretrained=False)
     assert tiny["params"] == sum(p.numel() for p in model.parameters())  # ViT-Ti/16, 6 blocks: 2.8M
     assert set(tiny) >= {"cached", "source", "path"}
 
@@ -57,7 +57,7 @@ def test_embed_from_console_script_records_input_order(tmp_path, skvideo_clips):
     clip = skvideo_clips["bikes"]
     out = tmp_path / "emb.safetensors"
     result = run_cli(
-        "embed", "vit_t16_skvideo", str(clip), str(folder), "--out", str(out), "--random-init",
+        "embed", "vit_t16_metaworld", str(clip), str(folder), "--out", str(out), "--random-init",
         "--img-size", "32", "--max-frames", "3", "--frame-step", "2", "--batch-size", "2", "--output", "grid",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -66,12 +66,12 @@ def test_embed_from_console_script_records_input_order(tmp_path, skvideo_clips):
     assert [(Path(r["source"]).name, r["frame"]) for r in header["inputs"]] == [
         ("bikes.mp4", 0), ("bikes.mp4", 2), ("bikes.mp4", 4), ("a.jpg", None), ("b.png", None)
     ]  # fmt: skip
-    assert header["model"] == "vit_t16_skvideo" and header["output"] == "grid"
+    assert header["model"] == "vit_t16_metaworld" and header["output"] == "grid"
     assert np.isfinite(array).all()
 
 
 def test_user_mistakes_print_one_line_through_python_m(tmp_path):
-    result = run_cli("embed", "vit_t16_skvideo", str(tmp_path / "missing.mp4"), "--out", "x.npy", module=True)
+    result = run_cli("embed", "vit_t16_metaworld", str(tmp_path / "missing.mp4"), "--out", "x.npy", module=True)
     assert result.returncode == 1
     assert_one_line_error(result.stderr, "missing.mp4", "does not exist")
 
@@ -81,11 +81,11 @@ def test_user_mistakes_print_one_line_through_python_m(tmp_path):
     [
         (["info", "vit_s16_k4OO"], ["unknown model", "vit_s16_k400"], 1),
         (["frobnicate"], ["invalid choice"], 2),
-        (["embed", "vit_t16_skvideo"], ["required"], 2),
-        (["embed", "vit_t16_skvideo", "x.png", "--out", "x.npy", "--batch-size", "0"], ["positive integer"], 2),
-        (["embed", "vit_t16_skvideo", "x.png", "--out", "x.npy", "--device", "tpu9"], ["unknown device", "tpu9"], 2),
+        (["embed", "vit_t16_metaworld"], ["required"], 2),
+        (["embed", "vit_t16_metaworld", "x.png", "--out", "x.npy", "--batch-size", "0"], ["positive integer"], 2),
+        (["embed", "vit_t16_metaworld", "x.png", "--out", "x.npy", "--device", "tpu9"], ["unknown device", "tpu9"], 2),
         (["eval", "davis", "--data", "d", "--results", "r", "--device", "gpu"], ["unknown device", "gpu"], 2),
-        (["export", "vit_t16_skvideo", "--onnx", "x.onnx", "--random-init", "--img-size", "30"], ["patch size"], 1),
+        (["export", "vit_t16_metaworld", "--onnx", "x.onnx", "--random-init", "--img-size", "30"], ["patch size"], 1),
         (["download", "vit_b16_k400", "--no-progress"], ["vit_b16_k400", "rsp-zoo import"], 1),
         (["import", "vit_s16_k400", "missing.pth"], ["missing.pth", "does not exist"], 1),
     ],
@@ -102,10 +102,10 @@ def test_errors_are_one_line_and_nonzero(argv, needles, status, capsys, tmp_path
 def test_unreadable_inputs_are_user_errors(tmp_path, capsys):
     bad_video = tmp_path / "broken.mp4"
     bad_video.write_bytes(b"not a video at all")
-    args = ["embed", "vit_t16_skvideo", str(bad_video), "--out", str(tmp_path / "o.npy"), "--random-init"]
+    args = ["embed", "vit_t16_metaworld", str(bad_video), "--out", str(tmp_path / "o.npy"), "--random-init"]
     assert main([*args, "--img-size", "32", "--no-progress"]) == 1
     assert_one_line_error(capsys.readouterr().err, "broken.mp4")
-    assert main(["embed", "vit_t16_skvideo", str(bad_video), "--out", str(tmp_path / "o.txt")]) == 1
+    assert main(["embed", "vit_t16_metaworld", str(bad_video), "--out", str(tmp_path / "o.txt")]) == 1
     assert_one_line_error(capsys.readouterr().err, ".npy or .safetensors")
 
 

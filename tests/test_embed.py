@@ -168,14 +168,14 @@ def test_bf16_backend_casts_the_weights_not_the_callers_model(tiny, image_folder
 def test_save_and_load_round_trip(tmp_path, suffix):
     array = np.arange(24, dtype=np.float32).reshape(3, 8)
     records = [{"source": "a.mp4", "frame": 0}, {"source": "a.mp4", "frame": 5}, {"source": "b.png", "frame": None}]
-    result = Embeddings(array, records, "cls", "fp32", metadata={"model": "vit_t16_skvideo"})
+    result = Embeddings(array, records, "cls", "fp32", metadata={"model": "vit_t16_metaworld"})
     written = save_embeddings(result, tmp_path / f"sub/emb{suffix}")
     assert written[0].is_file() and len(written) == (2 if suffix == ".npy" else 1)
     if suffix == ".npy":  # emb.npy's header is emb.json, not emb.npy.json
         assert written[1] == tmp_path / "sub/emb.json"
     loaded, header = load_embeddings(written[0])
     np.testing.assert_array_equal(loaded, array)
-    assert header["inputs"] == records and header["model"] == "vit_t16_skvideo" and header["shape"] == [3, 8]
+    assert header["inputs"] == records and header["model"] == "vit_t16_metaworld" and header["shape"] == [3, 8]
     with pytest.raises(ValueError, match=r"\.npy or \.safetensors"):
         save_embeddings(result, tmp_path / "emb.pt")
 

@@ -72,7 +72,7 @@ def test_encoder_paths_agree_with_eager_fp32_at_any_size(tiny, backend, precisio
 
 def test_export_int8_command_writes_and_checks_the_quantised_graph(tmp_path, capsys, monkeypatch):
     out = tmp_path / "enc.onnx"
-    argv = ["export", "vit_t16_skvideo", "--random-init", "--img-size", "32", "--onnx", str(out), "--int8"]
+    argv = ["export", "vit_t16_metaworld", "--random-init", "--img-size", "32", "--onnx", str(out), "--int8"]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "parity ok" in printed and "int8 vs fp32 cosine" in printed and printed.rstrip().endswith("ok")
@@ -92,7 +92,7 @@ def test_probe_encoders_run_the_fastest_path_for_the_cpu(monkeypatch, bf16_units
     from rsp_zoo.eval.robot.probe import load_encoders
 
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
-    runners = load_encoders("vit_t16_skvideo", baseline=False)
+    runners = load_encoders("vit_t16_metaworld", baseline=False)
     assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "onnxruntime int8")
-    exact = load_encoders("vit_t16_skvideo", baseline=False, engine=("torch", "fp32"))
+    exact = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))
     assert exact["pretrained"].engine.label == "torch fp32"

@@ -71,7 +71,7 @@ def test_eval_davis_with_a_model_runs_and_resumes(davis_root, tmp_path, capsys):
         "--data",
         str(davis_root),
         "--model",
-        "vit_t16_skvideo",
+        "vit_t16_metaworld",
         "--random-init",
         "--out",
         str(out),
@@ -96,8 +96,8 @@ def test_eval_davis_with_a_model_runs_and_resumes(davis_root, tmp_path, capsys):
     "extra,message",
     [
         ([], "needs --model NAME"),
-        (["--model", "vit_t16_skvideo", "--results", "r"], "not both"),
-        (["--model", "vit_t16_skvideo"], "--out DIR is required"),
+        (["--model", "vit_t16_metaworld", "--results", "r"], "not both"),
+        (["--model", "vit_t16_metaworld"], "--out DIR is required"),
         (["--results", "/nonexistent/results"], "results folder /nonexistent/results does not exist"),
     ],
 )

@@ -140,7 +140,7 @@ def test_score_davis_ground_truth_scores_one(davis_root, tmp_path):
 def test_zoo_model_features_run_end_to_end(davis_root, tmp_path):
     import rsp_zoo
 
-    model = rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    model = rsp_zoo.load("vit_t16_metaworld", pretrained=False)
     features = pipeline.ModelFeatures(model, batch_size=3)
     frames = pipeline.prepare_frames([np.zeros((64, 112, 3), np.uint8)] * 4, (64, 112))
     grid = features(frames)

@@ -20,7 +20,7 @@ from rsp_zoo.onnx_export import ExportReport, ParityCheck, export_onnx, fixed_si
 @pytest.fixture(scope="module")
 def tiny():
     torch.manual_seed(0)
-    return rsp_zoo.load("vit_t16_skvideo", pretrained=False)
+    return rsp_zoo.load("vit_t16_metaworld", pretrained=False)
 
 
 def _ops(path) -> set[str]:
@@ -107,7 +107,7 @@ def test_report_fails_over_the_tolerance(tmp_path):
 def test_export_command_prints_the_parity_and_succeeds(tmp_path, capsys):
     # In-process main(): the console script itself is driven by test_cli's subprocess tests.
     out = tmp_path / "cli.onnx"
-    assert main(["export", "vit_t16_skvideo", "--random-init", "--img-size", "32", "--onnx", str(out)]) == 0
+    assert main(["export", "vit_t16_metaworld", "--random-init", "--img-size", "32", "--onnx", str(out)]) == 0
     printed = capsys.readouterr().out
     assert out.is_file()
     assert "parity ok" in printed
@@ -118,6 +118,6 @@ def test_export_command_prints_the_parity_and_succeeds(tmp_path, capsys):
 def test_export_command_fails_when_parity_fails(tmp_path, capsys, monkeypatch):
     # A tolerance no float computation can meet: the command must report FAILED and exit 1.
     monkeypatch.setattr(export_module, "FP32_TOLERANCE", 0.0)
-    argv = ["export", "vit_t16_skvideo", "--random-init", "--img-size", "32", "--onnx", str(tmp_path / "f.onnx")]
+    argv = ["export", "vit_t16_metaworld", "--random-init", "--img-size", "32", "--onnx", str(tmp_path / "f.onnx")]
     assert main(argv) == 1
     assert "parity FAILED" in capsys.readouterr().out

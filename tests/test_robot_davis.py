@@ -75,7 +75,7 @@ def test_cli_writes_and_eval_davis_reads_it(mw_davis, tmp_path, capsys):
         == 0
     )
     code = main(
-        ["eval", "davis", "--model", "vit_t16_skvideo", "--data", str(root), "--out", str(out), "--no-progress"]
+        ["eval", "davis", "--model", "vit_t16_metaworld", "--data", str(root), "--out", str(out), "--no-progress"]
     )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())

@@ -79,7 +79,7 @@ def test_proprio_is_hand_xyz_and_gripper_by_hand():
 
 def test_demo_inputs_match_a_hand_computation(tmp_path):
     demos = load_or_record_demos(DemoSettings("drawer-open", 0, 64, 12, 1), tmp_path, progress=False)
-    runner = load_encoders("vit_t16_skvideo", baseline=False)["pretrained"]
+    runner = load_encoders("vit_t16_metaworld", baseline=False)["pretrained"]
     data = embed_demos(runner, demos)
     demo = demos[0]
     e = runner(demo.frames)
@@ -94,8 +94,8 @@ def test_demo_inputs_match_a_hand_computation(tmp_path):
 def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     cache = tmp_path / "demos"
     kwargs = dict(tasks=["drawer-open"], protocol=TINY, demo_cache=cache, progress=False)
-    first = run_metaworld("vit_t16_skvideo", tmp_path / "a", **kwargs)
-    second = run_metaworld("vit_t16_skvideo", tmp_path / "b", baseline=False, **kwargs)
+    first = run_metaworld("vit_t16_metaworld", tmp_path / "a", **kwargs)
+    second = run_metaworld("vit_t16_metaworld", tmp_path / "b", baseline=False, **kwargs)
     assert first["encoders"]["pretrained"] == second["encoders"]["pretrained"]  # same seeds, same numbers
     assert set(first["encoders"]) == {"pretrained", "random-init"}
     for tag in first["encoders"]:
@@ -109,10 +109,20 @@ def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     assert "random-init" in format_table(first)
     # A rerun finds every result and trains nothing: the result files are untouched.
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "a" / "runs").rglob("*.json")}
-    run_metaworld("vit_t16_skvideo", tmp_path / "a", **kwargs)
+    run_metaworld("vit_t16_metaworld", tmp_path / "a", **kwargs)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     with pytest.raises(ValueError, match="other settings"):
-        run_metaworld("vit_t16_skvideo", tmp_path / "a", **{**kwargs, "protocol": replace(TINY, epochs=5)})
+        run_metaworld("vit_t16_metaworld", tmp_path / "a", **{**kwargs, "protocol": replace(TINY, epochs=5)})
+    # The twin alone first (while the model trains), then the model: the folder ends as one full run.
+    alone = run_metaworld("vit_t16_metaworld", tmp_path / "c", pretrained=False, **kwargs)
+    assert set(alone["encoders"]) == {"random-init"}
+    assert alone["encoders"]["random-init"] == first["encoders"]["random-init"]
+    twin = tmp_path / "c" / "runs" / "random-init" / "drawer-open" / "seed0.json"
+    stamp = twin.stat().st_mtime_ns
+    assert run_metaworld("vit_t16_metaworld", tmp_path / "c", **kwargs)["encoders"] == first["encoders"]
+    assert twin.stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="nothing to measure"):
+        run_metaworld("vit_t16_metaworld", tmp_path / "d", baseline=False, pretrained=False, **kwargs)
 
 
 def test_interval95_is_the_t_interval():

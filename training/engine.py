@@ -44,6 +44,7 @@ from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
 from .distributed import DistInfo, gather_objects, param_checksum, setup_distributed
 from .model import RSP, from_release_state_dict, param_groups, release_state_dict
+from .objectives import norm_pix_target, patch_mse
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
 from .visualize import save_prediction_grid
@@ -52,7 +53,8 @@ log = logging.getLogger("rsp.train")
 
 PARTS = ("loss", "loss_post", "kl_loss", "kl_value", "mae_loss")
 # Slots of the per-step sums all ranks reduce together: the parts, then these.
-PRIOR, NONFINITE, STOP = len(PARTS), len(PARTS) + 1, len(PARTS) + 2
+# COPY: the error of predicting the future as the current frame, the bar a used latent must clear.
+PRIOR, COPY, NONFINITE, STOP = range(len(PARTS), len(PARTS) + 4)
 
 
 class TrainingError(RuntimeError):
@@ -287,6 +289,8 @@ class Trainer:
                 prior = self.model.decode_prior(out)  # monitoring only, on logging steps
             if prior is not None:
                 self.sums[PRIOR] += float(prior[1])
+            copy_target = norm_pix_target(x_t, self.cfg.patch_size, self.cfg.norm_pix_loss)
+            self.sums[COPY] += float(patch_mse(copy_target, out.target))
         self.vis_batch = (x_t, x_tk)
         return parts
 
@@ -296,7 +300,7 @@ class Trainer:
         sums[STOP] = float(self.stop_signal is not None)
         if self.info.distributed:
             dist.all_reduce(sums)  # every rank sees the same losses and the same stop request
-            sums[: PRIOR + 1] /= self.info.world_size
+            sums[: COPY + 1] /= self.info.world_size
         if sums[NONFINITE] > 0:
             values = dict(zip(PARTS, sums.tolist()[: len(PARTS)], strict=True))
             raise NonFiniteLossError(
@@ -327,6 +331,8 @@ class Trainer:
         }
         if log_step and sums[PRIOR] > 0:
             self.record["loss_prior"] = float(sums[PRIOR])
+        if log_step and sums[COPY] > 0:
+            self.record["loss_copy"] = float(sums[COPY])
         self.t_last = now
         self.reporter.write(self.record, console=log_step)
         stop = sums[STOP] > 0

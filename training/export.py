@@ -7,8 +7,8 @@ By default the entry goes to the user's own manifest in the zoo's cache folder
 (``rsp_zoo.registry.add_user_model``), never into the package's ``weights_manifest.json``;
 ``--manifest PATH`` writes into that manifest instead (the project's own releases)::
 
-    python training/export.py out/checkpoint-00000800.pth --name vit_t16_skvideo \\
-        --out rsp_zoo/weights/vit_t16_skvideo.safetensors --manifest weights_manifest.json
+    python training/export.py out/checkpoint-00004500.pth --name vit_t16_metaworld \\
+        --out rsp_zoo/weights/vit_t16_metaworld.safetensors --manifest weights_manifest.json
 
 The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
 ``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only (STYLE.md). The
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Export a checkpoint; prints the manifest entry as JSON and returns it."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint", help="a checkpoint-*.pth written by training/pretrain.py")
-    p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_skvideo)")
+    p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_metaworld)")
     p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
     p.add_argument(
         "--manifest",

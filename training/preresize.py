@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
 
@@ -20,6 +21,7 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import av  # noqa: E402
+import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from rsp_zoo.video import probe  # noqa: E402
@@ -40,21 +42,24 @@ def _codec() -> str:
         return "mpeg4"
 
 
-def resize_video(
-    src: Path, dst: Path, short_side: int = 256, crf: int = 23, gop: int = 16, frames: range | None = None
-) -> None:
-    """Re-encode ``src`` to ``dst`` at the target size and the same frame rate (atomic).
+def encode_video(
+    dst: Path,
+    frames: Iterable[av.VideoFrame | np.ndarray],
+    rate: Fraction | int,
+    width: int,
+    height: int,
+    crf: int = 23,
+    gop: int = 16,
+) -> int:
+    """Encode ``frames`` (PyAV frames or (H, W, 3) uint8 RGB arrays) as ``dst`` at ``rate`` fps, atomically.
 
-    ``frames`` keeps only those source frame indices (e.g. to hold the end of a clip out).
+    Returns the number of frames written. The file appears under its final name only when complete.
     """
     tmp = dst.with_name(f".{dst.stem}.{os.getpid()}.tmp.mp4")
     dst.parent.mkdir(parents=True, exist_ok=True)
+    rate = Fraction(rate)
     try:
-        with av.open(str(src)) as inp, av.open(str(tmp), "w", format="mp4") as out:
-            stream = inp.streams.video[0]
-            stream.thread_type = "AUTO"
-            rate = Fraction(stream.average_rate or stream.guessed_rate or 25)
-            width, height = target_size(stream.codec_context.width, stream.codec_context.height, short_side)
+        with av.open(str(tmp), "w", format="mp4") as out:
             codec = _codec()
             enc = out.add_stream(codec, rate=rate)
             enc.width, enc.height, enc.pix_fmt = width, height, "yuv420p"
@@ -63,20 +68,37 @@ def resize_video(
             if codec == "libx264":
                 enc.options = {"crf": str(crf), "preset": "veryfast", "g": str(gop)}
             kept = 0
-            for i, frame in enumerate(inp.decode(stream)):
-                if frames is not None and i not in frames:
-                    continue
+            for frame in frames:
+                if isinstance(frame, np.ndarray):
+                    frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
                 small = frame.reformat(width=width, height=height, format="yuv420p", interpolation="BICUBIC")
-                small.pts, small.time_base = kept, 1 / rate  # consecutive frames at the source's rate
+                small.pts, small.time_base = kept, 1 / rate  # consecutive frames at the given rate
                 kept += 1
                 for packet in enc.encode(small):
                     out.mux(packet)
             for packet in enc.encode():
                 out.mux(packet)
         os.replace(tmp, dst)
+        return kept
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def resize_video(
+    src: Path, dst: Path, short_side: int = 256, crf: int = 23, gop: int = 16, frames: range | None = None
+) -> None:
+    """Re-encode ``src`` to ``dst`` at the target size and the same frame rate (atomic).
+
+    ``frames`` keeps only those source frame indices (e.g. to hold the end of a clip out).
+    """
+    with av.open(str(src)) as inp:
+        stream = inp.streams.video[0]
+        stream.thread_type = "AUTO"
+        rate = Fraction(stream.average_rate or stream.guessed_rate or 25)
+        width, height = target_size(stream.codec_context.width, stream.codec_context.height, short_side)
+        decoded = (f for i, f in enumerate(inp.decode(stream)) if frames is None or i in frames)
+        encode_video(dst, decoded, rate, width, height, crf=crf, gop=gop)
 
 
 def preresize(

@@ -106,7 +106,7 @@ def test_a_truncated_video_with_allow_partial_warns(tiny, truncated_mp4):
 
 def test_cli_reports_a_truncated_video_in_one_line(truncated_mp4, tmp_path):
     _, cut = truncated_mp4
-    base = [sys.executable, "-m", "rsp_zoo", "embed", "vit_t16_skvideo", str(cut), "--random-init"]
+    base = [sys.executable, "-m", "rsp_zoo", "embed", "vit_t16_metaworld", str(cut), "--random-init"]
     base += ["--img-size", "32", "--no-progress", "--out"]
     failed = subprocess.run([*base, str(tmp_path / "a.npy")], capture_output=True, text=True, timeout=300)
     assert failed.returncode == 1 and not (tmp_path / "a.npy").exists()
@@ -171,6 +171,6 @@ def test_cli_refuses_a_folder_as_the_output_file(tmp_path, capsys):
 
     (tmp_path / "image.png").write_bytes(b"")
     (tmp_path / "out.npy").mkdir()
-    assert main(["embed", "vit_t16_skvideo", str(tmp_path / "image.png"), "--out", str(tmp_path / "out.npy")]) == 1
+    assert main(["embed", "vit_t16_metaworld", str(tmp_path / "image.png"), "--out", str(tmp_path / "out.npy")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("rsp-zoo: error: ") and "is a folder" in err

@@ -49,8 +49,10 @@ def test_training_on_real_clips_lowers_the_loss_and_exports_into_the_zoo(small_c
     losses = [r["loss"] for r in steps]
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert last < first - 0.1, f"loss did not fall: {first:.3f} -> {last:.3f}"
-    # The prior sample is decoded on logging steps only.
+    # The prior sample is decoded, and the copy-the-frame baseline scored, on logging steps only.
     assert [r["step"] for r in steps if "loss_prior" in r] == [1, 10, 20, 30]
+    assert [r["step"] for r in steps if "loss_copy" in r] == [1, 10, 20, 30]
+    assert all(r["loss_copy"] > 0 for r in steps if "loss_copy" in r)
     for key in ("loss_post", "kl_loss", "kl_value", "mae_loss", "lr", "pairs_per_s", "eta_s"):
         assert key in steps[-1]
     assert final["step"] == 30 and final["checkpoint"].endswith("checkpoint-00000030.pth")

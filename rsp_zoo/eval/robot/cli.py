@@ -33,7 +33,14 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument("--protocol", default="quick", choices=sorted(PROTOCOLS), help="default: quick")
     p.add_argument("--seeds", type=positive_int, default=None, help="how many seeds (default: the protocol's)")
     p.add_argument("--demo-cache", default=None, help="demo cache folder (default: OUT/demos)")
-    p.add_argument("--no-baseline", action="store_true", help="skip the random-init twin")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--no-baseline", action="store_true", help="skip the random-init twin")
+    which.add_argument(
+        "--baseline-only",
+        action="store_true",
+        help="measure the random-init twin alone (it depends only on the architecture: run it while the model "
+        "trains; the same command without this flag then resumes the folder)",
+    )
     p.set_defaults(func=cmd_metaworld)
     return p
 
@@ -49,6 +56,7 @@ def cmd_metaworld(args: argparse.Namespace) -> int:
         protocol=args.protocol,
         seeds=args.seeds,
         baseline=not args.no_baseline,
+        pretrained=not args.baseline_only,
         demo_cache=args.demo_cache,
         progress=not args.no_progress,
     )

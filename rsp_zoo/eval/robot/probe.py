@@ -52,9 +52,14 @@ class EncoderRunner:
 
 
 def load_encoders(
-    model: str, *, baseline: bool = True, init_seed: int = 0, engine: tuple[str, str] = ("auto", "auto")
+    model: str,
+    *,
+    baseline: bool = True,
+    pretrained: bool = True,
+    init_seed: int = 0,
+    engine: tuple[str, str] = ("auto", "auto"),
 ) -> dict[str, EncoderRunner]:
-    """The model and (``baseline``) its random-init twin, the same architecture with seeded random weights.
+    """The model (``pretrained``) and its random-init twin (``baseline``), the same architecture with seeded weights.
 
     ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.engine.check_engine`; the default
     is the fastest verified path for this CPU (a rollout encodes one frame per env and step, so
@@ -62,8 +67,10 @@ def load_encoders(
     """
     import rsp_zoo
 
+    if not (baseline or pretrained):
+        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
     runners = {}
-    for tag in ENCODERS if baseline else ENCODERS[:1]:
+    for tag in [t for t, wanted in zip(ENCODERS, (pretrained, baseline), strict=True) if wanted]:
         torch.manual_seed(init_seed)  # the random twin is the same network on every run
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
         backend, precision = check_engine(*engine, next(encoder.parameters()).device)
@@ -185,6 +192,7 @@ def run_metaworld(
     protocol: str | Protocol = "quick",
     seeds: int | None = None,
     baseline: bool = True,
+    pretrained: bool = True,
     demo_cache: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -198,6 +206,8 @@ def run_metaworld(
         protocol: ``"quick"``, ``"cortexbench"`` or a :class:`Protocol`.
         seeds: number of training/evaluation seeds (default: the protocol's).
         baseline: also measure the random-init twin (every published table should).
+        pretrained: measure the model itself; False measures the twin alone, e.g. while the model
+            still trains (the twin depends only on the architecture); a later run resumes the folder.
         demo_cache: where demos are cached (default: ``out/demos``); share it between runs.
         progress: tqdm progress bars.
 
@@ -218,12 +228,13 @@ def run_metaworld(
     tasks = check_tasks(list(tasks) if tasks else list(TASKS))
     out = Path(out)
     started = time.perf_counter()
-    runners = load_encoders(model, baseline=baseline)
-    engine = runners["pretrained"].engine.label
+    runners = load_encoders(model, baseline=baseline, pretrained=pretrained)
+    first = next(iter(runners.values()))
+    engine = first.engine.label
     if progress:
         tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
     if protocol.size is None:
-        protocol = replace(protocol, size=resize_size(runners["pretrained"].model))
+        protocol = replace(protocol, size=resize_size(first.model))
     settings = {"model": str(model), "protocol": asdict(protocol)}
     for task in tqdm(tasks, desc="tasks", unit="task", disable=not progress):
         demo_settings = DemoSettings(task, protocol.demo_seed, protocol.size, protocol.horizon, protocol.demos)
