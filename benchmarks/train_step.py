@@ -9,7 +9,9 @@ is the row's own):
   attention, fp32.
 * ``ours fp32``: one batched encoder call, fused SDPA attention, the prior decoded only on
   logging steps (1 in ``--log_every``), fp32.
-* ``ours bf16``: the same under bf16 autocast.
+* ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
+  softmax attention, since PyTorch's CPU flash-attention backward is slow in bf16.
+* ``ours bf16 sdpa``: the same with SDPA's kernel kept (the trainer's bf16 step before that choice).
 
     python benchmarks/train_step.py              # rsp_vit_small_patch16, 224 px, batch 8, 5 timed steps
     python benchmarks/train_step.py --quick      # 2 timed steps (a smoke run on a shared CPU)
@@ -41,12 +43,21 @@ if str(REPO) not in sys.path:
 
 from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
-from training.model import RSP, Draws, param_groups  # noqa: E402
+from training.model import RSP, Draws, fused_attention_pays, param_groups  # noqa: E402
 
 ROWS = {
     "release": {"fused_attn": False, "batched_encoder": False, "prior_every_step": True, "precision": "fp32"},
     "ours fp32": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "fp32"},
+    # The trainer's bf16 step: on a CPU its attention is the explicit softmax (training.model.fused_attention_pays).
     "ours bf16": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "bf16"},
+    # The same with SDPA's kernel kept, the trainer's bf16 step before that choice.
+    "ours bf16 sdpa": {
+        "fused_attn": True,
+        "batched_encoder": True,
+        "prior_every_step": False,
+        "precision": "bf16",
+        "force_sdpa": True,
+    },
 }
 
 
@@ -94,6 +105,8 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
         args.model, img_size=args.input_size, fused_attn=row["fused_attn"], batched_encoder=row["batched_encoder"]
     )
     model = RSP(cfg).to(device).train()
+    if row["fused_attn"] and not row.get("force_sdpa"):  # as the trainer decides
+        model.set_fused_attention(fused_attention_pays(device, row["precision"]))
     opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95))
     b, s = args.batch, cfg.img_size
     x_t, x_tk = torch.randn(b, 3, s, s, device=device), torch.randn(b, 3, s, s, device=device)
@@ -171,17 +184,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         print(f"  measured {name}: {r['pairs_per_s']:.3f} pairs/s, peak {r['peak_gib']:.2f} GiB", flush=True)
     base = next((r for r in results if r["row"] == "release"), None)
     print(f"\n{args.model}, {args.input_size} px, batch {args.batch} pairs, {args.device}, {args.steps} timed steps")
-    print(f"{'row':<12} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}")
+    print(f"{'row':<15} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}")
     for r in results:
         speed = r["pairs_per_s"] / base["pairs_per_s"] if base else float("nan")
         mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
-        print(f"{r['row']:<12} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
+        print(f"{r['row']:<15} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
               f"{mem:>14.2f}x")  # fmt: skip
     # Same weights, inputs and draws in every row: the loss curves must agree (bf16 within rounding).
     print("loss per step (same weights, inputs and draws):")
     for r in results:
         worst = max(abs(a - b) / abs(b) for a, b in zip(r["losses"], base["losses"], strict=True)) if base else 0.0
-        print(f"  {r['row']:<12} {' '.join(f'{v:.4f}' for v in r['losses'])}   max rel. diff vs release {worst:.1e}")
+        print(f"  {r['row']:<15} {' '.join(f'{v:.4f}' for v in r['losses'])}   max rel. diff vs release {worst:.1e}")
     if args.json:
         Path(args.json).write_text(json.dumps({"isa": isa, "results": results}, indent=1))
     return results

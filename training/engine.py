@@ -43,7 +43,7 @@ from .checkpoint import (
 from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
 from .distributed import DistInfo, gather_objects, param_checksum, setup_distributed
-from .model import RSP, from_release_state_dict, param_groups, release_state_dict
+from .model import RSP, from_release_state_dict, fused_attention_pays, param_groups, release_state_dict
 from .objectives import norm_pix_target, patch_mse
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
@@ -52,8 +52,7 @@ from .visualize import save_prediction_grid
 log = logging.getLogger("rsp.train")
 
 PARTS = ("loss", "loss_post", "kl_loss", "kl_value", "mae_loss")
-# Slots of the per-step sums all ranks reduce together: the parts, then these.
-# COPY: the error of predicting the future as the current frame, the bar a used latent must clear.
+# Per-step sums all ranks reduce: the parts, the prior sample's and the copied frame's errors, two flags.
 PRIOR, COPY, NONFINITE, STOP = range(len(PARTS), len(PARTS) + 4)
 
 
@@ -178,6 +177,8 @@ class Trainer:
         _seed_everything(args.seed)  # the same initial weights on every rank
         self.cfg = config_from_args(args)
         self.model = RSP(self.cfg).to(self.device)
+        self.fused_attn = self.cfg.fused_attn and fused_attention_pays(self.device, self.precision)  # speed only
+        self.model.set_fused_attention(self.fused_attn)
         self.loader, self.sampler, self.loader_gen, self.index = build_loader(args, self.cfg, info, self.out_dir)
         self.sched = make_schedule(args, self.sampler.num_samples, info, len(self.index["videos"]))
         self.optimizer = torch.optim.AdamW(
@@ -398,6 +399,7 @@ class Trainer:
             "world_size": self.info.world_size,
             "device": str(self.device),
             "precision": self.precision,
+            "attention": "sdpa" if self.fused_attn else "explicit softmax",
             "num_workers": self.args.num_workers,
             "videos": len(self.index["videos"]),
             "skipped_in_index": len(self.index["skipped"]),

@@ -50,6 +50,16 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, fused: bool) ->
     return weights.softmax(dim=-1) @ v
 
 
+def fused_attention_pays(device: torch.device, precision: str) -> bool:
+    """Whether PyTorch's SDPA kernel is the faster attention for training on ``device`` at ``precision``.
+
+    Not on a CPU in bf16: there its flash-attention backward took 38% of a ViT-S/16 step (1.28 of
+    3.35 s, batch 8, 224 px, 2-core Xeon with AMX), while the explicit softmax's batched matmuls run
+    on AMX: 3.38 -> 2.54 s a step (``benchmarks/train_step.py``).
+    """
+    return not (device.type == "cpu" and precision == "bf16")
+
+
 class Attention(nn.Module):
     """Multi-head attention; self-attention when ``context`` is None, cross-attention otherwise."""
 
@@ -210,6 +220,14 @@ class RSP(nn.Module):
         nn.init.zeros_(self.encoder.patch_embed.proj.bias)
         nn.init.normal_(self.encoder.cls_token, std=0.02)
         nn.init.normal_(self.mask_token, std=0.02)
+
+    def set_fused_attention(self, fused: bool) -> None:
+        """Switch every attention, encoder and decoder, between SDPA and the explicit softmax (same maths)."""
+        for block in self.encoder.blocks:
+            block.attn.fused_attn = fused
+        for module in self.modules():
+            if isinstance(module, Attention):
+                module.fused = fused
 
     # -- encoder ---------------------------------------------------------------------------------
 

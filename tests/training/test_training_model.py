@@ -10,7 +10,14 @@ import torch.nn.functional as F
 from rsp_zoo.convert import encoder_state_dict
 from rsp_zoo.pos_embed import sincos_2d
 from training.config import ModelConfig, model_config
-from training.model import RSP, Draws, from_release_state_dict, param_groups, release_state_dict
+from training.model import (
+    RSP,
+    Draws,
+    from_release_state_dict,
+    fused_attention_pays,
+    param_groups,
+    release_state_dict,
+)
 from training.objectives import (
     kl_balanced,
     norm_pix_target,
@@ -286,3 +293,29 @@ def test_lr_schedule_warms_up_linearly_then_follows_a_half_cosine():
     assert lr_at(10, 100, 10, 1.0) == pytest.approx(1.0)
     assert lr_at(55, 100, 10, 1.0) == pytest.approx(0.5)
     assert lr_at(100, 100, 10, 1.0, min_lr=0.1) == pytest.approx(0.1)
+
+
+def test_attention_is_explicit_only_for_cpu_bf16_training():
+    assert not fused_attention_pays(torch.device("cpu"), "bf16")  # CPU flash-attention backward is slow in bf16
+    assert fused_attention_pays(torch.device("cpu"), "fp32")
+    assert fused_attention_pays(torch.device("cuda"), "bf16")
+
+
+def test_switching_attention_keeps_the_loss_and_the_gradients():
+    torch.manual_seed(0)
+    model = RSP(tiny())
+    x_t, x_tk = torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32)
+    draws = Draws(torch.randn(2, 3, 32, 32), torch.randint(0, 4, (2, 3)), None, torch.rand(2, 16))
+
+    def loss_and_grad():
+        model.zero_grad()
+        loss = model(x_t, x_tk, draws).loss
+        loss.backward()
+        return loss.detach(), model.encoder.blocks[0].attn.qkv.weight.grad.clone()
+
+    fused = loss_and_grad()
+    model.set_fused_attention(False)
+    assert not model.encoder.blocks[0].attn.fused_attn and not model.decoder.blocks[0].cattn.fused
+    explicit = loss_and_grad()
+    torch.testing.assert_close(explicit[0], fused[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(explicit[1], fused[1], rtol=1e-4, atol=1e-6)

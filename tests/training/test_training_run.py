@@ -52,6 +52,9 @@ def test_training_on_real_clips_lowers_the_loss_and_exports_into_the_zoo(small_c
     # The prior sample is decoded, and the copy-the-frame baseline scored, on logging steps only.
     assert [r["step"] for r in steps if "loss_prior" in r] == [1, 10, 20, 30]
     assert [r["step"] for r in steps if "loss_copy" in r] == [1, 10, 20, 30]
+    # bf16 on a CPU trains with the explicit softmax (faster there than SDPA's kernel), otherwise SDPA.
+    start = next(r for r in _records(out) if r.get("event") == "start")
+    assert start["attention"] == ("explicit softmax" if start["precision"] == "bf16" else "sdpa")
     assert all(r["loss_copy"] > 0 for r in steps if "loss_copy" in r)
     for key in ("loss_post", "kl_loss", "kl_value", "mae_loss", "lr", "pairs_per_s", "eta_s"):
         assert key in steps[-1]
