@@ -81,3 +81,16 @@ def test_cli_writes_and_eval_davis_reads_it(mw_davis, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert 0.0 < summary["global"]["J&F-Mean"] <= 1.0
     assert len(list((out / "mw-drawer-open-s0").glob("*.png"))) == 4
+
+
+def test_the_scripted_experts_print_no_gain_warning():
+    import warnings
+
+    from rsp_zoo.eval.robot.env import RobotEnv, scripted_policy
+
+    with RobotEnv("hammer", size=32) as env, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        obs, expert = env.reset(0), scripted_policy("hammer")
+        for _ in range(30):
+            obs, _ = env.step(expert.get_action(obs))
+    assert not [w for w in caught if "Constant" in str(w.message)]

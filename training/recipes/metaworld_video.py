@@ -98,11 +98,8 @@ def render_episode(env: RobotEnv, job: Job, episode: int) -> dict[str, list[np.n
 
 def run_job(job: Job) -> int:
     """Render the missing episodes of one task; returns how many videos were written."""
-    import warnings
-
     from rsp_zoo.eval.robot.env import RobotEnv
 
-    warnings.filterwarnings("ignore", message="Constant")  # the experts' gain warning, once per policy
     written = 0
     with RobotEnv(job.task, size=job.size) as env:
         for episode in range(job.episodes):

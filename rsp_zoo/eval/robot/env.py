@@ -10,6 +10,7 @@ uses Mesa's software renderer; without multisampling, shadows and reflections a 
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -169,7 +170,19 @@ class RobotEnv:
         self.close()
 
 
+class _QuietExpert:
+    """A scripted expert without MetaWorld's per-step "Constant(s) may be too high" warning (it clips anyway)."""
+
+    def __init__(self, policy: Any) -> None:
+        self._policy = policy
+
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            return self._policy.get_action(obs)
+
+
 def scripted_policy(task: str) -> Any:
     """MetaWorld's scripted expert of ``task`` (``get_action(obs) -> (4,)``)."""
     policies = require("metaworld.policies")
-    return policies.ENV_POLICY_MAP[f"{task}-v3"]()
+    return _QuietExpert(policies.ENV_POLICY_MAP[f"{task}-v3"]())
