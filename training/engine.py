@@ -44,7 +44,7 @@ from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
 from .distributed import DistInfo, gather_objects, param_checksum, setup_distributed
 from .model import RSP, from_release_state_dict, fused_attention_pays, param_groups, release_state_dict
-from .objectives import norm_pix_target, patch_mse
+from .objectives import copy_frame_mse
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
 from .visualize import save_prediction_grid
@@ -290,8 +290,7 @@ class Trainer:
                 prior = self.model.decode_prior(out)  # monitoring only, on logging steps
             if prior is not None:
                 self.sums[PRIOR] += float(prior[1])
-            copy_target = norm_pix_target(x_t, self.cfg.patch_size, self.cfg.norm_pix_loss)
-            self.sums[COPY] += float(patch_mse(copy_target, out.target))
+            self.sums[COPY] += float(copy_frame_mse(x_t, out.target, self.cfg.patch_size, self.cfg.norm_pix_loss))
         self.vis_batch = (x_t, x_tk)
         return parts
 

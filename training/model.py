@@ -174,10 +174,7 @@ def _mlp(dim_in: int, hidden: int, dim_out: int) -> nn.Sequential:
 def build_encoder(cfg: ModelConfig) -> VisionTransformer:
     """The shared encoder, from the zoo's builder (fixed, frozen MAE-layout sin-cos positions)."""
     # dynamic_img_size off: encode() masks the (B, N, D) patch tokens between embedding and blocks.
-    vit = create_zoo_encoder({"name": cfg.arch, **cfg.encoder_entry()}, dynamic_img_size=False)
-    for block in vit.blocks:
-        block.attn.fused_attn = cfg.fused_attn
-    return vit
+    return create_zoo_encoder({"name": cfg.arch, **cfg.encoder_entry()}, dynamic_img_size=False)
 
 
 class RSP(nn.Module):
@@ -204,6 +201,7 @@ class RSP(nn.Module):
         if cfg.mae and cfg.mae_decoder == "separate":
             self.mae_decoder = Decoder(cfg)
         self._init_weights()
+        self.set_fused_attention(cfg.fused_attn)
 
     def _init_weights(self) -> None:
         """MAE's init: xavier-uniform linears (patch embedding as a linear), zero biases, tokens N(0, 0.02)."""

@@ -53,6 +53,11 @@ def patch_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | Non
     return (per_patch * mask).sum() / mask.sum()
 
 
+def copy_frame_mse(x_t: torch.Tensor, target: torch.Tensor, patch_size: int, norm_pix: bool) -> torch.Tensor:
+    """The error of predicting the future as the current frame ``x_t``: the bar a useful prediction clears."""
+    return patch_mse(norm_pix_target(x_t, patch_size, norm_pix), target)
+
+
 def random_masking(
     tokens: torch.Tensor, mask_ratio: float, noise: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

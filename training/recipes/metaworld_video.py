@@ -21,10 +21,6 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from rsp_zoo.eval.robot.env import RobotEnv
 
 if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -32,6 +28,8 @@ if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` 
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+# The package sets MUJOCO_GL=egl before mujoco loads; metaworld and mujoco load only when a task is rendered.
+from rsp_zoo.eval.robot.env import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy  # noqa: E402
 from training.preresize import encode_video  # noqa: E402
 
 CORNER_CAMERAS = ("corner", "corner2", "corner3")
@@ -54,17 +52,8 @@ class Job:
     out_dir: Path
 
 
-def all_tasks() -> list[str]:
-    from rsp_zoo.eval.robot._deps import require
-
-    metaworld = require("metaworld")
-    return sorted(name.removesuffix("-v3") for name in metaworld.env_dict.ALL_V3_ENVIRONMENTS)
-
-
 def episode_paths(job: Job, episode: int) -> dict[str, Path]:
     """The two videos of one episode: top_cap2 and the episode's corner camera."""
-    from rsp_zoo.eval.robot.env import CAMERA
-
     corner = CORNER_CAMERAS[episode % len(CORNER_CAMERAS)]
     folder = job.out_dir / job.part / job.task
     return {cam: folder / f"{job.task}-e{episode:03d}-{cam}.mp4" for cam in (CAMERA, corner)}
@@ -72,8 +61,6 @@ def episode_paths(job: Job, episode: int) -> dict[str, Path]:
 
 def render_episode(env: RobotEnv, job: Job, episode: int) -> dict[str, list[np.ndarray]]:
     """Run the noisy expert from the episode's layout; the frames of each camera."""
-    from rsp_zoo.eval.robot.env import CAMERA, scripted_policy
-
     seed = LAYOUT_SEED_BASE + episode + (UNSEEN_OFFSET if job.part == "unseen_layouts" else 0)
     # Episodes need distinct noise streams, tasks need not; the shipped model's data used this key.
     rng = np.random.default_rng([seed, len(job.task)])
@@ -98,8 +85,6 @@ def render_episode(env: RobotEnv, job: Job, episode: int) -> dict[str, list[np.n
 
 def run_job(job: Job) -> int:
     """Render the missing episodes of one task; returns how many videos were written."""
-    from rsp_zoo.eval.robot.env import RobotEnv
-
     written = 0
     with RobotEnv(job.task, size=job.size) as env:
         for episode in range(job.episodes):
@@ -113,8 +98,6 @@ def run_job(job: Job) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rsp_zoo.eval.robot.env import TASKS
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out_dir", type=Path)
     p.add_argument("--episodes", type=int, default=8, help="episodes per training task (2 videos each)")
@@ -130,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.frames * args.stride > 500:
         p.error(f"--frames x --stride = {args.frames * args.stride} exceeds MetaWorld's 500-step episodes")
-    os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one llvmpipe thread per process renders fastest on few cores
     shared = dict(
         size=args.size, frames=args.frames, stride=args.stride, max_noise=args.max_noise, out_dir=args.out_dir

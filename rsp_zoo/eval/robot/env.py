@@ -27,10 +27,15 @@ PROPRIO_DIM = 4  # hand xyz and gripper opening: the first 4 entries of a MetaWo
 ACTION_DIM = 4
 
 
+def all_tasks() -> list[str]:
+    """Every MetaWorld v3 task, named without ``-v3``, sorted."""
+    metaworld = require("metaworld")
+    return sorted(name.removesuffix("-v3") for name in metaworld.env_dict.ALL_V3_ENVIRONMENTS)
+
+
 def check_tasks(tasks: Sequence[str]) -> list[str]:
     """The tasks as MetaWorld names them without ``-v3``; an unknown one raises naming the valid ones."""
-    metaworld = require("metaworld")
-    known = sorted(name.removesuffix("-v3") for name in metaworld.env_dict.ALL_V3_ENVIRONMENTS)
+    known = all_tasks()
     bad = [t for t in tasks if t not in known]
     if bad:
         raise ValueError(f"unknown MetaWorld task(s) {bad}: choose from {', '.join(known)}")
