@@ -20,6 +20,8 @@ import torch
 from rsp_zoo.errors import CheckpointError
 from rsp_zoo.fileio import atomic_write
 
+from .distributed import DistInfo, broadcast_from_main
+
 log = logging.getLogger(__name__)
 
 FORMAT = "rsp-zoo-train-1"
@@ -87,6 +89,19 @@ def newest_loadable(output_dir: str | Path) -> tuple[Path, dict[str, Any]] | Non
         except CheckpointError as err:
             log.warning("passing over %s: %s", path.name, err)
     return None
+
+
+def newest_loadable_on_every_rank(output_dir: str | Path, info: DistInfo) -> tuple[Path, dict[str, Any]] | None:
+    """:func:`newest_loadable` as the main rank sees it, loaded by every rank.
+
+    Each rank choosing for itself could resume from different steps, e.g. when one rank's read of the
+    newest file fails and another's does not.
+    """
+    found = newest_loadable(output_dir) if info.is_main else None
+    path = broadcast_from_main(str(found[0]) if found else None, info)
+    if found is None and path is not None:
+        found = Path(path), load_checkpoint(path)
+    return found
 
 
 def remove_partials(output_dir: str | Path) -> list[Path]:

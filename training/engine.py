@@ -33,7 +33,7 @@ from .checkpoint import (
     FORMAT,
     checkpoint_path,
     load_checkpoint,
-    newest_loadable,
+    newest_loadable_on_every_rank,
     prune_checkpoints,
     remove_partials,
     rng_state,
@@ -206,7 +206,7 @@ class Trainer:
         """Model, optimizer, scaler, position and RNG from ``--resume`` (``auto``: the newest checkpoint that loads)."""
         args, info = self.args, self.info
         if args.resume == "auto":
-            found = newest_loadable(self.out_dir)
+            found = newest_loadable_on_every_rank(self.out_dir, info)
         else:
             found = (Path(args.resume), load_checkpoint(args.resume)) if args.resume else None
         if found is None:

@@ -45,15 +45,16 @@ def _reaped(procs: list[subprocess.Popen]) -> Iterator[list[subprocess.Popen]]:
                 proc.wait()
 
 
-def _start_group(port: int, restart: int, delays: tuple[float, float]) -> list[subprocess.Popen]:
+def _start_group(port: int, restart: int, argv: tuple[str, str], code: str = _RANK_CODE) -> list[subprocess.Popen]:
+    """Two ranks running ``code`` with ``argv[rank]``, set up as torchrun's workers of restart ``restart``."""
     procs = []
-    for rank, delay in enumerate(delays):
+    for rank, arg in enumerate(argv):
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "MASTER_ADDR": "127.0.0.1",
                "MASTER_PORT": str(port), "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2",
                "TORCHELASTIC_USE_AGENT_STORE": "True", "TORCHELASTIC_RESTART_COUNT": str(restart)}  # fmt: skip
         procs.append(
             subprocess.Popen(
-                [sys.executable, "-c", _RANK_CODE, str(delay)],
+                [sys.executable, "-c", code, arg],
                 env=env,
                 text=True,
                 stdout=subprocess.PIPE,
@@ -67,7 +68,7 @@ def test_a_restarted_group_does_not_read_the_dead_groups_store_entries():
     # torchrun's agent keeps one store for every restart; the restarted rank 0 starts first here, so it
     # finds the previous group's entries before the new rank 1 writes its own (before the fix: a hang).
     server = dist.TCPStore("127.0.0.1", 0, is_master=True, multi_tenant=True)
-    for restart, delays in enumerate([(0.0, 0.0), (0.0, 2.0)]):
+    for restart, delays in enumerate([("0", "0"), ("0", "2")]):
         with _reaped(_start_group(server.port, restart, delays)) as procs:
             deadline = time.monotonic() + 45
             for proc in procs:
@@ -77,6 +78,32 @@ def test_a_restarted_group_does_not_read_the_dead_groups_store_entries():
                     pytest.fail(f"restart {restart}: a rank was still setting up its process group after 45 s")
                 assert proc.returncode == 0, f"restart {restart}: {out[-2000:]}"
                 assert out.strip().splitlines()[-1] == "sum 2"
+
+
+# One rank's --resume auto choice, each rank looking at its own folder (a view that differs between ranks).
+_RESUME_CODE = """
+import sys, torch.distributed as dist
+from training.checkpoint import newest_loadable_on_every_rank
+from training.distributed import setup_distributed
+info = setup_distributed("cpu", timeout_s=20)
+path, state = newest_loadable_on_every_rank(sys.argv[1], info)
+dist.destroy_process_group()
+print("resume", path.name, state["step"])
+"""
+
+
+def test_every_rank_resumes_from_the_checkpoint_the_main_rank_chose(tmp_path):
+    # Before the fix each rank picked its own newest checkpoint: rank 1 here would have resumed at step 2.
+    views = []
+    for rank, step in enumerate((4, 2)):
+        views.append(tmp_path / f"rank{rank}")
+        checkpoint.save_checkpoint(checkpoint.checkpoint_path(views[-1], step), {"model": {}, "step": step})
+    server = dist.TCPStore("127.0.0.1", 0, is_master=True, multi_tenant=True)
+    with _reaped(_start_group(server.port, 0, (str(views[0]), str(views[1])), _RESUME_CODE)) as procs:
+        for proc in procs:
+            out, _ = proc.communicate(timeout=60)
+            assert proc.returncode == 0, out[-2000:]
+            assert out.strip().splitlines()[-1] == "resume checkpoint-00000004.pth 4"
 
 
 def _records(out: Path) -> list[dict]:
