@@ -4,6 +4,7 @@
     python benchmarks/run_all.py --quick          # smoke runs of each
     python benchmarks/run_all.py --device cuda    # training step and propagation on the GPU
     python benchmarks/run_all.py --only train_step propagation --json out/bench/all.json
+    python benchmarks/run_all.py --authors_repo ~/src/RSP   # the training step also beside the authors' code
 
 Each benchmark runs in its own process (``benchmarks/<name>.py --json FILE``), so the peak
 memory column is that process's own: peak resident memory on the CPU (``ru_maxrss``), or, for the
@@ -88,6 +89,20 @@ def train_step_rows(data: dict[str, Any], _peak: float) -> list[dict[str, Any]]:
         for name, r in results.items()
         if name != "release"
     ]
+    authors = results.get("authors fp32")
+    if authors:  # the issue's yardstick: the authors' own fp32 step (run with --authors_repo)
+        rows += [
+            {
+                "benchmark": "train_step",
+                "measurement": f"{name} vs the authors' code",
+                "value": f"{r['pairs_per_s']:.3f} pairs/s",
+                "baseline": f"authors fp32 {authors['pairs_per_s']:.3f} pairs/s",
+                "ratio": r["pairs_per_s"] / authors["pairs_per_s"],
+                "peak": r["peak_gib"],
+            }
+            for name, r in results.items()
+            if name.startswith("ours") or name == "authors bf16"
+        ]
     return rows
 
 
@@ -150,11 +165,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--quick", action="store_true", help="smoke runs (fewer steps and repeats)")
     p.add_argument("--device", default="cpu", help="device for the training-step and propagation benchmarks")
     p.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
+    p.add_argument("--authors_repo", help="a checkout of github.com/huiwon-jang/RSP: the training step adds its rows")
     p.add_argument("--json", help="also write the table rows here")
     args = p.parse_args(argv)
+    authors = ["--authors_repo", args.authors_repo] if args.authors_repo else []
     extra = {
         "inference": ["--quick"] if args.quick else [],
-        "train_step": ["--device", args.device, *(["--quick"] if args.quick else [])],
+        "train_step": ["--device", args.device, *(["--quick"] if args.quick else []), *authors],
         "propagation": ["--device", args.device, *(["--repeats", "1"] if args.quick else [])],
     }
     rows: list[dict[str, Any]] = []

@@ -8,15 +8,22 @@ is the row's own):
   encoder calls for x_t and the noisy x_t+k, the prior sample decoded every step, unfused
   attention, fp32.
 * ``ours fp32``: one batched encoder call, fused SDPA attention, the prior decoded only on
-  logging steps (1 in ``--log_every``), fp32.
+  logging steps (1 in ``--log_every``), fp32; on a CPU with glibc keeping freed memory for reuse
+  (``rsp_zoo.memory.reuse_freed_memory``), as the trainer runs.
 * ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
   softmax attention, since PyTorch's CPU flash-attention backward is slow in bf16.
-* ``ours bf16 sdpa``: the same with SDPA's kernel kept (the trainer's bf16 step before that choice).
+* ``ours bf16 no-reuse``: the same with glibc's default memory handling (the trainer of the round before).
+* ``ours bf16 sdpa``: that, with SDPA's kernel kept (the trainer's bf16 step before the attention choice).
+* ``authors fp32`` / ``authors bf16`` (only with ``--authors_repo``): the authors' own ``models_rsp.RSP``
+  from a checkout of github.com/huiwon-jang/RSP (with the timm 0.3.2 it vendors), its step as their
+  ``engine_pretrain_repsamp.py`` runs it, in fp32 and under bf16 autocast. Its weights are its own
+  random init, so its losses are not compared.
 
     python benchmarks/train_step.py              # rsp_vit_small_patch16, 224 px, batch 8, 5 timed steps
     python benchmarks/train_step.py --quick      # 2 timed steps (a smoke run on a shared CPU)
     python benchmarks/train_step.py --device cuda
     python benchmarks/train_step.py --steps 20   # a longer loss curve for the bf16 check
+    python benchmarks/train_step.py --authors_repo ~/src/RSP   # + the authors' code, fp32 and bf16
 
 It prints the CPU's ISA (AVX2 / AVX-512 / AVX512-BF16 / AMX): bf16 is only fast where the
 CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and far slower,
@@ -41,16 +48,31 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from rsp_zoo.memory import reuse_freed_memory  # noqa: E402
 from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
 from training.model import RSP, Draws, fused_attention_pays, param_groups  # noqa: E402
 
 ROWS = {
     "release": {"fused_attn": False, "batched_encoder": False, "prior_every_step": True, "precision": "fp32"},
-    "ours fp32": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "fp32"},
+    "ours fp32": {
+        "fused_attn": True,
+        "batched_encoder": True,
+        "prior_every_step": False,
+        "precision": "fp32",
+        "reuse_memory": True,
+    },
     # The trainer's bf16 step: on a CPU its attention is the explicit softmax (training.model.fused_attention_pays).
-    "ours bf16": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "bf16"},
-    # The same with SDPA's kernel kept, the trainer's bf16 step before that choice.
+    "ours bf16": {
+        "fused_attn": True,
+        "batched_encoder": True,
+        "prior_every_step": False,
+        "precision": "bf16",
+        "reuse_memory": True,
+    },
+    # The same with glibc's defaults: freed activations go back to the kernel and fault in again next step.
+    "ours bf16 no-reuse": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "bf16"},
+    # That with SDPA's kernel kept, the trainer's bf16 step before the attention choice.
     "ours bf16 sdpa": {
         "fused_attn": True,
         "batched_encoder": True,
@@ -58,6 +80,15 @@ ROWS = {
         "precision": "bf16",
         "force_sdpa": True,
     },
+    # The authors' models_rsp.RSP (needs --authors_repo).
+    "authors fp32": {"authors": True, "precision": "fp32"},
+    "authors bf16": {"authors": True, "precision": "bf16"},
+}
+# Our model names -> the authors' constructors of the same encoder (their decoder: 512 wide, 8 deep).
+AUTHORS_MODELS = {
+    "rsp_vit_small_patch16": "rsp_vit_small_patch16_dec512d8b",
+    "rsp_vit_base_patch16": "rsp_vit_base_patch16_dec512d8b",
+    "rsp_vit_large_patch16": "rsp_vit_large_patch16_dec512d8b",
 }
 
 
@@ -96,10 +127,32 @@ def _cpuinfo_lines() -> list[str]:
         return []
 
 
+def _time_steps(step, args: argparse.Namespace, device: torch.device) -> dict[str, object]:
+    """Run ``step(i) -> loss`` ``args.warmup + args.steps`` times; time the last ``args.steps``."""
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    losses, times = [], []
+    for i in range(args.warmup + args.steps):
+        start = time.perf_counter()
+        losses.append(step(i))
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= args.warmup:
+            times.append(time.perf_counter() - start)
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated() / 2**30
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
+    mean = sum(times) / len(times)
+    return {"pairs_per_s": args.batch / mean, "step_s": mean, "peak_gib": peak, "losses": losses}
+
+
 def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
-    """Time ``args.steps`` training steps of one row (after ``args.warmup``), in this process."""
+    """Time ``args.steps`` training steps of one of our rows (after ``args.warmup``), in this process."""
     row = ROWS[name]
     device = torch.device(args.device)
+    if row.get("reuse_memory") and device.type == "cpu":
+        reuse_freed_memory()
     torch.manual_seed(0)
     cfg = model_config(
         args.model, img_size=args.input_size, fused_attn=row["fused_attn"], batched_encoder=row["batched_encoder"]
@@ -116,30 +169,48 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
         prior_index=torch.randint(0, cfg.discrete, (b, cfg.stoch), device=device),
         mask_noise=torch.rand(b, cfg.num_patches, device=device),
     )
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    losses, times = [], []
-    for i in range(args.warmup + args.steps):
-        decode_prior = row["prior_every_step"] or (i % args.log_every == 0)
-        start = time.perf_counter()
+
+    def step(i: int) -> float:
         with autocast(row["precision"], device):
             out = model(x_t, x_tk, draws)
-            if decode_prior:
+            if row["prior_every_step"] or i % args.log_every == 0:
                 model.decode_prior(out, draws.prior_index)
         out.loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        losses.append(float(out.loss.detach()))
-        if i >= args.warmup:
-            times.append(time.perf_counter() - start)
-    if device.type == "cuda":
-        peak = torch.cuda.max_memory_allocated() / 2**30
-    else:
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
-    mean = sum(times) / len(times)
-    return {"row": name, "pairs_per_s": b / mean, "step_s": mean, "peak_gib": peak, "losses": losses}
+        return float(out.loss.detach())
+
+    return {"row": name, **_time_steps(step, args, device)}
+
+
+def measure_authors_row(name: str, args: argparse.Namespace) -> dict[str, object]:
+    """The authors' ``models_rsp.RSP`` step (forward, backward, AdamW), imported from ``args.authors_repo``."""
+    if args.model not in AUTHORS_MODELS:
+        raise SystemExit(f"the authors' code has no {args.model}: use one of {sorted(AUTHORS_MODELS)}")
+    # Their models_rsp imports the timm 0.3.2 they vendor (with their CrossAttention): drop the installed timm
+    # that our imports loaded, so that `import timm` in their file finds theirs.
+    for module in [m for m in sys.modules if m == "timm" or m.startswith("timm.")]:
+        del sys.modules[module]
+    sys.path.insert(0, str(Path(args.authors_repo).resolve()))
+    import models_rsp  # type: ignore[import-not-found]
+
+    precision = ROWS[name]["precision"]
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    model = getattr(models_rsp, AUTHORS_MODELS[args.model])(img_size=args.input_size).to(device).train()
+    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95))
+    s = args.input_size
+    x_t, x_tk = torch.randn(args.batch, 3, s, s, device=device), torch.randn(args.batch, 3, s, s, device=device)
+
+    def step(_i: int) -> float:
+        with autocast(precision, device):
+            loss, _pred, _parts = model(x_t, x_tk, 0)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        return float(loss.detach())
+
+    return {"row": name, **_time_steps(step, args, device)}
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
@@ -155,18 +226,24 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     p.add_argument(
         "--rows", nargs="*", default=None, choices=list(ROWS), help="default: all (no bf16 on CPUs that emulate it)"
     )
+    p.add_argument(
+        "--authors_repo", default=None, help="a checkout of github.com/huiwon-jang/RSP: adds the authors' rows"
+    )
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("--_one_row", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
         args.steps = 2
     if args._one_row:  # child process: one row, JSON on stdout
-        print(json.dumps(measure_row(args._one_row, args)))
+        measure = measure_authors_row if ROWS[args._one_row].get("authors") else measure_row
+        print(json.dumps(measure(args._one_row, args)))
         return []
 
     isa = cpu_isa()
     print("CPU:", json.dumps(isa))
-    rows = args.rows or list(ROWS)
+    rows = args.rows or [r for r in ROWS if args.authors_repo or not ROWS[r].get("authors")]
+    if args.authors_repo is None and any(ROWS[r].get("authors") for r in rows):
+        raise SystemExit("the authors' rows need --authors_repo PATH (a checkout of github.com/huiwon-jang/RSP)")
     if args.device == "cpu" and not (isa["amx_bf16"] or isa["avx512_bf16"]):
         print("note: no AMX / AVX512-BF16 here: bf16 matmuls are emulated, far slower than fp32", end="")
         if args.rows is None:  # an emulated ViT-S bf16 step takes minutes: only on request
@@ -177,24 +254,32 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     for name in rows:
         cmd = [sys.executable, __file__, "--_one_row", name, "--model", args.model, "--input_size",
                str(args.input_size), "--batch", str(args.batch), "--steps", str(args.steps), "--warmup",
-               str(args.warmup), "--log_every", str(args.log_every), "--device", args.device]  # fmt: skip
+               str(args.warmup), "--log_every", str(args.log_every), "--device", args.device,
+               *(["--authors_repo", args.authors_repo] if args.authors_repo else [])]  # fmt: skip
         done = subprocess.run(cmd, capture_output=True, text=True, check=True)
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))
         r = results[-1]  # shown at once: a slow later row (emulated bf16) must not hide the finished ones
         print(f"  measured {name}: {r['pairs_per_s']:.3f} pairs/s, peak {r['peak_gib']:.2f} GiB", flush=True)
     base = next((r for r in results if r["row"] == "release"), None)
+    authors = next((r for r in results if r["row"] == "authors fp32"), None)
     print(f"\n{args.model}, {args.input_size} px, batch {args.batch} pairs, {args.device}, {args.steps} timed steps")
-    print(f"{'row':<15} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}")
+    print(f"{'row':<18} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}"
+          + (f" {'x authors fp32':>15}" if authors else ""))  # fmt: skip
     for r in results:
         speed = r["pairs_per_s"] / base["pairs_per_s"] if base else float("nan")
         mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
-        print(f"{r['row']:<15} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
-              f"{mem:>14.2f}x")  # fmt: skip
+        vs_authors = f" {r['pairs_per_s'] / authors['pairs_per_s']:>14.2f}x" if authors else ""
+        print(f"{r['row']:<18} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
+              f"{mem:>14.2f}x{vs_authors}")  # fmt: skip
     # Same weights, inputs and draws in every row: the loss curves must agree (bf16 within rounding).
     print("loss per step (same weights, inputs and draws):")
     for r in results:
-        worst = max(abs(a - b) / abs(b) for a, b in zip(r["losses"], base["losses"], strict=True)) if base else 0.0
-        print(f"  {r['row']:<15} {' '.join(f'{v:.4f}' for v in r['losses'])}   max rel. diff vs release {worst:.1e}")
+        values = " ".join(f"{v:.4f}" for v in r["losses"])
+        if ROWS[r["row"]].get("authors") or base is None:  # other weights: nothing to compare
+            print(f"  {r['row']:<18} {values}")
+            continue
+        worst = max(abs(a - b) / abs(b) for a, b in zip(r["losses"], base["losses"], strict=True))
+        print(f"  {r['row']:<18} {values}   max rel. diff vs release {worst:.1e}")
     if args.json:
         Path(args.json).write_text(json.dumps({"isa": isa, "results": results}, indent=1))
     return results

@@ -1,4 +1,4 @@
-"""torchrun's process group: which rank this is, on which device, and the few collectives the trainer uses."""
+"""The trainer's processes: torchrun's group (which rank, which device, the few collectives used) and CPU set-up."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+
+from rsp_zoo.memory import reuse_freed_memory
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,14 @@ def setup_distributed(device: str, timeout_s: float = 600.0) -> DistInfo:
         ranks = {"rank": rank, "world_size": world} if store is not None else {}
         dist.init_process_group(backend=backend, timeout=timeout, store=store, **ranks)
     return DistInfo(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def setup_cpu_process(num_workers: int) -> None:
+    """A CPU trainer's threads and memory: cores left for the loader, freed activations kept for reuse."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        # The loader processes need cores too: oversubscribed OpenMP threads made CPU steps ~30x slower.
+        torch.set_num_threads(min(torch.get_num_threads(), max(1, (os.cpu_count() or 1) - num_workers)))
+    reuse_freed_memory()  # the next step reuses them instead of faulting them in again (rsp_zoo.memory)
 
 
 def restart_store(timeout: datetime.timedelta) -> dist.Store | None:

@@ -12,7 +12,6 @@ import argparse
 import contextlib
 import copy
 import logging
-import os
 import random
 import signal
 import sys
@@ -42,7 +41,7 @@ from .checkpoint import (
 )
 from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
-from .distributed import DistInfo, gather_objects, param_checksum, setup_distributed
+from .distributed import DistInfo, gather_objects, param_checksum, setup_cpu_process, setup_distributed
 from .model import RSP, from_release_state_dict, fused_attention_pays, param_groups, release_state_dict
 from .objectives import copy_frame_mse
 from .reporting import Reporter
@@ -171,9 +170,8 @@ class Trainer:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             for stale in remove_partials(self.out_dir):
                 log.info("removed %s, left by a checkpoint write that was killed", stale.name)
-        if self.device.type == "cpu" and "OMP_NUM_THREADS" not in os.environ:
-            # The loader processes need cores too: oversubscribed OpenMP threads made CPU steps ~30x slower.
-            torch.set_num_threads(min(torch.get_num_threads(), max(1, (os.cpu_count() or 1) - args.num_workers)))
+        if self.device.type == "cpu":
+            setup_cpu_process(args.num_workers)
         _seed_everything(args.seed)  # the same initial weights on every rank
         self.cfg = config_from_args(args)
         self.model = RSP(self.cfg).to(self.device)

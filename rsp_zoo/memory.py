@@ -1,0 +1,32 @@
+"""Process memory for CPU work: glibc keeps freed tensor memory for reuse.
+
+The trainer and the CLI call :func:`reuse_freed_memory` at start-up (this module imports no torch, so
+``rsp-zoo --help`` stays fast); a library user can call it too. benchmarks/freed_memory.py and
+benchmarks/train_step.py measure it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+# glibc's mallopt parameters (malloc.h) and the values reuse_freed_memory sets.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 * 2**20  # glibc's largest: blocks up to 32 MiB come from the heap
+
+_TRIM_THRESHOLD = 2**30  # keep up to 1 GiB of freed heap instead of handing it back
+
+
+def reuse_freed_memory() -> bool:
+    """Make glibc keep freed tensor memory for the next allocation instead of handing it back to the kernel.
+
+    By default glibc maps each large block afresh and unmaps it when freed, so a CPU training step
+    touches all its activations' pages anew: 233k page faults a step for ViT-S/16 in bf16 at batch 8
+    (about 0.9 GiB), against a few thousand with this setting, which the next step reuses. It costs
+    resident memory staying at the peak. Returns False where the C library has no ``mallopt`` (not glibc).
+    """
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
