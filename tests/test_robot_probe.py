@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
+import rsp_zoo
 from rsp_zoo.eval.robot import _deps
 from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
 
@@ -123,6 +128,25 @@ def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     assert twin.stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="nothing to measure"):
         run_metaworld("vit_t16_metaworld", tmp_path / "d", baseline=False, pretrained=False, **kwargs)
+
+
+@pytest.mark.slow
+def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path):
+    # A retrained model keeps its name and path: its old results must not be mixed into the new run.
+    weights = tmp_path / "model.safetensors"
+    shutil.copyfile(Path(rsp_zoo.__file__).parent / "weights" / "vit_t16_metaworld.safetensors", weights)
+    one_task = dict(tasks=["drawer-open"], protocol=replace(TINY, seeds=1), demo_cache=tmp_path / "demos")
+    run_metaworld(str(weights), tmp_path / "run", progress=False, **one_task)
+    with safe_open(weights, "pt") as handle:
+        metadata = handle.metadata()
+    tensors = load_file(weights)
+    tensors["norm.weight"] = tensors["norm.weight"] * 1.5  # "retrained"
+    save_file(tensors, weights, metadata=metadata)
+    # The random twin depends on the architecture alone: its results still count.
+    twin = run_metaworld(str(weights), tmp_path / "run", pretrained=False, progress=False, **one_task)
+    assert set(twin["encoders"]) == {"random-init"}
+    with pytest.raises(ValueError, match="other weights"):
+        run_metaworld(str(weights), tmp_path / "run", progress=False, **one_task)
 
 
 def test_interval95_is_the_t_interval():

@@ -430,6 +430,7 @@ class Trainer:
             "step": self.pos.step,
             "checkpoint": str(self.last_ckpt) if self.last_ckpt else None,
             "param_checksums": gather_objects(param_checksum(self.model), self.info),
+            "wall_s": round(time.perf_counter() - self.t_start, 1),  # this invocation's (a resumed run: since resuming)
             "last": self.record,
         }
         self.reporter.write(final, console=True)

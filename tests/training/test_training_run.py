@@ -142,7 +142,7 @@ def test_torchrun_two_cpu_processes_keep_identical_weights_and_learn(small_clips
     start = records[0]
     assert start["event"] == "start" and start["world_size"] == 2 and start["effective_batch"] == 4
     end = records[-1]
-    assert end["event"] == "end" and len(end["param_checksums"]) == 2
+    assert end["event"] == "end" and len(end["param_checksums"]) == 2 and end["wall_s"] > 0
     assert end["param_checksums"][0] == end["param_checksums"][1]
     losses = [r["loss"] for r in _steps(out)]
     assert len(losses) == 14 and sum(losses[-3:]) / 3 < sum(losses[:3]) / 3

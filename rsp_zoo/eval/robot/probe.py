@@ -11,6 +11,7 @@ killed run resumes where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -44,6 +45,7 @@ class EncoderRunner:
     model: nn.Module
     transform: Callable[[Any], torch.Tensor]
     engine: Encoder
+    weights_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
 
     @torch.inference_mode()
     def __call__(self, frames: np.ndarray) -> torch.Tensor:
@@ -74,8 +76,18 @@ def load_encoders(
         torch.manual_seed(init_seed)  # the random twin is the same network on every run
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
         backend, precision = check_engine(*engine, next(encoder.parameters()).device)
-        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), Encoder(encoder, backend, precision))
+        runner_engine = Encoder(encoder, backend, precision)
+        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), runner_engine, weights_sha256(encoder))
     return runners
+
+
+def weights_sha256(model: nn.Module) -> str:
+    """sha256 over the names and bytes of ``model``'s state dict: which weights a result was measured with."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def resize_size(model: nn.Module) -> int:
@@ -242,7 +254,8 @@ def run_metaworld(
         envs: list[RobotEnv] = []
         try:
             for tag, runner in runners.items():
-                pending = [s for s in range(protocol.seeds) if not _done(out, tag, task, s, settings)]
+                runner_settings = {**settings, "weights_sha256": runner.weights_sha256}
+                pending = [s for s in range(protocol.seeds) if not _done(out, tag, task, s, runner_settings)]
                 if not pending:
                     continue
                 if demos is None:
@@ -252,7 +265,8 @@ def run_metaworld(
                 for seed in pending:
                     result = _run_seed(runner, data, envs, task, tag, seed, protocol, out, progress)
                     result["demo_success"] = float(np.mean([d.success for d in demos]))
-                    atomic_write(_result_path(out, tag, task, seed), json.dumps({**settings, **result}, indent=2))
+                    record = {**runner_settings, **result}
+                    atomic_write(_result_path(out, tag, task, seed), json.dumps(record, indent=2))
         finally:
             for env in envs:
                 env.close()
@@ -272,6 +286,13 @@ def _done(out: Path, tag: str, task: str, seed: int, settings: dict[str, Any]) -
     found = _read_json(_result_path(out, tag, task, seed))
     if found is None:
         return False
+    if "weights_sha256" not in found:
+        raise ValueError(f"{out} holds results that do not record their weights (older rsp-zoo): use a new --out")
+    if found["weights_sha256"] != settings["weights_sha256"]:
+        raise ValueError(
+            f"{out} holds {tag} results of other weights than {settings['model']!r} has now "
+            "(retrained or replaced since): use a new --out folder"
+        )
     if {k: found.get(k) for k in settings} != json.loads(json.dumps(settings)):
         raise ValueError(f"{out} holds a run with other settings ({found['protocol']['name']}): use a new --out folder")
     return True
