@@ -6,14 +6,14 @@ is the row's own):
 
 * ``release``: the trainer configured the way the authors' release computes a step: two
   encoder calls for x_t and the noisy x_t+k, the prior sample decoded every step, unfused
-  attention, fp32.
-* ``ours fp32``: one batched encoder call, fused SDPA attention, the prior decoded only on
-  logging steps (1 in ``--log_every``), fp32; on a CPU with glibc keeping freed memory for reuse
-  (``rsp_zoo.memory.reuse_freed_memory``), as the trainer runs.
+  attention, fp32, torch's default AdamW and glibc's default memory handling.
+* ``ours fp32``: as the trainer runs: one batched encoder call, fused SDPA attention, the prior
+  decoded only on logging steps (1 in ``--log_every``), fused AdamW (``training.model.adamw``) and,
+  on a CPU, glibc keeping freed memory for reuse (``rsp_zoo.memory.reuse_freed_memory``); fp32.
 * ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
   softmax attention, since PyTorch's CPU flash-attention backward is slow in bf16.
-* ``ours bf16 no-reuse``: the same with glibc's default memory handling (the trainer of the round before).
-* ``ours bf16 sdpa``: that, with SDPA's kernel kept (the trainer's bf16 step before the attention choice).
+* ``ours bf16 no fused`` / ``ours bf16 no reuse``: without one of the two levers each.
+* ``ours bf16 sdpa``: the trainer's bf16 step of two rounds before: SDPA's kernel, neither lever.
 * ``authors fp32`` / ``authors bf16`` (only with ``--authors_repo``): the authors' own ``models_rsp.RSP``
   from a checkout of github.com/huiwon-jang/RSP (with the timm 0.3.2 it vendors), its step as their
   ``engine_pretrain_repsamp.py`` runs it, in fp32 and under bf16 autocast. Its weights are its own
@@ -51,38 +51,36 @@ if str(REPO) not in sys.path:
 from rsp_zoo.memory import reuse_freed_memory  # noqa: E402
 from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
-from training.model import RSP, Draws, fused_attention_pays, param_groups  # noqa: E402
+from training.model import RSP, Draws, adamw, fused_attention_pays  # noqa: E402
 
 ROWS = {
-    "release": {"fused_attn": False, "batched_encoder": False, "prior_every_step": True, "precision": "fp32"},
-    "ours fp32": {
-        "fused_attn": True,
-        "batched_encoder": True,
-        "prior_every_step": False,
+    "release": {
+        "fused_attn": False,
+        "batched_encoder": False,
+        "prior_every_step": True,
         "precision": "fp32",
-        "reuse_memory": True,
+        "reuse_memory": False,
+        "fused_adamw": False,
     },
+    # As the trainer runs: batched encoder, glibc reuse of freed memory, fused AdamW.
+    "ours fp32": {"precision": "fp32"},
     # The trainer's bf16 step: on a CPU its attention is the explicit softmax (training.model.fused_attention_pays).
-    "ours bf16": {
-        "fused_attn": True,
-        "batched_encoder": True,
-        "prior_every_step": False,
-        "precision": "bf16",
-        "reuse_memory": True,
-    },
-    # The same with glibc's defaults: freed activations go back to the kernel and fault in again next step.
-    "ours bf16 no-reuse": {"fused_attn": True, "batched_encoder": True, "prior_every_step": False, "precision": "bf16"},
-    # That with SDPA's kernel kept, the trainer's bf16 step before the attention choice.
-    "ours bf16 sdpa": {
-        "fused_attn": True,
-        "batched_encoder": True,
-        "prior_every_step": False,
-        "precision": "bf16",
-        "force_sdpa": True,
-    },
+    "ours bf16": {"precision": "bf16"},
+    # The same without one lever each, and the trainer's bf16 step of two rounds before (SDPA, neither lever).
+    "ours bf16 no fused": {"precision": "bf16", "fused_adamw": False},
+    "ours bf16 no reuse": {"precision": "bf16", "reuse_memory": False},
+    "ours bf16 sdpa": {"precision": "bf16", "force_sdpa": True, "fused_adamw": False, "reuse_memory": False},
     # The authors' models_rsp.RSP (needs --authors_repo).
     "authors fp32": {"authors": True, "precision": "fp32"},
     "authors bf16": {"authors": True, "precision": "bf16"},
+}
+# What a row of ours does unless it says otherwise.
+OURS = {
+    "fused_attn": True,
+    "batched_encoder": True,
+    "prior_every_step": False,
+    "reuse_memory": True,
+    "fused_adamw": True,
 }
 # Our model names -> the authors' constructors of the same encoder (their decoder: 512 wide, 8 deep).
 AUTHORS_MODELS = {
@@ -149,9 +147,9 @@ def _time_steps(step, args: argparse.Namespace, device: torch.device) -> dict[st
 
 def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
     """Time ``args.steps`` training steps of one of our rows (after ``args.warmup``), in this process."""
-    row = ROWS[name]
+    row = {**OURS, **ROWS[name]}
     device = torch.device(args.device)
-    if row.get("reuse_memory") and device.type == "cpu":
+    if row["reuse_memory"] and device.type == "cpu":
         reuse_freed_memory()
     torch.manual_seed(0)
     cfg = model_config(
@@ -160,7 +158,7 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
     model = RSP(cfg).to(device).train()
     if row["fused_attn"] and not row.get("force_sdpa"):  # as the trainer decides
         model.set_fused_attention(fused_attention_pays(device, row["precision"]))
-    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95))
+    opt = adamw(model, 1e-4, 0.05, fused=row["fused_adamw"])
     b, s = args.batch, cfg.img_size
     x_t, x_tk = torch.randn(b, 3, s, s, device=device), torch.randn(b, 3, s, s, device=device)
     draws = Draws(
@@ -198,7 +196,7 @@ def measure_authors_row(name: str, args: argparse.Namespace) -> dict[str, object
     device = torch.device(args.device)
     torch.manual_seed(0)
     model = getattr(models_rsp, AUTHORS_MODELS[args.model])(img_size=args.input_size).to(device).train()
-    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95))
+    opt = adamw(model, 1e-4, 0.05, fused=False)  # the authors' optimizer: torch's default AdamW
     s = args.input_size
     x_t, x_tk = torch.randn(args.batch, 3, s, s, device=device), torch.randn(args.batch, 3, s, s, device=device)
 

@@ -18,7 +18,6 @@ from typing import Any, NoReturn
 
 from .cli_common import format_table
 from .cli_encoder import add_embed_parser, add_export_parser
-from .memory import reuse_freed_memory
 
 PROG = "rsp-zoo"
 # Exceptions that describe a problem the user can fix; anything else is a bug and keeps its traceback.
@@ -314,8 +313,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_chosen_command(argv))
     args = parser.parse_args(argv)
-    # A batch's activations are then reused by the next instead of faulted in again (benchmarks/freed_memory.py).
-    reuse_freed_memory()
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning

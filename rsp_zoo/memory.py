@@ -1,8 +1,9 @@
 """Process memory for CPU work: glibc keeps freed tensor memory for reuse.
 
-The trainer and the CLI call :func:`reuse_freed_memory` at start-up (this module imports no torch, so
-``rsp-zoo --help`` stays fast); a library user can call it too. benchmarks/freed_memory.py and
-benchmarks/train_step.py measure it.
+The trainer calls :func:`reuse_freed_memory` at start-up: its bf16 step got 4-7% faster
+(benchmarks/train_step.py, ``ours bf16`` against ``ours bf16 no reuse``). The encoder's inference
+paths gained nothing measurable on an idle machine (benchmarks/freed_memory.py), so the command
+line leaves glibc's defaults; a library user can still call it. The module imports no torch.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import ctypes
 # glibc's mallopt parameters (malloc.h) and the values reuse_freed_memory sets.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _MMAP_THRESHOLD = 32 * 2**20  # glibc's largest: blocks up to 32 MiB come from the heap
-
 _TRIM_THRESHOLD = 2**30  # keep up to 1 GiB of freed heap instead of handing it back
 
 
@@ -22,7 +22,8 @@ def reuse_freed_memory() -> bool:
     By default glibc maps each large block afresh and unmaps it when freed, so a CPU training step
     touches all its activations' pages anew: 233k page faults a step for ViT-S/16 in bf16 at batch 8
     (about 0.9 GiB), against a few thousand with this setting, which the next step reuses. It costs
-    resident memory staying at the peak. Returns False where the C library has no ``mallopt`` (not glibc).
+    resident memory staying at the peak. Blocks over 32 MiB are still mapped afresh. Returns False
+    where the C library has no ``mallopt`` (not glibc).
     """
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt

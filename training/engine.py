@@ -42,7 +42,7 @@ from .checkpoint import (
 from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
 from .distributed import DistInfo, gather_objects, param_checksum, setup_cpu_process, setup_distributed
-from .model import RSP, from_release_state_dict, fused_attention_pays, param_groups, release_state_dict
+from .model import RSP, adamw, from_release_state_dict, fused_attention_pays, release_state_dict
 from .objectives import copy_frame_mse
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
@@ -179,9 +179,7 @@ class Trainer:
         self.model.set_fused_attention(self.fused_attn)
         self.loader, self.sampler, self.loader_gen, self.index = build_loader(args, self.cfg, info, self.out_dir)
         self.sched = make_schedule(args, self.sampler.num_samples, info, len(self.index["videos"]))
-        self.optimizer = torch.optim.AdamW(
-            param_groups(self.model, args.weight_decay), lr=self.sched.base_lr, betas=(0.9, 0.95)
-        )
+        self.optimizer = adamw(self.model, self.sched.base_lr, args.weight_decay)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.precision == "fp16")
         self.pos = Position(epoch=args.start_epoch)
         self.last_ckpt = self._resume()

@@ -13,6 +13,7 @@ from training.config import ModelConfig, model_config
 from training.model import (
     RSP,
     Draws,
+    adamw,
     from_release_state_dict,
     fused_attention_pays,
     param_groups,
@@ -162,6 +163,25 @@ def test_encoder_is_timm_vit_with_frozen_mae_layout_positions():
     assert id(named["encoder.blocks.0.attn.qkv.bias"]) in no_decay
     assert id(named["encoder.blocks.0.attn.qkv.weight"]) not in no_decay
     assert all(p is not model.encoder.pos_embed for g in groups for p in g["params"])
+
+
+def test_the_fused_adamw_makes_the_release_optimizers_update():
+    # The trainer's fused kernel is a speed choice: three steps agree with torch's default AdamW.
+    torch.manual_seed(0)
+    models = [RSP(tiny()) for _ in range(2)]
+    models[1].load_state_dict(models[0].state_dict())
+    start = models[0].mask_token.detach().clone()
+    optimizers = [adamw(models[0], 1e-3, 0.05), adamw(models[1], 1e-3, 0.05, fused=False)]
+    assert optimizers[0].defaults["fused"] and optimizers[0].defaults["betas"] == (0.9, 0.95)
+    for _ in range(3):
+        grads = {name: torch.randn_like(p) for name, p in models[0].named_parameters()}
+        for model, opt in zip(models, optimizers, strict=True):
+            for name, p in model.named_parameters():
+                p.grad = grads[name].clone()
+            opt.step()
+    for (name, fused), default in zip(models[0].state_dict().items(), models[1].state_dict().values(), strict=True):
+        torch.testing.assert_close(fused, default, rtol=1e-5, atol=1e-6, msg=name)
+    assert (models[0].mask_token - start).abs().mean() > 1e-4  # the steps moved the weights (100x the tolerance)
 
 
 def test_losses_match_a_hand_computation():
