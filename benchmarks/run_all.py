@@ -74,32 +74,30 @@ def inference_rows(data: dict[str, Any], peak: float) -> list[dict[str, Any]]:
     return rows
 
 
+def _pairs_row(measurement: str, r: dict[str, Any], base_label: str, base: dict[str, Any]) -> dict[str, Any]:
+    """One training-step row: ``r``'s pairs/s against ``base``'s, measured in the same run."""
+    return {
+        "benchmark": "train_step",
+        "measurement": measurement,
+        "value": f"{r['pairs_per_s']:.3f} pairs/s",
+        "baseline": f"{base_label} {base['pairs_per_s']:.3f} pairs/s",
+        "ratio": r["pairs_per_s"] / base["pairs_per_s"],
+        "peak": r["peak_gib"],
+    }
+
+
 def train_step_rows(data: dict[str, Any], _peak: float) -> list[dict[str, Any]]:
     results = {r["row"]: r for r in data["results"]}
     base = results["release"]
     rows = [
-        {
-            "benchmark": "train_step",
-            "measurement": f"{name} (peak {r['peak_gib']:.2f} GiB vs release {base['peak_gib']:.2f} GiB)",
-            "value": f"{r['pairs_per_s']:.3f} pairs/s",
-            "baseline": f"release {base['pairs_per_s']:.3f} pairs/s",
-            "ratio": r["pairs_per_s"] / base["pairs_per_s"],
-            "peak": r["peak_gib"],
-        }
+        _pairs_row(f"{name} (peak {r['peak_gib']:.2f} GiB vs release {base['peak_gib']:.2f} GiB)", r, "release", base)
         for name, r in results.items()
         if name != "release"
     ]
     authors = results.get("authors fp32")
     if authors:  # the issue's yardstick: the authors' own fp32 step (run with --authors_repo)
         rows += [
-            {
-                "benchmark": "train_step",
-                "measurement": f"{name} vs the authors' code",
-                "value": f"{r['pairs_per_s']:.3f} pairs/s",
-                "baseline": f"authors fp32 {authors['pairs_per_s']:.3f} pairs/s",
-                "ratio": r["pairs_per_s"] / authors["pairs_per_s"],
-                "peak": r["peak_gib"],
-            }
+            _pairs_row(f"{name} vs the authors' code", r, "authors fp32", authors)
             for name, r in results.items()
             if name.startswith("ours") or name == "authors bf16"
         ]

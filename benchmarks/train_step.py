@@ -92,16 +92,10 @@ AUTHORS_MODELS = {
 
 def cpu_isa() -> dict[str, object]:
     """What the matmul kernels can use on this CPU (oneDNN picks AMX / AVX512-BF16 for bf16 when present)."""
-    flags: set[str] = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
+    lines = _cpuinfo_lines()
+    flags = set(next((ln.split(":", 1)[1].split() for ln in lines if ln.startswith("flags")), []))
     cpu = getattr(torch._C, "_cpu", None)
-    model = next((ln.split(":", 1)[1].strip() for ln in _cpuinfo_lines() if ln.startswith("model name")), "?")
+    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
     return {
         "cpu": model or platform.processor(),
         "cores": os.cpu_count(),

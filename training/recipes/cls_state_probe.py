@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from rsp_zoo.eval.robot.env import TASKS, RobotEnv, scripted_policy  # noqa: E402
-from rsp_zoo.eval.robot.probe import EncoderRunner, load_encoders  # noqa: E402
+from rsp_zoo.eval.robot.probe import load_encoders  # noqa: E402
 
 LAYOUT_SEED_BASE = 3_000_000  # away from the demos' and the rollouts' layouts
 RIDGE_STRENGTHS = (0.1, 1.0, 10.0, 100.0, 1000.0)
@@ -66,10 +66,6 @@ def state_r2(features: np.ndarray, targets: np.ndarray, episode: np.ndarray) -> 
     return ridge_r2(features[fit | val], targets[fit | val], features[test], targets[test], best)
 
 
-def embed(runner: EncoderRunner, frames: np.ndarray, batch: int = 100) -> np.ndarray:
-    return torch.cat([runner(frames[i : i + batch]) for i in range(0, len(frames), batch)]).numpy()
-
-
 def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("model", help="a registry name or weights file, as rsp_zoo.load takes")
@@ -87,7 +83,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
     print(f"{'task':<22} " + " ".join(f"{f'{what} {tag}':>20}" for what in TARGETS for tag in runners))
     for task in args.tasks:
         data = collect(task, args.episodes, args.steps)
-        features = {tag: embed(runner, data["frames"]) for tag, runner in runners.items()}
+        features = {tag: runner.embed_all(data["frames"]).numpy() for tag, runner in runners.items()}
         results[task] = {
             what: {tag: state_r2(features[tag], data["states"][:, cols], data["episode"]) for tag in runners}
             for what, cols in TARGETS.items()

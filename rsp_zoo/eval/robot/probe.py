@@ -52,6 +52,10 @@ class EncoderRunner:
         """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
         return self.engine(self.transform(torch.from_numpy(frames)))[0]
 
+    def embed_all(self, frames: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 frames of any length -> (N, D) float32 [CLS], ``EMBED_BATCH`` frames a call."""
+        return torch.cat([self(frames[i : i + EMBED_BATCH]) for i in range(0, len(frames), EMBED_BATCH)])
+
 
 def load_encoders(
     model: str,
@@ -102,7 +106,7 @@ def embed_demos(runner: EncoderRunner, demos: Sequence[Demo]) -> dict[str, torch
     """Policy inputs and targets of all demos: ``x`` (N*T, 3D+4), ``y`` (N*T, 4)."""
     xs, ys = [], []
     for demo in demos:
-        emb = torch.cat([runner(demo.frames[i : i + EMBED_BATCH]) for i in range(0, len(demo.frames), EMBED_BATCH)])
+        emb = runner.embed_all(demo.frames)
         xs.append(policy_input(fuse_history(emb), torch.from_numpy(demo.proprio)))
         ys.append(torch.from_numpy(demo.actions))
     return {"x": torch.cat(xs), "y": torch.cat(ys)}
