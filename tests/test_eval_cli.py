@@ -99,6 +99,7 @@ def test_eval_davis_with_a_model_runs_and_resumes(davis_root, tmp_path, capsys):
         (["--model", "vit_t16_metaworld", "--results", "r"], "not both"),
         (["--model", "vit_t16_metaworld"], "--out DIR is required"),
         (["--results", "/nonexistent/results"], "results folder /nonexistent/results does not exist"),
+        (["--model", "m", "--out", "o", "--temperature", "inf"], "temperature must be a finite number > 0, got inf"),
     ],
 )
 def test_eval_errors_are_one_line(davis_root, extra, message, capsys):

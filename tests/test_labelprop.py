@@ -158,3 +158,48 @@ def test_fast_step_equals_the_dense_recipe(topk, radius, quantise):
     torch.testing.assert_close(
         fast, labelprop.reference_propagate_step(target, context, labels, cfg, mask), rtol=1e-5, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("temperature", [0.011, 0.01, 1e-3, 1e-6, 1e-300])
+def test_low_temperatures_weigh_the_neighbours_without_overflow(temperature):
+    # exp(cos / T) overflows float32 below T = 0.0113 (inf / inf = NaN, J&F 0.000 on DAVIS); both
+    # paths must give the float64 softmax of cos / T over each target's top k, and at a very low
+    # temperature the labels of its best neighbour alone.
+    gen = torch.Generator().manual_seed(25)
+    h, w, ctx, dim, topk, radius = 5, 6, 3, 8, 7, 2
+    context = F.normalize(torch.randn(ctx, h * w, dim, generator=gen), dim=-1)
+    # A target frame close to frame 0, as in a video: best cosines near 1, where exp(1 / 0.011) is inf.
+    target = F.normalize(context[0] + 0.1 * torch.randn(h * w, dim, generator=gen), dim=-1)
+    labels = torch.softmax(torch.randn(ctx, h * w, 3, generator=gen), dim=-1)
+    mask = labelprop.neighbourhood_mask(h, w, radius)
+    cfg = PropagationConfig(topk=topk, radius=radius, temperature=temperature)
+
+    cos = (target @ context.reshape(-1, dim).T).double()
+    cos.view(h * w, ctx, h * w).masked_fill_(~mask.T.bool()[:, None, :], float("-inf"))
+    vals, idx = torch.topk(cos, topk, dim=1)
+    expected = torch.einsum("tk,tkc->tc", torch.softmax(vals / temperature, dim=1), labels.reshape(-1, 3).double()[idx])
+
+    fast = labelprop.propagate_step(target, context, labels, cfg, mask)
+    dense = labelprop.reference_propagate_step(target, context, labels, cfg, mask)
+    for out in (fast, dense):
+        torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5)
+    if temperature <= 1e-6:
+        top1 = labelprop.propagate_step(target, context, labels, PropagationConfig(topk=1, radius=radius), mask)
+        torch.testing.assert_close(fast, top1, rtol=0, atol=0)
+        torch.testing.assert_close(dense, top1, rtol=0, atol=1e-7)
+
+
+def test_a_very_low_temperature_propagates_the_top1_labels_through_a_video():
+    gen = torch.Generator().manual_seed(7)
+    feats = torch.randn(6, 4, 5, 8, generator=gen)
+    labels0 = labelprop.one_hot_labels(torch.randint(0, 3, (4, 5), generator=gen).numpy(), 3)
+    top1 = labelprop.propagate(feats, labels0, PropagationConfig(topk=1, radius=1, queue_size=2))
+    cold = labelprop.propagate(feats, labels0, PropagationConfig(topk=7, radius=1, queue_size=2, temperature=1e-4))
+    assert torch.isfinite(cold).all()
+    torch.testing.assert_close(cold, top1, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("temperature", [0.0, float("inf"), float("nan")])
+def test_temperature_must_be_finite_and_positive(temperature):
+    with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
+        PropagationConfig(temperature=temperature)

@@ -7,7 +7,9 @@ every later frame through feature affinities::
 
 for every context frame c (frame 0, then a queue of the m previous frames with their *soft*
 labels), top-k over all context patches jointly for each target patch j (ties at the k-th value
-kept), columns normalised to sum 1, labels ``y_t = A^T y_context``.
+kept), columns normalised to sum 1, labels ``y_t = A^T y_context``. The exponent is taken
+relative to each target patch's best kept cosine (a factor the normalisation cancels), so that no
+temperature overflows ``exp``: a very low one gives the top-1 labels, not NaN.
 
 Everything is tensor code: the neighbourhood mask is built by broadcasting (no Python loop over
 patches), the affinities of all context frames come from one matrix product, and only the k
@@ -17,6 +19,7 @@ kept neighbours are exponentiated and gathered; on CPU or CUDA.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -47,8 +50,8 @@ class PropagationConfig:
             raise ValueError(f"topk must be >= 1, got {self.topk}")
         if self.queue_size < 0:
             raise ValueError(f"queue_size must be >= 0, got {self.queue_size}")
-        if not self.temperature > 0:
-            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if not (self.temperature > 0 and math.isfinite(self.temperature)):
+            raise ValueError(f"temperature must be a finite number > 0, got {self.temperature}")
 
 
 # The paper's evaluation hyperparameters (Appendix A, table "Evaluation hyperparameters").
@@ -96,6 +99,18 @@ def neighbourhood_mask(
     near_cols = ((cols[:, None] - cols[None, :]).abs() <= radius).to(dtype)  # (w, w)
     # Row-major numbering makes the 4-D mask [r1, c1, r2, c2] = rows[r1, r2] * cols[c1, c2] a Kronecker product.
     return torch.kron(near_rows, near_cols)
+
+
+def _affinity(cos: torch.Tensor, best: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``exp((cos - best) / temperature)``: ``exp(cos / T)`` up to a per-target factor that normalising cancels.
+
+    ``exp(1 / T)`` itself overflows float32 below T = 0.0113 (then inf / inf = NaN); shifted, every kept
+    value is <= 1 and the best is exactly 1. ``best`` holds -inf for a target with no patch in its
+    window (its row stays 0); a temperature under the dtype's smallest normal number would round
+    to 0 there (0 / 0), and is raised to it, which ranks the same.
+    """
+    shift = best.nan_to_num(neginf=0.0)
+    return torch.exp((cos - shift) / max(temperature, torch.finfo(cos.dtype).tiny))
 
 
 def reference_neighbourhood_mask(height: int, width: int, radius: int) -> torch.Tensor:
@@ -151,7 +166,7 @@ def propagate_step(
     k = min(config.topk, cos.shape[1])
     # One extra value tells whether the k-th is tied with a neighbour outside the top k.
     vals, idx = torch.topk(cos, min(k + 1, cos.shape[1]), dim=1)
-    weights = torch.exp(vals[:, :k] / config.temperature)  # masked (-inf) entries weigh 0
+    weights = _affinity(vals[:, :k], vals[:, :1], config.temperature)  # masked (-inf) entries weigh 0
     weights = weights / weights.sum(dim=1, keepdim=True).clamp_min(torch.finfo(weights.dtype).tiny)
     out = torch.einsum("tk,tkc->tc", weights, labels[idx[:, :k]])
     if vals.shape[1] > k:
@@ -159,7 +174,7 @@ def propagate_step(
         if bool(tied.any()):
             rows = tied.nonzero().squeeze(1)
             sub = cos[rows]
-            dense = torch.where(sub >= vals[rows, k - 1 : k], torch.exp(sub / config.temperature), 0.0)
+            dense = torch.where(sub >= vals[rows, k - 1 : k], _affinity(sub, vals[rows, :1], config.temperature), 0.0)
             out[rows] = (dense / dense.sum(dim=1, keepdim=True)) @ labels
     return out
 
@@ -173,12 +188,15 @@ def reference_propagate_step(
 ) -> torch.Tensor:
     """The dense recipe of the authors' (DINO-derived) script, for tests and the benchmark.
 
-    ``exp(cos / T)`` for every (context patch, target patch) pair, times the mask (which that script
-    always applies; all ones for no window), zero below each target's k-th largest value, columns
-    normalised, labels multiplied. The result of :func:`propagate_step`, with several full passes
-    over the (C*N, N) affinity more.
+    ``exp(cos / T)`` for every (context patch, target patch) pair (taken relative to each target's
+    best cosine in its window, see :func:`_affinity`; the script overflowed there below T = 0.0113),
+    times the mask (which that script always applies; all ones for no window), zero below each
+    target's k-th largest value, columns normalised, labels multiplied. The result of
+    :func:`propagate_step`, with several full passes over the (C*N, N) affinity more.
     """
-    aff = torch.exp(torch.einsum("cnd,md->cnm", context_feats, target) / config.temperature) * mask
+    cos = torch.einsum("cnd,md->cnm", context_feats, target).masked_fill(mask == 0, float("-inf"))
+    best = cos.flatten(0, 1).max(dim=0, keepdim=True).values  # each target's best cosine in its window
+    aff = _affinity(cos, best, config.temperature) * mask
     aff = aff.reshape(-1, target.shape[0])
     kth = torch.topk(aff, min(config.topk, aff.shape[0]), dim=0).values.min(dim=0).values
     aff[aff < kth] = 0
