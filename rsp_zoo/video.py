@@ -19,10 +19,18 @@ import numpy as np
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 # Decoding forward is cheaper than a seek (which restarts at a keyframe) for short gaps.
 _SEEK_MIN_GAP = 24
+# Formats (PyAV's names) whose header records the stream's duration, which a cut file keeps. Other
+# formats without a frame count (MPEG program and transport streams, NUT, Y4M, raw streams) have
+# FFmpeg estimate it from the file's size or last timestamp, which shrinks with the cut.
+_HEADER_DURATION_FORMATS = frozenset({"matroska,webm", "flv", "mxf", "asf"})
 
 
 class PartialVideoWarning(UserWarning):
-    """A video ended before the frame count its header lists, and partial videos were allowed."""
+    """A video ended before the length its header records, and partial videos were allowed."""
+
+
+class UncheckedLengthWarning(UserWarning):
+    """A video's container records no length, so a cut between two packets cannot be detected."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,27 @@ def _frame_index(frame, stream, fps: Fraction) -> int:  # noqa: ANN001
     if frame.pts is None or stream.time_base is None:
         raise ValueError("a decoded frame has no timestamp")
     return int(round(float((frame.pts - start) * stream.time_base * fps)))
+
+
+def _header_seconds(container, stream) -> float | None:  # noqa: ANN001
+    """The video stream's duration in seconds as the file's header records it; None when it records none.
+
+    Matroska keeps it in the per-track ``DURATION`` tag (the segment's duration also counts audio,
+    which may run longer), so the container's duration is used only for a file of one stream.
+    """
+    if container.format.name not in _HEADER_DURATION_FORMATS:
+        return None
+    if stream.duration and stream.time_base:
+        return float(stream.duration * stream.time_base)
+    tag = stream.metadata.get("DURATION", "")  # HH:MM:SS.nnnnnnnnn
+    try:
+        hours, minutes, seconds = tag.split(":")
+        return int(hours) * 3600 + int(minutes) * 60 + float(seconds)
+    except ValueError:
+        pass
+    if len(container.streams) == 1 and container.duration:
+        return container.duration / 1_000_000  # AV_TIME_BASE
+    return None
 
 
 def probe(path: str | Path) -> VideoInfo:
@@ -163,43 +192,70 @@ def iter_frames(
     """Yield every ``step``-th frame of a video as an (H, W, 3) uint8 RGB array, up to ``max_frames``.
 
     A file cut short (an interrupted download or copy) still opens when its index comes first, and
-    the decoder then simply stops early; so when the stream ends before the frame count its
-    header states, that is an error (``allow_partial=True``: a :class:`PartialVideoWarning`).
+    the decoder then simply stops early; so it is an error (``allow_partial=True``: a
+    :class:`PartialVideoWarning`) when the stream ends before the frame count its header states
+    (mp4, mov, avi), before the duration its header records (mkv, webm, flv, mxf, asf), or in a
+    packet the demuxer finds incomplete (any container). A container that records no length
+    (MPEG program or transport streams, raw streams) gives an :class:`UncheckedLengthWarning`:
+    a cut between two of its packets looks like the end.
 
     Raises:
         ValueError: naming the file, for a bad ``step``/``max_frames``, a video that cannot be
-            opened, yields no frames, fails to decode, or ends before its header's frame count.
+            opened, yields no frames, fails to decode, or ends before its header's length.
     """
     if step < 1:
         raise ValueError(f"iter_frames: step must be >= 1, got {step}")
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"iter_frames: max_frames must be >= 1 or None, got {max_frames}")
     container = _open(path)
-    yielded = decoded = 0
+    yielded = decoded = incomplete = 0
+    end = 0.0  # seconds from the stream's start to the end of the latest decoded frame
     try:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        expected = int(stream.frames or 0)  # 0: the container states no count (webm, some mkv)
-        for decoded, frame in enumerate(container.decode(stream), start=1):
-            if (decoded - 1) % step:
-                continue
-            yield frame.to_ndarray(format="rgb24")
-            yielded += 1
-            if max_frames is not None and yielded >= max_frames:
-                return
-    except ValueError:
-        raise
-    except Exception as err:
+        fmt = container.format.name
+        expected = int(stream.frames or 0)  # 0: the container states no count (webm, mkv, mpeg)
+        seconds = None if expected else _header_seconds(container, stream)
+        rate = stream.average_rate or stream.guessed_rate
+        frame_time = float(1 / rate) if rate else 0.0
+        start = stream.start_time or 0
+        for packet in container.demux(stream):
+            incomplete += packet.is_corrupt  # a cut inside a packet, in any container
+            for frame in packet.decode():
+                decoded += 1
+                if frame.pts is not None and stream.time_base is not None:
+                    end = max(end, float((frame.pts - start) * stream.time_base) + frame_time)
+                if (decoded - 1) % step:
+                    continue
+                yield frame.to_ndarray(format="rgb24")
+                yielded += 1
+                if max_frames is not None and yielded >= max_frames:
+                    return
+    except Exception as err:  # PyAV's errors (its InvalidDataError is a ValueError that names no file)
         raise ValueError(f"cannot decode video {str(path)!r}: {err}") from err
     finally:
         container.close()
     if yielded == 0:
         raise ValueError(f"video {str(path)!r} yielded no frames")
     if decoded < expected:
-        message = f"video {str(path)!r} is truncated: it ends after {decoded} of the {expected} frames its header lists"
-        if not allow_partial:
-            raise ValueError(f"{message}; re-download or re-encode it, or allow the partial video (--allow-partial)")
-        warnings.warn(f"{message}; using the {decoded} decoded frames", PartialVideoWarning, stacklevel=2)
+        cut = f"it ends after {decoded} of the {expected} frames its header lists"
+    elif seconds is not None and end + frame_time < seconds:  # more than one frame missing
+        cut = f"it ends after {decoded} frames, at {end:.2f} s of the {seconds:.2f} s its header records"
+    elif incomplete:
+        cut = f"it ends after {decoded} frames, and {incomplete} of its packets are incomplete"
+    else:
+        if not expected and seconds is None:
+            # One warning per container format: the message names no file, so Python shows it once.
+            warnings.warn(
+                f"{fmt} videos record no length, so one cut between two packets cannot be told from a whole file",
+                UncheckedLengthWarning,
+                stacklevel=2,
+            )
+        return
+    message = f"video {str(path)!r} is truncated: {cut}"
+    if not allow_partial:
+        raise ValueError(f"{message}; re-download or re-encode it, or allow the partial video (--allow-partial)")
+    warnings.warn(f"{message}; using the {decoded} decoded frames", PartialVideoWarning, stacklevel=2)
 
 
 def sample_clips() -> list[Path]:
