@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from rsp_zoo.cli import main
+from rsp_zoo.cli import build_parser, main
 from rsp_zoo.eval import benchmarks, cli, datasets, synthetic
 from rsp_zoo.eval.benchmarks import BENCHMARKS, Option
 from rsp_zoo.eval.cli import add_eval_parser
@@ -160,3 +160,21 @@ def test_unknown_benchmark_and_option_are_refused():
         benchmarks.get_benchmark("kitti")
     with pytest.raises(ValueError, match=r"vip has no option\(s\) \['resolution'\]; its options: \['num_classes'"):
         BENCHMARKS["vip"].resolve_options({"resolution": "480p"})
+
+
+@pytest.mark.parametrize("command", [["eval", "metaworld", "--model", "m"], ["data", "metaworld-davis"]])
+@pytest.mark.parametrize("tasks", [",", "", " , ", "drawer-open,", "drawer-open,,hammer"])
+def test_tasks_with_an_empty_name_are_a_usage_error(command, tasks, capsys):
+    # Empty names were dropped, and the empty list left by `--tasks ,` started the full five-task run
+    # (parsed only here, so that the old code cannot start it).
+    with pytest.raises(SystemExit) as exc:
+        build_parser(command[0]).parse_args([*command, "--out", "o", "--tasks", tasks])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith("rsp-zoo: error: argument --tasks") and "holds an empty task name" in err
+
+
+def test_tasks_are_split_on_commas():
+    argv = ["eval", "metaworld", "--model", "m", "--out", "o", "--tasks", "hammer, drawer-open"]
+    args = _eval_parser().parse_args(argv)
+    assert args.tasks == ["hammer", "drawer-open"]

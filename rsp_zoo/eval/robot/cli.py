@@ -10,7 +10,18 @@ from .protocol import PROTOCOLS
 
 
 def _tasks(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
+    """argparse type of ``--tasks``: comma-separated names, none empty.
+
+    Dropping empty names would turn ``--tasks ,`` into an empty list, which the run reads as the
+    default: all five tasks.
+    """
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} holds an empty task name: give comma-separated names (e.g. {','.join(TASKS[:2])}), "
+            f"or leave --tasks out for all {len(TASKS)}"
+        )
+    return names
 
 
 def _add_common(p: argparse.ArgumentParser, out_help: str) -> None:
