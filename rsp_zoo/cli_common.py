@@ -34,6 +34,22 @@ def positive_int(text: str) -> int:
     return value
 
 
+# The largest image side in pixels the command line takes: a ViT's patch count, position table and
+# attention grow with its square (4096 px: 65536 patches of 16 px), and a far larger size only fails
+# later, in an allocation.
+MAX_IMAGE_SIDE = 4096
+
+
+def image_side(text: str) -> int:
+    """argparse type of an image size in pixels (``--img-size``, ``--short-side``): 1 to ``MAX_IMAGE_SIDE``."""
+    value = positive_int(text)
+    if value > MAX_IMAGE_SIDE:
+        raise argparse.ArgumentTypeError(
+            f"{value} px is too large: at most {MAX_IMAGE_SIDE} (the patch count grows with the square of the size)"
+        )
+    return value
+
+
 def device_name(text: str) -> str:
     """argparse type of ``--device``: a torch device this machine has, checked before any work starts.
 

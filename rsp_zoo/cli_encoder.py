@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
     from .onnx_export import ExportReport
 
-from .cli_common import add_weights_options, device_name, positive_int
+from .cli_common import MAX_IMAGE_SIDE, add_weights_options, device_name, image_side, positive_int
 
 
 def _load_model(args: argparse.Namespace) -> VisionTransformer:
@@ -166,9 +166,9 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--img-size",
-        type=positive_int,
+        type=image_side,
         default=None,
-        help="input size (a multiple of the patch size; default the model's)",
+        help=f"input size (a multiple of the patch size, at most {MAX_IMAGE_SIDE}; default the model's)",
     )
 
 

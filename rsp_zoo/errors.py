@@ -21,3 +21,7 @@ class CheckpointError(RspZooError, ValueError):
 
 class DatasetError(RspZooError, ValueError):
     """A benchmark folder does not follow the expected layout, or one of its files cannot be read."""
+
+
+class ImageTooLargeError(RspZooError, ValueError):
+    """An image claims more pixels than Pillow decodes (its guard against decompression bombs)."""

@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from .errors import ImageTooLargeError
+
 if TYPE_CHECKING:  # NumPy and PIL are imported by the image functions: the writer serves torch-free commands
     import numpy as np
     import PIL.Image
@@ -108,14 +110,38 @@ def pil_to_rgb(image: PIL.Image.Image) -> PIL.Image.Image:
     return image.convert("RGB")
 
 
+def open_image(path: str | os.PathLike[str]) -> PIL.Image.Image:
+    """``PIL.Image.open``, with Pillow's refusal of a decompression bomb as one error naming the file.
+
+    A PNG of 50 KB can claim 20000x20000 pixels (1.2 GB as RGB); Pillow refuses more than twice
+    ``PIL.Image.MAX_IMAGE_PIXELS`` (warning above it). Its other errors pass through.
+
+    Raises:
+        ImageTooLargeError: the image has more pixels than Pillow decodes.
+    """
+    import math
+
+    from PIL import Image
+
+    try:
+        return Image.open(path)
+    except Image.DecompressionBombError as err:
+        side = math.isqrt(2 * Image.MAX_IMAGE_PIXELS) // 1000 * 1000
+        raise ImageTooLargeError(
+            f"image {str(path)!r} is refused: {err} If it is a genuine image, downscale it (e.g. to {side}x{side})"
+        ) from err
+
+
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """An image file as an (H, W, 3) uint8 RGB array (see :func:`pil_to_rgb`); ValueError naming a bad file."""
     import numpy as np
-    from PIL import Image, UnidentifiedImageError
+    from PIL import UnidentifiedImageError
 
     try:
-        with Image.open(path) as image:
+        with open_image(path) as image:
             return np.asarray(pil_to_rgb(image))
+    except ImageTooLargeError:
+        raise  # names the file already
     except (UnidentifiedImageError, OSError) as err:
         raise ValueError(f"cannot read image {str(path)!r}: {err}; replace or re-extract this file") from err
     except ValueError as err:

@@ -13,7 +13,7 @@ import argparse
 import json
 from typing import Any
 
-from ..cli_common import add_weights_options, device_name, format_table, positive_int
+from ..cli_common import add_weights_options, device_name, format_table, image_side, positive_int
 from .benchmarks import BENCHMARKS, Benchmark
 from .robot.cli import add_metaworld_parser
 
@@ -43,12 +43,12 @@ def _add_frame_size(p: argparse.ArgumentParser, bench: Benchmark) -> None:
     size = bench.frame_size
     if size.mode == "square":
         p.add_argument(
-            "--size", dest="short_side", metavar="SIZE", type=positive_int, default=size.short_side,
+            "--size", dest="short_side", metavar="SIZE", type=image_side, default=size.short_side,
             help=f"frames resized to SIZE x SIZE (default {size.short_side})",
         )  # fmt: skip
     else:
         p.add_argument(
-            "--short-side", type=positive_int, default=size.short_side,
+            "--short-side", type=image_side, default=size.short_side,
             help=f"frame short side in pixels (default {size.short_side})",
         )  # fmt: skip
     if len(bench.width_modes) > 1:

@@ -24,7 +24,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import DatasetError
-from ..fileio import IMAGE_SUFFIXES, atomic_write, read_image
+from ..fileio import IMAGE_SUFFIXES, atomic_write, open_image, read_image
 
 JHMDB_NUM_JOINTS = 15
 
@@ -90,7 +90,7 @@ def read_label_map(path: str | os.PathLike) -> np.ndarray:
     Colour (RGB) annotations are refused: their pixel colours are not object ids.
     """
     try:
-        with Image.open(path) as image:
+        with open_image(path) as image:
             if image.mode not in ("P", "L"):
                 raise DatasetError(
                     f"annotation {path} is a {image.mode!r} image, not an indexed ('P') or grey ('L') PNG of ids; "

@@ -67,6 +67,71 @@ def test_an_int32_image_beyond_16_bits_is_refused(tmp_path):
         read_image(path)
 
 
+# -- images and sizes too large to decode -----------------------------------------------------------
+
+
+def _png_claiming(path, side):
+    """A valid 1-bit greyscale PNG of side x side pixels (20000: 48 KB on disk, 1.2 GB decoded as RGB)."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    packer, row = zlib.compressobj(9), bytes(1 + (side + 7) // 8)  # filter byte 0, all-black row
+    pixels = b"".join(packer.compress(row) for _ in range(side)) + packer.flush()
+    header = struct.pack(">IIBBBBB", side, side, 1, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", pixels) + chunk(b"IEND", b""))
+    return path
+
+
+@pytest.fixture(scope="module")
+def bomb_png(tmp_path_factory):
+    return _png_claiming(tmp_path_factory.mktemp("bomb") / "bomb.png", 20000)
+
+
+def test_a_decompression_bomb_is_refused_naming_the_file(bomb_png, tmp_path):
+    from rsp_zoo.errors import RspZooError
+    from rsp_zoo.eval.datasets import read_label_map
+
+    assert read_image(_png_claiming(tmp_path / "small.png", 64)).shape == (64, 64, 3)
+    for read in (read_image, read_label_map):
+        with pytest.raises(ValueError, match=r"bomb\.png' is refused: .*400000000 pixels.*downscale it") as exc:
+            read(bomb_png)
+        assert isinstance(exc.value, RspZooError)  # the CLI prints it as one line
+
+
+def test_cli_refuses_a_decompression_bomb_in_one_line(bomb_png, tmp_path, capsys):
+    from rsp_zoo.cli import main
+
+    out = tmp_path / "emb.npy"
+    assert main(["embed", "vit_t16_metaworld", str(bomb_png), "--random-init", "--no-progress", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("rsp-zoo: error: image ") and "exceeds limit" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["embed", "vit_t16_metaworld", "a.png", "--out", "a.npy", "--img-size"],
+        ["export", "vit_t16_metaworld", "--onnx", "a.onnx", "--img-size"],
+        ["eval", "davis", "--data", "d", "--results", "r", "--short-side"],
+        ["eval", "jhmdb", "--data", "d", "--results", "r", "--size"],
+    ],
+)
+def test_image_sizes_beyond_the_bound_are_a_usage_error(argv, capsys):
+    # Parsed only: the old code went on to resample a 10000x10000 position table (a 77 GB allocation).
+    from rsp_zoo.cli import build_parser
+
+    with pytest.raises(SystemExit) as exc:
+        build_parser(argv[0]).parse_args([*argv, "160000"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert f"{argv[-1]}: 160000 px is too large: at most 4096" in err
+    assert 4096 in vars(build_parser(argv[0]).parse_args([*argv, "4096"])).values()
+
+
 # -- truncated videos -------------------------------------------------------------------------------
 
 
