@@ -189,10 +189,11 @@ def test_low_temperatures_weigh_the_neighbours_without_overflow(temperature):
         torch.testing.assert_close(dense, top1, rtol=0, atol=1e-7)
 
 
-def test_a_very_low_temperature_propagates_the_top1_labels_through_a_video():
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_very_low_temperature_propagates_the_top1_labels_through_a_video(device):
     gen = torch.Generator().manual_seed(7)
-    feats = torch.randn(6, 4, 5, 8, generator=gen)
-    labels0 = labelprop.one_hot_labels(torch.randint(0, 3, (4, 5), generator=gen).numpy(), 3)
+    feats = torch.randn(6, 4, 5, 8, generator=gen).to(device)
+    labels0 = labelprop.one_hot_labels(torch.randint(0, 3, (4, 5), generator=gen).numpy(), 3).to(device)
     top1 = labelprop.propagate(feats, labels0, PropagationConfig(topk=1, radius=1, queue_size=2))
     cold = labelprop.propagate(feats, labels0, PropagationConfig(topk=7, radius=1, queue_size=2, temperature=1e-4))
     assert torch.isfinite(cold).all()
