@@ -57,7 +57,9 @@ def test_embed_of_a_16bit_png_matches_its_8bit_version(tiny, tmp_path):
     Image.fromarray(_ramp16()).save(tmp_path / "a16.png")
     Image.fromarray(np.round(_ramp16() / 257).astype(np.uint8)).convert("RGB").save(tmp_path / "b8.png")
     result = embed(tiny, [tmp_path], precision="fp32", progress=False)
-    np.testing.assert_allclose(result.array[0], result.array[1], atol=1e-6)
+    # Same pixels; rows of one batch may take differently blocked matmul kernels (seen at 1.7e-6 on
+    # an AVX2 CPU). A clipped 16-bit image differs by orders of magnitude more.
+    np.testing.assert_allclose(result.array[0], result.array[1], atol=1e-5)
 
 
 def test_an_int32_image_beyond_16_bits_is_refused(tmp_path):
