@@ -2,7 +2,9 @@
 
 * :func:`build_index` finds the videos (``rsp_zoo.video.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
   in any tree, Kinetics-400's ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
-  that cannot be read, are empty or too short are reported, counted and left out.
+  that cannot be read, are empty or too short are reported, counted and left out. A LeRobot dataset
+  root (``meta/info.json``; :mod:`rsp_zoo.lerobot`) gives one entry per episode and camera instead:
+  a clip of its camera's mp4 from ``start_frame``, so that no pair spans two episodes.
 * :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
   applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
   times per video. Its randomness is a pure function of (seed, epoch, index), so a resumed run
@@ -26,6 +28,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset, DistributedSampler
 
 from rsp_zoo.fileio import atomic_write
+from rsp_zoo.lerobot import is_lerobot_root, read_dataset
 from rsp_zoo.preprocess import normalize
 from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
 from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
@@ -49,15 +52,22 @@ def find_videos(root: str | Path) -> list[Path]:
 
 
 def build_index(
-    root: str | Path, index_path: str | Path | None = None, min_frames: int = 2, progress: bool = False
+    root: str | Path,
+    index_path: str | Path | None = None,
+    min_frames: int = 2,
+    progress: bool = False,
+    cameras: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Probe every video under ``root`` once; reuse ``index_path`` (JSON) for unchanged files.
 
+    A LeRobot dataset root is indexed by :func:`build_lerobot_index` instead.
+
     Args:
-        root: the folder tree of videos.
+        root: the folder tree of videos, or a LeRobot dataset root.
         index_path: where the JSON index lives (read if present, rewritten if anything changed).
         min_frames: videos with fewer frames are skipped (two frames are needed for a pair).
         progress: show a progress bar while probing.
+        cameras: a LeRobot dataset's cameras to use (default: all).
 
     Returns:
         ``{"version", "root", "videos": [{"path", "num_frames", "fps", "width", "height", "size",
@@ -67,6 +77,10 @@ def build_index(
         ValueError: when ``root`` holds no usable video.
     """
     root = Path(root)
+    if is_lerobot_root(root):
+        return build_lerobot_index(root, index_path, min_frames, cameras)
+    if cameras:
+        raise ValueError(f"--camera selects the cameras of a LeRobot dataset; {str(root)!r} is a folder of videos")
     files = find_videos(root)
     cached: dict[str, dict[str, Any]] = {}
     if index_path is not None and Path(index_path).is_file():
@@ -103,13 +117,72 @@ def build_index(
     index = {"version": INDEX_VERSION, "root": str(root.resolve()), "videos": videos, "skipped": skipped}
     if index_path is not None and (changed or len(cached) != len(files)):
         atomic_write(index_path, json.dumps(index, indent=1))
-    for entry in skipped:
-        log.warning("skipping video %s: %s", entry["path"], entry["reason"])
+    _report_skipped(skipped)
     if not videos:
         raise ValueError(
             f"no usable video under {str(root)!r} ({len(files)} files with extensions "
             f"{', '.join(sorted(VIDEO_SUFFIXES))}, {len(skipped)} skipped)"
         )
+    return index
+
+
+def _report_skipped(skipped: Sequence[dict[str, Any]]) -> None:
+    for entry in skipped:
+        log.warning("skipping video %s: %s", entry["path"], entry["reason"])
+
+
+def build_lerobot_index(
+    root: str | Path, index_path: str | Path | None = None, min_frames: int = 2, cameras: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """The index of a LeRobot dataset: one entry per episode and camera, a clip of the camera's mp4.
+
+    Episode boundaries come from the dataset's episodes metadata (:mod:`rsp_zoo.lerobot`): an
+    entry's frames are ``start_frame .. start_frame + num_frames - 1`` of ``path``, which in v3.0
+    holds other episodes before and after them. Each mp4 is probed once, to check it holds them.
+    The index is rewritten to ``index_path`` each time (it costs no decoding).
+
+    Returns:
+        ``{"version", "root", "source", "videos": [{"path", "num_frames", "start_frame", "dataset",
+        "episode_index", "camera"}], "skipped": [...]}``.
+    """
+    dataset = read_dataset(root)
+    probed: dict[str, int | str] = {}  # video path -> frames it holds, or why it cannot be read
+    videos, skipped = [], []
+    for camera in dataset.check_cameras(cameras):
+        for clip in dataset.clips[camera]:
+            if clip.video not in probed:
+                try:
+                    probed[clip.video] = probe(dataset.root / clip.video).num_frames
+                except ValueError as err:
+                    probed[clip.video] = str(err)
+            entry: dict[str, Any] = {
+                "path": clip.video,
+                "num_frames": clip.length,
+                "start_frame": clip.start_frame,
+                "dataset": dataset.name,
+                "episode_index": clip.episode_index,
+                "camera": camera,
+            }
+            held = probed[clip.video]
+            if isinstance(held, str):
+                entry["reason"] = held
+            elif clip.start_frame + clip.length > held:
+                entry["reason"] = f"episode ends at frame {clip.start_frame + clip.length - 1}, the video has {held}"
+            elif clip.length < min_frames:
+                entry["reason"] = f"only {clip.length} frames (need at least {min_frames})"
+            (skipped if "reason" in entry else videos).append(entry)
+    index = {
+        "version": INDEX_VERSION,
+        "root": str(dataset.root.resolve()),
+        "source": f"lerobot {dataset.version}",
+        "videos": videos,
+        "skipped": skipped,
+    }
+    if index_path is not None:
+        atomic_write(index_path, json.dumps(index, indent=1))
+    _report_skipped(skipped)
+    if not videos:
+        raise ValueError(f"no usable episode in the LeRobot dataset {str(root)!r} ({len(skipped)} skipped)")
     return index
 
 
@@ -218,7 +291,8 @@ class FramePairDataset(Dataset):
 
     def _pairs(self, entry: dict[str, Any], rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         pairs = [sample_pair_indices(entry["num_frames"], rng, self.gap) for _ in range(self.repeated_sampling)]
-        frames = read_frames(self.root / entry["path"], [i for pair in pairs for i in pair])  # (2R, H, W, 3)
+        start = entry.get("start_frame", 0)  # a LeRobot episode's first frame in its camera's mp4
+        frames = read_frames(self.root / entry["path"], [start + i for pair in pairs for i in pair])  # (2R, H, W, 3)
         src, tgt = [], []
         for r in range(self.repeated_sampling):
             two = frames[2 * r : 2 * r + 2]

@@ -111,11 +111,12 @@ def build_loader(
     """The frame-pair loader; rank 0 indexes the videos (and writes the JSON index), the others then read it."""
     index_path = Path(args.index_file) if args.index_file else out_dir / "video_index.json"
     if info.is_main:
-        index = build_index(args.data_path, index_path, progress=sys.stderr.isatty() and not args.no_progress)
+        progress = sys.stderr.isatty() and not args.no_progress
+        index = build_index(args.data_path, index_path, progress=progress, cameras=args.camera)
     if info.distributed:
         dist.barrier()
     if not info.is_main:
-        index = build_index(args.data_path, index_path)
+        index = build_index(args.data_path, index_path, cameras=args.camera)
     dataset = FramePairDataset(
         args.data_path,
         index["videos"],

@@ -103,7 +103,16 @@ def get_args_parser() -> argparse.ArgumentParser:
 
     add_model_flags(p.add_argument_group("model, objective and ablations (paper sections 3 and 4.4)"))
     g = p.add_argument_group("data")
-    g.add_argument("--data_path", required=True, help="folder tree of videos (mp4, webm, avi, mkv, mov)")
+    g.add_argument(
+        "--data_path", required=True, help="folder tree of videos (mp4, webm, avi, mkv, mov), or a LeRobot dataset root"
+    )
+    g.add_argument(
+        "--camera",
+        action="append",
+        default=None,
+        metavar="KEY",
+        help="a LeRobot dataset's camera to train on, e.g. observation.images.top (repeat for more; default: all)",
+    )
     g.add_argument("--index_file", default=None, help="JSON video index (default: OUTPUT_DIR/video_index.json)")
     g.add_argument("--repeated_sampling", type=int, default=2, help="pairs drawn per video read")
     g.add_argument("--min_distance", type=int, default=4, help="smallest frame gap k")
