@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import numpy as np
@@ -37,29 +37,32 @@ def _load_model(args: argparse.Namespace) -> VisionTransformer:
     return model
 
 
+def _out_file(name: str, suffixes: Sequence[str]) -> Path:
+    out = Path(name)
+    if out.suffix.lower() not in suffixes:
+        raise ValueError(f"--out {name!r} must end in {' or '.join(suffixes)}")
+    if out.is_dir():
+        raise ValueError(
+            f"--out {name!r} is a folder: name the file to write, e.g. {str(out / ('emb' + suffixes[0]))!r}"
+        )
+    return out
+
+
 def cmd_embed(args: argparse.Namespace) -> int:
-    """Embed images / folders / videos and write .npy or .safetensors."""
+    """Embed images / folders / videos and write .npy or .safetensors (or a LeRobot camera, see --lerobot)."""
     from .embed import collect_inputs, embed, save_embeddings
 
-    out = Path(args.out)
-    if out.suffix.lower() not in (".npy", ".safetensors"):
-        raise ValueError(f"--out {args.out!r} must end in .npy or .safetensors")
-    if out.is_dir():
-        raise ValueError(f"--out {args.out!r} is a folder: name the file to write, e.g. {str(out / 'emb.npy')!r}")
+    if args.lerobot:
+        return _embed_lerobot(args)
+    if args.camera:
+        raise ValueError("--camera picks a camera of a LeRobot dataset: give the dataset with --lerobot ROOT")
+    if args.name is None or not args.inputs:
+        raise ValueError("name the model and the inputs: rsp-zoo embed NAME INPUT... --out FILE (or --lerobot ROOT)")
+    out = _out_file(args.out, (".npy", ".safetensors"))
     inputs = collect_inputs(args.inputs)  # before loading the model: a typo fails fast
     model = _load_model(args)
-    result = embed(
-        model,
-        inputs,
-        output=args.output,
-        batch_size=args.batch_size,
-        precision=args.precision,
-        backend=args.backend,
-        frame_step=args.frame_step,
-        max_frames=args.max_frames,
-        allow_partial=args.allow_partial,
-        progress=not args.no_progress,
-    )
+    frames = {"frame_step": args.frame_step, "max_frames": args.max_frames, "allow_partial": args.allow_partial}
+    result = embed(model, inputs, **frames, **_engine_options(args))
     result.metadata["model"] = args.name
     written = save_embeddings(result, out)
     shape = "x".join(str(v) for v in result.array.shape)
@@ -71,6 +74,45 @@ def cmd_embed(args: argparse.Namespace) -> int:
         print(f"  verified {check}")
     for extra in written[1:]:
         print(f"input order in {extra}")
+    return 0
+
+
+def _engine_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options of ``embed`` that every input kind shares: what to compute, how, and the progress bar."""
+    return {
+        "output": args.output,
+        "batch_size": args.batch_size,
+        "precision": args.precision,
+        "backend": args.backend,
+        "progress": not args.no_progress,
+    }
+
+
+def _embed_lerobot(args: argparse.Namespace) -> int:
+    """``embed --lerobot ROOT``: every frame of one camera, with the dataset's index columns."""
+    import rsp_zoo
+
+    from .embed_lerobot import SUFFIXES, embed_lerobot, save_lerobot_embeddings
+    from .lerobot import read_dataset
+
+    if args.inputs:
+        raise ValueError(f"--lerobot embeds the dataset's frames: drop the INPUT files {args.inputs}")
+    if args.frame_step != 1 or args.max_frames or args.allow_partial:
+        raise ValueError("--frame-step, --max-frames and --allow-partial apply to video files, not to --lerobot")
+    out = _out_file(args.out, SUFFIXES)
+    read_dataset(args.lerobot).check_cameras([args.camera] if args.camera else None)  # fails fast, before the model
+    args.name = args.name or rsp_zoo.DEFAULT_MODEL
+    model = _load_model(args)
+    result = embed_lerobot(model, args.lerobot, args.camera, **_engine_options(args))
+    result.metadata["model"] = args.name
+    written = save_lerobot_embeddings(result, out)
+    shape = "x".join(str(v) for v in result.array.shape)
+    meta = result.metadata
+    print(
+        f"wrote {shape} {args.output} embeddings ({result.backend} {result.precision}) of every frame of "
+        f"{meta['camera']} in {meta['dataset']} (LeRobot {meta['lerobot_version']}) to {written}, "
+        "with its index, episode_index and frame_index"
+    )
     return 0
 
 
@@ -158,8 +200,13 @@ def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
     return np.stack(frames)
 
 
-def _add_model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
+def _add_model_options(parser: argparse.ArgumentParser, *, name_optional: bool = False) -> None:
+    if name_optional:  # `embed --lerobot ROOT` may leave it out: the default model
+        parser.add_argument(
+            "name", metavar="NAME", nargs="?", help="a model name or alias (see `rsp-zoo list`; --lerobot: optional)"
+        )
+    else:
+        parser.add_argument("name", metavar="NAME", help="a model name or alias (see `rsp-zoo list`)")
     add_weights_options(parser)
     parser.add_argument(
         "--device", type=device_name, default=None, help="torch device, e.g. cpu or cuda (default: cpu)"
@@ -181,11 +228,17 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         help=help_text,
         description="Embed images, folders of images and video files (every frame, or every --frame-step-th) "
         "into one array in input order; the order is recorded in the file (safetensors metadata, or NAME.json "
-        "beside NAME.npy). A video that ends before its header's frame count fails (see --allow-partial).",
+        "beside NAME.npy). A video that ends before its header's frame count fails (see --allow-partial). "
+        "With --lerobot ROOT, every frame of one camera of a local LeRobot dataset (v3.0 or v2.1), in the "
+        "dataset's order, with its index, episode_index and frame_index columns (.safetensors or .parquet).",
     )
-    _add_model_options(p)
-    p.add_argument("inputs", metavar="INPUT", nargs="+", help="image files, folders of images, video files")
-    p.add_argument("--out", required=True, help="output file: .npy or .safetensors")
+    _add_model_options(p, name_optional=True)
+    p.add_argument("inputs", metavar="INPUT", nargs="*", help="image files, folders of images, video files")
+    p.add_argument(
+        "--out", required=True, help="output file: .npy or .safetensors (--lerobot: .safetensors or .parquet)"
+    )
+    p.add_argument("--lerobot", metavar="ROOT", help="a local LeRobot dataset root (holding meta/info.json)")
+    p.add_argument("--camera", metavar="KEY", help="with --lerobot: the camera, e.g. observation.images.top")
     p.add_argument(
         "--output",
         choices=OUTPUTS,

@@ -212,35 +212,62 @@ def embed(
     Raises:
         ValueError, FileNotFoundError: for bad options or unreadable inputs (naming them).
     """
-    from tqdm.auto import tqdm
-
-    from .preprocess import preprocess as make_preprocess
-
-    if output not in OUTPUTS:
-        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
-    if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    _check_batching(output, batch_size)
     if frame_step < 1 or (max_frames is not None and max_frames < 1):
         raise ValueError(f"frame_step must be >= 1 and max_frames >= 1 or None, got {frame_step} and {max_frames}")
     if not inputs:
         raise ValueError("no inputs given: pass image files, folders of images, or video files")
     files = list(inputs) if all(isinstance(i, InputFile) for i in inputs) else collect_inputs(inputs)  # type: ignore[arg-type]
-    device = next(model.parameters()).device
     total = count_frames(files, frame_step=frame_step, max_frames=max_frames)
-    backend, precision = resolve_engine(backend, precision, device, total)
-    transform = make_preprocess(model)
-
     frames = iter_input_frames(files, frame_step=frame_step, max_frames=max_frames, allow_partial=allow_partial)
+    options = {"output": output, "batch_size": batch_size, "precision": precision, "backend": backend}
+    return embed_frames(model, frames, total=total, progress=progress, **options)
+
+
+def _check_batching(output: str, batch_size: int) -> None:
+    if output not in OUTPUTS:
+        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+
+
+def embed_frames(
+    model: VisionTransformer,
+    frames: Iterable[tuple[dict[str, Any], np.ndarray]],
+    *,
+    total: int | None,
+    output: str = "cls",
+    batch_size: int = 32,
+    precision: str = "auto",
+    backend: str = "auto",
+    progress: bool = True,
+) -> Embeddings:
+    """Embed ``(record, (H, W, 3) uint8 frame)`` pairs in order: the loop under :func:`embed` (and
+    ``rsp-zoo embed --lerobot``), for frames from any source.
+
+    Args:
+        total: how many frames will come (None: unknown), for the progress bar and the engine choice
+            (:func:`resolve_engine`); the other arguments as :func:`embed`'s.
+    """
+    from tqdm.auto import tqdm
+
+    from .preprocess import preprocess as make_preprocess
+
+    _check_batching(output, batch_size)
+    backend, precision = resolve_engine(backend, precision, next(model.parameters()).device, total)
+    transform = make_preprocess(model)
     rows: list[np.ndarray] = []
     records: list[dict[str, Any]] = []
     run = Encoder(model, backend, precision)
     with tqdm(total=total, unit="img", desc=f"embed ({run.label})", disable=not progress) as bar:
-        for batch in _batched(frames, batch_size):
+        for batch in _batched(iter(frames), batch_size):
             cls, grid = run(transform([frame for _, frame in batch]))
             out = cls if output == "cls" else grid if output == "grid" else grid.flatten(1, 2)
             rows.append(out.cpu().numpy())
             records.extend(record for record, _ in batch)
             bar.update(len(batch))
+    if not rows:
+        raise ValueError("there were no frames to embed")
     return Embeddings(
         array=np.concatenate(rows),
         records=records,
