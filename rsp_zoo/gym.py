@@ -254,8 +254,8 @@ class EmbedVectorObservation(_FrameFeatures, VectorObservationWrapper):
         self._next_restart = np.zeros(self.num_envs, dtype=bool)
 
     def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        mask = (options or {}).get("reset_mask")  # read first: SyncVectorEnv pops it from the options
         observations, infos = self.env.reset(seed=seed, options=options)
-        mask = (options or {}).get("reset_mask")
         restart = np.ones(self.num_envs, bool) if mask is None else np.asarray(mask, dtype=bool)
         self._next_restart = np.zeros(self.num_envs, dtype=bool)
         return self._embed(observations, restart, hold=~restart), infos

@@ -177,3 +177,18 @@ def test_bad_observation_spaces_raise_an_error_naming_the_space(model, space, ke
 def test_bad_options_raise(model, kwargs, message):
     with pytest.raises(ValueError, match=message):
         EmbedObservation(PixelEnv(), model, **{"engine": FP32, **kwargs})
+
+
+def test_vector_partial_reset_restarts_only_the_named_windows(model):
+    from gymnasium.vector import AutoresetMode
+
+    venv = gymnasium.vector.SyncVectorEnv(
+        [lambda: PixelEnv(length=10) for _ in range(2)], autoreset_mode=AutoresetMode.DISABLED
+    )
+    env = EmbedVectorObservation(venv, model, history=3, engine=FP32)
+    env.reset(seed=6)
+    before = env.step(env.action_space.sample())[0]
+    after = env.reset(options={"reset_mask": np.array([True, False])})[0]
+    cls0 = reference_cls(model, venv.envs[0].frames[-1:])[0]
+    np.testing.assert_allclose(after[0], np.stack([cls0] * 3), rtol=1e-5, atol=1e-5)  # a new episode: its first frame
+    np.testing.assert_array_equal(after[1], before[1])  # no new frame for the other: its window stays
