@@ -136,10 +136,11 @@ class FrameEmbedder:
         """(B, H, W, 3) uint8 frames -> (B, *feature_shape) float32 features, in one encoder call."""
         with torch.inference_mode():
             cls, grid = self.encoder(self.transform(torch.from_numpy(np.ascontiguousarray(frames))))
-            patch = grid.flatten(1, 2)
-            if self.output == "cls":
-                return cls.numpy()
-            return (patch if self.output == "patch" else torch.cat([cls[:, None], patch], 1)).numpy()
+            tokens = grid.flatten(1, 2)
+            if self.output == "both":
+                tokens = torch.cat([cls[:, None], tokens], 1)
+            out = cls if self.output == "cls" else tokens
+        return out.cpu().numpy()  # the encoder's device may be a GPU
 
     def step(self, frames: np.ndarray, restart: np.ndarray, hold: np.ndarray | None = None) -> np.ndarray:
         """Features of B parallel episodes' current frames, with their history windows: (B, *shape).
