@@ -57,7 +57,7 @@ def setup_distributed(device: str, timeout_s: float = 600.0) -> DistInfo:
 def setup_cpu_process(num_workers: int) -> None:
     """A CPU trainer's threads and memory: cores left for the loader, freed activations kept for reuse."""
     if "OMP_NUM_THREADS" not in os.environ:
-        # The loader processes need cores too: oversubscribed OpenMP threads made CPU steps ~30x slower.
+        # The loader processes need cores too: OpenMP threads on every core would contend with them.
         torch.set_num_threads(min(torch.get_num_threads(), max(1, (os.cpu_count() or 1) - num_workers)))
     reuse_freed_memory()  # the next step reuses them instead of faulting them in again (rsp_zoo.memory)
 

@@ -1,17 +1,17 @@
 """Checkpoint -> encoder-only safetensors + registry entry: a trained model into the zoo.
 
-    python training/export.py out/checkpoint-00002000.pth --name my_model
+    python -m training.export out/checkpoint-00002000.pth --name my_model
     python -c "import rsp_zoo; rsp_zoo.load('my_model')"
 
 By default the entry goes to the user's own manifest in the zoo's cache folder
 (``rsp_zoo.registry.add_user_model``), never into the package's ``weights_manifest.json``;
 ``--manifest PATH`` writes into that manifest instead (the project's own releases)::
 
-    python training/export.py out/checkpoint-00004500.pth --name vit_t16_metaworld \\
+    python -m training.export out/checkpoint-00004500.pth --name vit_t16_metaworld \\
         --out rsp_zoo/weights/vit_t16_metaworld.safetensors --manifest weights_manifest.json
 
 The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
-``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only (STYLE.md). The
+``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only. The
 file is checked by building the entry's encoder with ``rsp_zoo.factory.create_encoder`` and
 loading it strictly; the entry follows ``rsp_zoo.registry.ENTRY_SCHEMA``.
 """
@@ -24,21 +24,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
-if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-import rsp_zoo  # noqa: E402
-from rsp_zoo import registry  # noqa: E402
-from rsp_zoo.convert import encoder_state_dict  # noqa: E402
-from rsp_zoo.errors import RspZooError  # noqa: E402
-from rsp_zoo.factory import create_encoder  # noqa: E402
-from rsp_zoo.fileio import atomic_write  # noqa: E402
-from rsp_zoo.hub import safetensors_bytes, sha256_file  # noqa: E402
-from rsp_zoo.verify import golden_stats  # noqa: E402
-from training.checkpoint import load_checkpoint  # noqa: E402
-from training.config import ModelConfig  # noqa: E402
+import rsp_zoo
+from rsp_zoo import registry
+from rsp_zoo.convert import encoder_state_dict
+from rsp_zoo.errors import RspZooError
+from rsp_zoo.factory import create_encoder
+from rsp_zoo.fileio import atomic_write
+from rsp_zoo.hub import safetensors_bytes, sha256_file
+from rsp_zoo.verify import golden_stats
+from training.checkpoint import load_checkpoint
+from training.config import ModelConfig
 
 # Entry fields a re-export keeps from an existing manifest entry of the same name.
 _KEPT_FIELDS = ("description", "aliases", "license", "paper")

@@ -1,6 +1,6 @@
 """Pre-resize a video tree to a short side of 256 px (as the authors did), for faster loading.
 
-    python training/preresize.py K400/train K400/train_256 [--short_side 256]
+    python -m training.preresize K400/train K400/train_256 [--short_side 256]
 
 The output mirrors the input tree (every file as .mp4, H.264 when PyAV's FFmpeg has it). It is
 resumable: a finished output is skipped, and each file is written under a temporary name and
@@ -12,20 +12,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import av
+import numpy as np
+from tqdm import tqdm
 
-import av  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from rsp_zoo.video import probe  # noqa: E402
-from training.data import find_videos  # noqa: E402
+from rsp_zoo.video import probe
+from training.data import find_videos
 
 
 def target_size(width: int, height: int, short_side: int) -> tuple[int, int]:

@@ -30,9 +30,9 @@ from typing import Any
 if not __package__:  # `python training/pretrain.py`: the checkout is not on sys.path then
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rsp_zoo.errors import RspZooError  # noqa: E402
-from rsp_zoo.runtime import TRAINING_PRECISIONS  # noqa: E402
-from training.config import ARCHS, ModelConfig  # noqa: E402
+from rsp_zoo.errors import RspZooError
+from rsp_zoo.runtime import TRAINING_PRECISIONS
+from training.config import ARCHS, ModelConfig
 
 # Where the authors' parser default differs from the paper's recipe (ModelConfig): their README
 # command passes --norm_pix_loss, the bare flag default is off.
@@ -165,14 +165,14 @@ def main(argv: list[str] | None = None) -> dict:
     """Parse ``argv`` and train; returns the final log record (errors propagate, see :func:`cli`)."""
     args = get_args_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from training.engine import train
+    from training.loop import train
 
     return train(args)
 
 
 def cli(argv: list[str] | None = None) -> int:
     """:func:`main` for the command line: a failure is one ``pretrain.py: error:`` line, no traceback."""
-    from training.engine import Interrupted, TrainingError
+    from training.loop import Interrupted, TrainingError
 
     try:
         main(argv)

@@ -23,7 +23,7 @@ class Reporter:
         if not enabled:
             return
         out = Path(args.output_dir)
-        self.file = open(out / "log.jsonl", "a")  # noqa: SIM115 - closed in close()
+        self.file = open(out / "log.jsonl", "a")  # closed in close()
         if args.log_dir:
             try:
                 from torch.utils.tensorboard import SummaryWriter

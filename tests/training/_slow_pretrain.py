@@ -8,19 +8,17 @@ from __future__ import annotations
 import sys
 import time
 
-from _training_helpers import REPO  # noqa: F401 - puts the checkout on sys.path
-
-import training.engine as engine
+import training.loop as loop
 from training.pretrain import cli
 
 delay = float(sys.argv.pop(1))
-real_step = engine.Trainer.optimizer_step
+real_step = loop.Trainer.optimizer_step
 
 
-def slow_step(self, lr: float, log_step: bool) -> None:  # noqa: ANN001
+def slow_step(self: loop.Trainer, lr: float, log_step: bool) -> None:
     time.sleep(delay)
     real_step(self, lr, log_step)
 
 
-engine.Trainer.optimizer_step = slow_step
+loop.Trainer.optimizer_step = slow_step
 sys.exit(cli(sys.argv[1:]))

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-if str(REPO) not in sys.path:  # `training` is a top-level folder of the checkout, not an installed package
-    sys.path.insert(0, str(REPO))
 
 # A model small enough for a CPU test (the architecture's shapes, shrunk by flags).
 TINY_FLAGS = [

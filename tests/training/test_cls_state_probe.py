@@ -11,7 +11,7 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from training.recipes import cls_state_probe  # noqa: E402
+from training.recipes import cls_state_probe
 
 
 def test_ridge_r2_recovers_a_linear_map_and_scores_noise_near_zero():

@@ -9,7 +9,7 @@ import torch
 
 import rsp_zoo.runtime as runtime
 from training.config import ModelConfig
-from training.engine import config_from_args
+from training.loop import config_from_args
 from training.pretrain import get_args_parser
 
 # The authors' README command (huiwon-jang/RSP, "Pre-training RSP on Kinetics-400"), placeholders filled in.

@@ -15,7 +15,7 @@ import torch
 from _training_helpers import REPO, TINY_FLAGS
 
 import training.checkpoint as checkpoint
-import training.engine as engine
+import training.loop as loop
 from rsp_zoo.errors import CheckpointError
 from training.pretrain import cli
 
@@ -63,14 +63,14 @@ def test_ctrl_c_writes_a_final_checkpoint_and_one_line_saying_how_to_resume(smal
 
 def test_a_full_disk_ends_in_one_line_naming_the_folder_and_the_intact_checkpoint(small_clips, tmp_path, monkeypatch,
                                                                                    capsys):  # fmt: skip
-    real = engine.save_checkpoint
+    real = loop.save_checkpoint
 
-    def fills_up(path, state):  # noqa: ANN001
+    def fills_up(path: Path, state: dict) -> Path:
         if state["step"] >= 4:
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(path, state)
 
-    monkeypatch.setattr(engine, "save_checkpoint", fills_up)
+    monkeypatch.setattr(loop, "save_checkpoint", fills_up)
     out = tmp_path / "full"
     assert cli(_flags(small_clips, out, "--max_steps", "6", "--save_every", "2")) == 1
     err = capsys.readouterr().err.strip().splitlines()

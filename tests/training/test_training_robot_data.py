@@ -9,10 +9,10 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from rsp_zoo.eval.robot.env import TASKS  # noqa: E402
-from rsp_zoo.video import probe, read_frames  # noqa: E402
-from training.data import build_index  # noqa: E402
-from training.recipes import metaworld_video  # noqa: E402
+from rsp_zoo.eval.robot.env import TASKS
+from rsp_zoo.video import probe, read_frames
+from training.data import build_index
+from training.recipes import metaworld_video
 
 
 def _job(tmp_path, **overrides):

@@ -16,8 +16,8 @@ from _training_helpers import REPO, TINY_FLAGS
 from safetensors.torch import load_file
 
 import training.model
-from training.engine import NonFiniteLossError
 from training.export import main as export_main
+from training.loop import NonFiniteLossError
 from training.preresize import preresize
 from training.pretrain import main as pretrain_main
 

@@ -1,6 +1,6 @@
 """How linearly a model's frozen [CLS] encodes the hand and object positions, beside its random twin.
 
-    python training/recipes/cls_state_probe.py vit_t16_metaworld [--episodes 10] [--steps 150]
+    python -m training.recipes.cls_state_probe vit_t16_metaworld [--episodes 10] [--steps 150]
 
 For each of the robot probe's 5 tasks: scripted-expert episodes with action noise 0.3 (so the arm
 also wanders), from layouts that neither the demos nor the rollouts use, seen through the probe's
@@ -15,17 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from rsp_zoo.eval.robot.env import TASKS, RobotEnv, scripted_policy  # noqa: E402
-from rsp_zoo.eval.robot.probe import load_encoders  # noqa: E402
+from rsp_zoo.eval.robot.env import TASKS, RobotEnv, scripted_policy
+from rsp_zoo.eval.robot.probe import load_encoders
 
 LAYOUT_SEED_BASE = 3_000_000  # away from the demos' and the rollouts' layouts
 RIDGE_STRENGTHS = (0.1, 1.0, 10.0, 100.0, 1000.0)

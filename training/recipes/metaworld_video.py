@@ -1,6 +1,6 @@
 """Render MetaWorld robot-manipulation video for pre-training, the probe's five tasks held out.
 
-    python training/recipes/metaworld_video.py OUT_DIR [--episodes 8] [--size 128] [--workers 2]
+    python -m training.recipes.metaworld_video OUT_DIR [--episodes 8] [--size 128] [--workers 2]
 
 Writes ``OUT_DIR/train/<task>/<task>-e<episode>-<camera>.mp4`` for every MetaWorld v3 task except
 CortexBench's five (``rsp_zoo.eval.robot.env.TASKS``, which the MetaWorld probe and the
@@ -17,20 +17,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import numpy as np
+from tqdm import tqdm
 
 # The package sets MUJOCO_GL=egl before mujoco loads; metaworld and mujoco load only when a task is rendered.
-from rsp_zoo.eval.robot.env import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy  # noqa: E402
-from training.preresize import encode_video  # noqa: E402
+from rsp_zoo.eval.robot.env import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy
+from training.preresize import encode_video
 
 CORNER_CAMERAS = ("corner", "corner2", "corner3")
 LAYOUT_SEED_BASE = 2 * 10**6  # disjoint from the probe's demo (0 + ...) and evaluation (10**6 + ...) layouts

@@ -1,6 +1,6 @@
 """How hard "beat copying the current frame" is under each pixel target, before any training.
 
-    python training/recipes/target_bounds.py out/robot_data/train [--every 20]
+    python -m training.recipes.target_bounds out/robot_data/train [--every 20]
 
 On frame pairs drawn as the trainer draws them, the error of three predictors of the future frame that
 need no model: copying the current frame, the future frame itself through a 4x down- and up-sampling
@@ -13,17 +13,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `training` and `rsp_zoo` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+import torch
+import torch.nn.functional as F
 
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-
-from training.data import FramePairDataset, build_index  # noqa: E402
-from training.objectives import norm_pix_target, patch_mse  # noqa: E402
+from training.data import FramePairDataset, build_index
+from training.objectives import norm_pix_target, patch_mse
 
 
 def low_pass(frames: torch.Tensor, factor: int = 4) -> torch.Tensor:
