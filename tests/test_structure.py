@@ -1,14 +1,16 @@
 """Structure rules of the package, read from the source: one-way imports, no cycles, modules of a readable size.
 
 ``rsp_zoo`` stands alone (``training`` imports it, never the reverse) and its modules import each
-other without cycles. Imports are read from every module's AST, those inside functions included
-(a lazy import still couples the modules); imports under ``if TYPE_CHECKING:`` are left out, as
-they never run.
+other without cycles. The trainer reaches ``rsp_zoo`` only through the surface it declares
+(``training/zoo.py``: public names only), and imports as a package, with no ``sys.path`` edits.
+Imports are read from every module's AST, those inside functions included (a lazy import still
+couples the modules); imports under ``if TYPE_CHECKING:`` are left out, as they never run.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 import textwrap
@@ -18,6 +20,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "rsp_zoo"
+TRAINING = ROOT / "training"
+# The one module of the trainer that imports rsp_zoo; recipes are scripts that use the zoo as users do.
+ZOO_SURFACE = "training.zoo"
 MAX_MODULE_LINES = 450
 # Modules still over the limit while they are split; an entry must go once its module is under it.
 KNOWN_LONG: set[str] = set()
@@ -149,6 +154,31 @@ def training_imports(package_dir: Path) -> list[str]:
     return sorted(set(hits))
 
 
+def zoo_imports(package_dir: Path, surface: str = ZOO_SURFACE) -> list[str]:
+    """``file:line target`` of every import of ``rsp_zoo`` that breaks the trainer's rule: outside
+    ``surface`` in the trainer's modules, or of a private name (``_x``) anywhere."""
+    hits = []
+    for name, path in module_names(package_dir).items():
+        script = ".recipes." in f"{name}." or name == surface
+        for source, names, line in imports_of(name, path):
+            if source != "rsp_zoo" and not source.startswith("rsp_zoo."):
+                continue
+            private = [n for n in [*source.split("."), *names] if n.startswith("_")]
+            if private or not script:
+                hits.append(f"{path.relative_to(package_dir.parent)}:{line} imports {source} {names}")
+    return sorted(set(hits))
+
+
+def path_edits(files: list[Path], base: Path = ROOT) -> list[str]:
+    """``file:line`` (relative to ``base``) of every use of ``sys.path``."""
+    hits = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Attribute) and node.attr == "path" and getattr(node.value, "id", "") == "sys":
+                hits.append(f"{path.relative_to(base)}:{node.lineno}")
+    return hits
+
+
 # ---------------------------------------------------------------------------------------------- the rules
 
 
@@ -183,6 +213,37 @@ def test_importing_every_rsp_zoo_module_leaves_training_unimported():
     assert result.returncode == 0, result.stderr[-2000:]
 
 
+def test_training_reaches_rsp_zoo_only_through_its_declared_surface():
+    assert zoo_imports(TRAINING) == []
+    # What the surface imports is what it declares.
+    import training.zoo
+
+    declared = {n for source, names, _ in imports_of(ZOO_SURFACE, TRAINING / "zoo.py") for n in names
+                if source.startswith("rsp_zoo.")}  # fmt: skip
+    assert declared <= set(training.zoo.__all__), sorted(declared - set(training.zoo.__all__))
+
+
+def test_training_imports_as_a_package_without_sys_path_edits():
+    files = sorted(TRAINING.rglob("*.py")) + sorted((ROOT / "tests" / "training").glob("*.py"))
+    # pretrain.py's own entry point alone: `python training/pretrain.py` is the authors' command line.
+    assert [hit.split(":")[0] for hit in path_edits(files)] == ["training/pretrain.py"]
+
+
+def test_noqa_codes_name_rules_ruff_selects():
+    lint = (ROOT / "pyproject.toml").read_text().split("[tool.ruff.lint]")[1]
+    selected = re.findall(r'"([A-Z]+)"', re.search(r"^select = \[(.*)\]", lint, re.M).group(1))
+    assert selected
+    files = sorted(TRAINING.rglob("*.py")) + sorted((ROOT / "tests" / "training").glob("*.py"))
+    stray = [
+        f"{path.relative_to(ROOT)}:{n} {code}"
+        for path in files
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        for code in re.findall(r"#\s*noqa:\s*([A-Z]+[0-9]+)", line)
+        if not any(code.startswith(rule) and code[len(rule) :].isdigit() for rule in selected)
+    ]
+    assert stray == []
+
+
 def test_no_module_is_over_the_size_limit():
     sizes = {str(p.relative_to(ROOT)): len(p.read_text().splitlines()) for p in module_names(PACKAGE).values()}
     long = {path: n for path, n in sizes.items() if n > MAX_MODULE_LINES}
@@ -194,11 +255,16 @@ def test_no_module_is_over_the_size_limit():
 # ---------------------------------------------------------------------------------------------- the checker
 
 
+def write_package(pkg: Path, files: dict[str, str]) -> Path:
+    for name, text in files.items():
+        (pkg / name).parent.mkdir(parents=True, exist_ok=True)
+        (pkg / name).write_text(text)
+    return pkg
+
+
 @pytest.fixture
 def toy_package(tmp_path):
     """A package whose modules break both rules: a cycle through a lazy relative import, and a training import."""
-    pkg = tmp_path / "toy"
-    (pkg / "sub").mkdir(parents=True)
     files = {
         "__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .b import thing\n",
         "a.py": "from .sub import c\n",
@@ -207,9 +273,7 @@ def toy_package(tmp_path):
         "sub/c.py": "from ..b import later\n",
         "d.py": "import toy.sub.c\n",
     }
-    for name, text in files.items():
-        (pkg / name).write_text(text)
-    return pkg
+    return write_package(tmp_path / "toy", files)
 
 
 def test_checker_resolves_imports_and_finds_the_cycle(toy_package):
@@ -224,3 +288,20 @@ def test_checker_resolves_imports_and_finds_the_cycle(toy_package):
     }
     assert find_cycles(graph) == [["toy.a", "toy.sub.c", "toy.b", "toy.a"]]
     assert training_imports(toy_package) == ["toy/b.py:3 imports training.model"]
+
+
+def test_checker_finds_rsp_zoo_imports_past_the_surface(tmp_path):
+    files = {
+        "__init__.py": "",
+        "zoo.py": "from rsp_zoo.video import probe\n",
+        "loop.py": "from .zoo import probe\nimport rsp_zoo.hub\n",
+        "recipes/__init__.py": "",
+        "recipes/a.py": "from rsp_zoo.eval.run import evaluate\nfrom rsp_zoo.hub import _cached\n",
+    }
+    pkg = write_package(tmp_path / "trainer", files)
+    assert zoo_imports(pkg, "trainer.zoo") == [
+        "trainer/loop.py:2 imports rsp_zoo.hub []",
+        "trainer/recipes/a.py:2 imports rsp_zoo.hub ['_cached']",
+    ]
+    (pkg / "b.py").write_text("import sys\nif True:\n    sys.path.insert(0, '.')\n")
+    assert path_edits([pkg / "b.py", pkg / "loop.py"], tmp_path) == ["trainer/b.py:3"]

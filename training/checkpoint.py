@@ -2,8 +2,10 @@
 
 A checkpoint is ``torch.save`` of plain data only (tensors, numbers, strings, lists, dicts), so
 ``torch.load(weights_only=True)`` reads it. Keys: the release's ``model`` (release key layout),
-``optimizer``, ``epoch``, ``scaler`` and ``args`` (a dict), plus ``model_config``, ``step``,
-``batch_in_epoch``, ``rng`` and ``format``.
+``optimizer``, ``epoch``, ``scaler`` and ``args`` (``{"model": arch}``, where the release names
+its architecture), plus ``config`` (``asdict`` of the run's :class:`~training.config.TrainConfig`),
+``model_config`` (its model section, which ``rsp_zoo.load`` reads), ``step``, ``samples_in_pass``
+(the position in the pass, in samples over all processes), ``world_size``, ``rng`` and ``format``.
 """
 
 from __future__ import annotations
@@ -17,10 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from rsp_zoo.errors import CheckpointError
-from rsp_zoo.fileio import atomic_write
-
+from .config import TrainConfig
 from .distributed import DistInfo, broadcast_from_main
+from .zoo import CheckpointError, atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +43,11 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     return atomic_write(path, lambda handle: torch.save(state, handle))
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True`` (no code runs); CheckpointError when it is unusable."""
+def load_checkpoint(path: str | Path, mmap: bool = False) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` (no code runs); CheckpointError when it is unusable.
+
+    ``mmap=True`` maps the tensors instead of reading them: a cheap check that the file loads.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
@@ -51,7 +55,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if size == 0:
         raise CheckpointError(f"checkpoint {str(path)!r} is empty (0 bytes): its write was cut off")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as err:  # a truncated or foreign file: name it, with the fix
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
@@ -61,6 +65,21 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(state, dict) or "model" not in state:
         raise CheckpointError(f"checkpoint {str(path)!r} has no 'model' entry")
     return state
+
+
+def saved_config(path: str | Path, state: dict[str, Any]) -> TrainConfig:
+    """The run's config a checkpoint records: its ``config``, or an older trainer's ``args`` and ``model_config``."""
+    try:
+        if "config" in state:
+            return TrainConfig.from_dict(state["config"])
+        if isinstance(state.get("args"), dict) and isinstance(state.get("model_config"), dict):
+            return TrainConfig.from_flat(state["args"], state["model_config"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} records a config this version cannot read: {err}") from None
+    raise CheckpointError(
+        f"checkpoint {str(path)!r} records no training config: it was not written by training/pretrain.py "
+        "(import the authors' release with `rsp-zoo import NAME FILE`, or start a new --output_dir)"
+    )
 
 
 def list_checkpoints(output_dir: str | Path) -> list[Path]:
@@ -114,9 +133,22 @@ def remove_partials(output_dir: str | Path) -> list[Path]:
 
 
 def prune_checkpoints(output_dir: str | Path, keep_last: int) -> list[Path]:
-    """Delete all but the newest ``keep_last`` checkpoints (0 keeps all); returns the deleted paths."""
-    found = list_checkpoints(output_dir)
-    doomed = found[:-keep_last] if keep_last > 0 else []
+    """Delete all but the newest ``keep_last`` checkpoints that load (0 keeps all); returns the deleted paths.
+
+    Only files that load are counted and deleted: an empty or cut file is reported and left alone,
+    so it can never push the newest loadable checkpoint out (``--resume auto`` passes over it).
+    """
+    if keep_last <= 0:
+        return []
+    loadable = []
+    for path in reversed(list_checkpoints(output_dir)):
+        try:
+            load_checkpoint(path, mmap=True)
+        except CheckpointError as err:
+            log.warning("not counting %s towards --keep_last (left in place): %s", path.name, err)
+            continue
+        loadable.append(path)
+    doomed = loadable[keep_last:][::-1]  # oldest first
     for path in doomed:
         path.unlink(missing_ok=True)
     return doomed

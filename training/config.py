@@ -1,16 +1,26 @@
-"""Model configuration: the paper's defaults, the architectures, and every ablation as a field.
+"""The trainer's configuration: one frozen :class:`TrainConfig` of four sections, every flag generated from it.
 
-A :class:`ModelConfig` is plain data: it is stored in each checkpoint (``asdict``) so the
-model can be rebuilt exactly; :meth:`ModelConfig.encoder_entry` is the zoo entry its encoder
-is built from (``rsp_zoo.factory.create_encoder``), at training time and at export.
+* :class:`ModelConfig`: everything that shapes the RSP model and its loss (the paper's defaults,
+  the architectures, every ablation as a field); :meth:`ModelConfig.encoder_entry` is the zoo
+  entry its encoder is built from (``rsp_zoo.factory.create_encoder``), at training time and at export.
+* :class:`DataConfig`, :class:`OptimConfig`, :class:`RunConfig`: the frame pairs, the
+  optimisation and its schedule, and how the run is carried out (devices, outputs, checkpoints).
+
+Each field's metadata is its command-line flag (``training/pretrain.py`` generates the parser from
+it: spellings, the authors' included, help, choices), its valid values, and what a resumed run may
+change (:func:`resume_differences`). A checkpoint stores ``asdict(cfg)``; ``--config FILE`` reads
+the same layout, so ``--print-config`` output is a valid config file.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+import json
+import math
+from dataclasses import Field, asdict, dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any
 
-from rsp_zoo.registry import DEFAULT_PREPROCESSING
+from .zoo import DEFAULT_PREPROCESSING, TRAINING_PRECISIONS
 
 # Architecture name -> (timm architecture whose keys the encoder has, encoder kwargs).
 # The decoder defaults (512 wide, 8 blocks, 16 heads) are the paper's for all of them.
@@ -19,27 +29,70 @@ ARCHS: dict[str, tuple[str, dict[str, int]]] = {
     "rsp_vit_small_patch16": ("vit_small_patch16_224", {"embed_dim": 384, "depth": 12, "num_heads": 6}),
     "rsp_vit_base_patch16": ("vit_base_patch16_224", {"embed_dim": 768, "depth": 12, "num_heads": 12}),
 }
+# Filled in by the architecture (``ARCHS``) unless given.
+ARCH_FIELDS = frozenset(k for _, kwargs in ARCHS.values() for k in kwargs)
 
 LATENTS = ("categorical", "gaussian", "none")
 CONCATS = ("token", "channel")
 MAE_DECODERS = ("shared", "separate")
 MAE_PROJECTIONS = ("distinct", "same")
-# Fields a resumed run may change: they weigh or perturb the loss, or pick a kernel, and leave the weights' shapes.
-LOSS_FIELDS = (
-    "kl_scale",
-    "kl_balance",
-    "kl_freebit",
-    "noise_scale",
-    "future_mask_ratio",
-    "mask_ratio",
-    "norm_pix_loss",
-)
-SPEED_FIELDS = ("fused_attn", "batched_encoder")
+
+# What a resumed run may change (a field's ``resume``): FIXED fields are refused (the weights'
+# shapes, the data stream), WARN fields are taken with a warning (they weigh the loss or steer the
+# optimiser), FREE fields are how the run is carried out.
+FIXED, WARN, FREE = "fixed", "warn", "free"
 
 
-def _opt(default: Any, help: str, *flags: str, choices: tuple[str, ...] | None = None) -> Any:
-    """A field whose metadata generates its ``pretrain.py`` flag: help text, spellings, choices."""
-    return field(default=default, metadata={"help": help, "flags": flags, "choices": choices})
+def _opt(
+    default: Any,
+    help: str,
+    *flags: str,
+    choices: tuple[str, ...] | None = None,
+    kind: type | None = None,
+    low: float | None = None,
+    above: float | None = None,
+    high: float | None = None,
+    resume: str = FREE,
+    negative: tuple[str, ...] = (),
+) -> Any:
+    """A config field and its flag: help, spellings (default ``--NAME``), choices, the value's
+    type (``kind``, for ``None`` defaults), its bounds (``low <= v``, ``above < v``, ``v <= high``),
+    what a resume may do with it, and the bare ``negative`` spellings of a boolean (``--no_pin_mem``)."""
+    meta = {"help": help, "flags": flags, "choices": choices, "kind": kind or type(default), "low": low}
+    meta.update(above=above, high=high, resume=resume, negative=negative)
+    return field(default=default, metadata=meta)
+
+
+def flags_of(f: Field) -> tuple[str, ...]:
+    """A field's command-line spellings, the first the one messages name."""
+    return f.metadata["flags"] or (f"--{f.name}",)
+
+
+def _check_fields(obj: Any, section: str) -> None:
+    """Type, finiteness, bounds and choices of every field, from its metadata; one line naming the flag."""
+    for f in fields(obj):
+        meta, value = f.metadata, getattr(obj, f.name)
+        where = f"{flags_of(f)[0]} ({section}.{f.name})"
+        if value is None and f.default is None:
+            continue
+        kind = meta["kind"]
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+            object.__setattr__(obj, f.name, value)  # a config file's 1 for 1.0
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ValueError(f"{where} must be of type {kind.__name__}, got {value!r}")
+        if kind is float and not math.isfinite(value):
+            raise ValueError(f"{where} must be a finite number, got {value}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ValueError(f"{where} must be one of {', '.join(meta['choices'])}; got {value!r}")
+        for bound, fails, says in (
+            ("low", float.__lt__, ">="),
+            ("above", float.__le__, ">"),
+            ("high", float.__gt__, "<="),
+        ):
+            limit = meta[bound]
+            if limit is not None and fails(float(value), float(limit)):
+                raise ValueError(f"{where} must be {says} {limit}, got {value}")
 
 
 @dataclass(frozen=True)
@@ -51,25 +104,27 @@ class ModelConfig:
     ``latent_concat="channel"``; ``future_mask_ratio>0`` (mask the posterior's future frame
     instead of adding noise); ``noise_scale``; ``kl_scale``.
 
-    Each field's metadata is its command-line flag (``training/pretrain.py`` generates the
-    model flags from it); ``flags`` lists the spellings, the authors' hyphenated ones included.
+    ``flags`` lists each field's spellings, the authors' hyphenated ones included. A resumed run
+    may change the loss weights (with a warning) and the speed switches, not the shapes.
     """
 
-    arch: str = _opt("rsp_vit_small_patch16", "architecture", "--model", choices=tuple(ARCHS))
-    img_size: int = _opt(224, "image size", "--input_size")
-    patch_size: int = _opt(16, "patch size (architecture default)")
-    in_chans: int = _opt(3, "image channels")
-    embed_dim: int = _opt(384, "encoder width (architecture default)")
-    depth: int = _opt(12, "encoder blocks (architecture default)")
-    num_heads: int = _opt(6, "encoder heads (architecture default)")
-    mlp_ratio: float = _opt(4.0, "MLP hidden width / width, encoder and decoder")
-    decoder_embed_dim: int = _opt(512, "decoder width")
-    decoder_depth: int = _opt(8, "decoder blocks")
-    decoder_num_heads: int = _opt(16, "decoder heads")
-    latent: str = _opt("categorical", "stochastic latent; 'none' = deterministic prediction", choices=LATENTS)
-    stoch: int = _opt(32, "latent variables (categoricals, or Gaussian dimensions)")
-    discrete: int = _opt(32, "classes per categorical latent variable")
-    kl_scale: float = _opt(0.01, "KL loss scale (the paper's beta)", "--kl_scale", "--kl-scale")
+    arch: str = _opt("rsp_vit_small_patch16", "architecture", "--model", choices=tuple(ARCHS), resume=FIXED)
+    img_size: int = _opt(224, "image size", "--input_size", resume=FIXED)
+    patch_size: int = _opt(16, "patch size (architecture default)", resume=FIXED)
+    in_chans: int = _opt(3, "image channels", resume=FIXED)
+    embed_dim: int = _opt(384, "encoder width (architecture default)", resume=FIXED)
+    depth: int = _opt(12, "encoder blocks (architecture default)", resume=FIXED)
+    num_heads: int = _opt(6, "encoder heads (architecture default)", resume=FIXED)
+    mlp_ratio: float = _opt(4.0, "MLP hidden width / width, encoder and decoder", above=0.0, resume=FIXED)
+    decoder_embed_dim: int = _opt(512, "decoder width", resume=FIXED)
+    decoder_depth: int = _opt(8, "decoder blocks", resume=FIXED)
+    decoder_num_heads: int = _opt(16, "decoder heads", resume=FIXED)
+    latent: str = _opt(
+        "categorical", "stochastic latent; 'none' = deterministic prediction", choices=LATENTS, resume=FIXED
+    )
+    stoch: int = _opt(32, "latent variables (categoricals, or Gaussian dimensions)", resume=FIXED)
+    discrete: int = _opt(32, "classes per categorical latent variable", resume=FIXED)
+    kl_scale: float = _opt(0.01, "KL loss scale (the paper's beta)", "--kl_scale", "--kl-scale", resume=WARN)
     # The release's kl_balance weighs the term that trains the posterior, KL(q || sg(p)); the
     # paper's alpha = 1 - kl_balance = 0.8 weighs the one that trains the prior (DreamerV2).
     kl_balance: float = _opt(
@@ -77,28 +132,37 @@ class ModelConfig:
         "weight of KL(q || sg(p)), the posterior's term; the paper's alpha = 1 - this",
         "--kl_balance",
         "--kl-balance",
+        resume=WARN,
     )
     # Free bits are in the authors' code, not in the paper: kl_loss = max(KL, kl_freebit).
-    kl_freebit: float = _opt(0.1, "free-bits floor of the balanced KL (authors' code)", "--kl_freebit", "--kl-freebit")
-    noise_scale: float = _opt(
-        0.5, "std of the Gaussian noise on the posterior's future frame", "--noise_scale", "--noise-scale"
+    kl_freebit: float = _opt(
+        0.1, "free-bits floor of the balanced KL (authors' code)", "--kl_freebit", "--kl-freebit", resume=WARN
     )
-    future_mask_ratio: float = _opt(0.0, "mask the posterior's future frame by this share instead of adding noise")
-    mae: bool = _opt(True, "auxiliary MAE objective on the future frame")
-    mask_ratio: float = _opt(0.75, "MAE masking ratio")
-    mae_decoder: str = _opt("shared", "decoder of the MAE branch", choices=MAE_DECODERS)
-    mae_projection: str = _opt("distinct", "input projection of the MAE branch", choices=MAE_PROJECTIONS)
-    latent_concat: str = _opt("token", "how z joins the decoder context", choices=CONCATS)
-    norm_pix_loss: bool = _opt(True, "per-patch normalised pixel targets")
+    noise_scale: float = _opt(
+        0.5,
+        "std of the Gaussian noise on the posterior's future frame",
+        "--noise_scale",
+        "--noise-scale",
+        resume=WARN,
+    )
+    future_mask_ratio: float = _opt(
+        0.0, "mask the posterior's future frame by this share instead of adding noise", resume=WARN
+    )
+    mae: bool = _opt(True, "auxiliary MAE objective on the future frame", resume=FIXED)
+    mask_ratio: float = _opt(0.75, "MAE masking ratio", resume=WARN)
+    mae_decoder: str = _opt("shared", "decoder of the MAE branch", choices=MAE_DECODERS, resume=FIXED)
+    mae_projection: str = _opt("distinct", "input projection of the MAE branch", choices=MAE_PROJECTIONS, resume=FIXED)
+    latent_concat: str = _opt("token", "how z joins the decoder context", choices=CONCATS, resume=FIXED)
+    norm_pix_loss: bool = _opt(True, "per-patch normalised pixel targets", resume=WARN)
     # Speed switches, no effect on the maths.
     fused_attn: bool = _opt(True, "PyTorch SDPA attention (off: the release's explicit softmax)")
     batched_encoder: bool = _opt(True, "encode x_t and the noisy x_t+k in one encoder call")
 
     def __post_init__(self) -> None:
-        _check_choice("latent", self.latent, LATENTS)
-        _check_choice("latent_concat", self.latent_concat, CONCATS)
-        _check_choice("mae_decoder", self.mae_decoder, MAE_DECODERS)
-        _check_choice("mae_projection", self.mae_projection, MAE_PROJECTIONS)
+        _check_fields(self, "model")
+        for f in fields(self):  # every count and size of the model is positive
+            if f.metadata["kind"] is int and getattr(self, f.name) <= 0:
+                raise ValueError(f"{flags_of(f)[0]} (model.{f.name}) must be > 0, got {getattr(self, f.name)}")
         if self.img_size % self.patch_size:
             raise ValueError(f"img_size {self.img_size} must be a multiple of patch_size {self.patch_size}")
         for name, dim, heads in (
@@ -160,14 +224,6 @@ class ModelConfig:
             **DEFAULT_PREPROCESSING,
         }
 
-    def shape_differences(self, other: ModelConfig) -> dict[str, tuple[Any, Any]]:
-        """Fields that change the weights' shapes or names, ``{name: (self's, other's)}`` where they differ."""
-        return {
-            f.name: (getattr(self, f.name), getattr(other, f.name))
-            for f in fields(self)
-            if f.name not in LOSS_FIELDS + SPEED_FIELDS and getattr(self, f.name) != getattr(other, f.name)
-        }
-
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -181,11 +237,6 @@ class ModelConfig:
         return cls(**data)
 
 
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
-
-
 def model_config(arch: str, **overrides: Any) -> ModelConfig:
     """The config of a named architecture, with any field overridden (``None`` values are ignored).
 
@@ -197,7 +248,211 @@ def model_config(arch: str, **overrides: Any) -> ModelConfig:
     return replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
 
+# ----------------------------------------------------------------------------------------------
+# The other sections, and the whole
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The frame pairs (paper section 4.1): where the videos are, the gaps, the crops, the loader."""
+
+    data_path: str = _opt("", "folder tree of videos (mp4, webm, avi, mkv, mov); required", resume=WARN)
+    index_file: str | None = _opt(None, "JSON video index (default: OUTPUT_DIR/video_index.json)", kind=str)
+    repeated_sampling: int = _opt(2, "pairs drawn per video read", low=1, resume=FIXED)
+    min_distance: int = _opt(4, "smallest frame gap k", low=1, resume=FIXED)
+    max_distance: int = _opt(48, "largest frame gap k", low=1, resume=FIXED)
+    min_crop_scale: float = _opt(0.5, "random-resized-crop smallest area share", above=0.0, high=1.0, resume=FIXED)
+    independent_aug: bool = _opt(False, "ablation: a different crop and flip per frame", resume=FIXED)
+    num_workers: int | None = _opt(
+        None, "loader processes per training process (default: cores - 1, at most 6)", kind=int, low=0
+    )
+    prefetch_factor: int = _opt(2, "batches each loader process reads ahead", low=1)
+    pin_mem: bool = _opt(True, "pin CPU memory for GPU copies", negative=("--no_pin_mem",))
+
+    def __post_init__(self) -> None:
+        _check_fields(self, "data")
+        if self.min_distance > self.max_distance:
+            raise ValueError(f"--min_distance {self.min_distance} is larger than --max_distance {self.max_distance}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Batch, steps and AdamW (the authors' defaults); the schedule is ``training/schedule.py``'s."""
+
+    batch_size: int = _opt(64, "videos per process per iteration", low=1, resume=WARN)
+    accum_iter: int = _opt(1, "gradient accumulation (total batch = batch x accum x GPUs)", low=1, resume=WARN)
+    epochs: int = _opt(400, "effective epochs (a pass counts repeated_sampling)", low=1, resume=WARN)
+    warmup_epochs: int = _opt(40, "effective epochs of linear warmup", low=0, resume=WARN)
+    max_steps: int | None = _opt(
+        None, "stop after this many optimizer steps; warmup and cosine schedule are fit to this length", kind=int, low=1
+    )
+    warmup_steps: int | None = _opt(None, "warmup in optimizer steps (overrides epochs)", kind=int, low=0, resume=WARN)
+    start_epoch: int = _opt(0, "first pass when not resuming", low=0)
+    weight_decay: float = _opt(0.05, "AdamW weight decay (not on biases/norms)", low=0.0, resume=WARN)
+    lr: float | None = _opt(
+        None, "absolute learning rate (default: blr x total batch / 256)", kind=float, above=0.0, resume=WARN
+    )
+    blr: float = _opt(1.5e-4, "base learning rate", above=0.0, resume=WARN)
+    min_lr: float = _opt(0.0, "lower bound of the cosine schedule", low=0.0, resume=WARN)
+    clip_grad: float | None = _opt(None, "clip the gradient norm to this value", kind=float, above=0.0, resume=WARN)
+
+    def __post_init__(self) -> None:
+        _check_fields(self, "optim")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How the run is carried out: device, precision, seed, outputs, checkpoints, logging."""
+
+    device: str = _opt("cuda", "cuda, cuda:N, cpu or auto")
+    precision: str = _opt(
+        "auto",
+        "auto: bf16 (or fp16 + grad scaler) on GPU; on CPU bf16 with AMX / AVX512-BF16, else fp32",
+        choices=TRAINING_PRECISIONS,
+        resume=WARN,
+    )
+    # The data order and every draw follow the seed: another seed is another run.
+    seed: int = _opt(0, "random seed", low=0, resume=FIXED)
+    output_dir: str = _opt("./output_dir", "checkpoints, log.jsonl, vis/ (rank 0 writes)")
+    log_dir: str | None = _opt(None, "TensorBoard folder (when tensorboard is installed)", kind=str)
+    resume: str = _opt("", "checkpoint to resume from, or 'auto' for OUTPUT_DIR's newest loadable one")
+    save_every: int = _opt(1000, "checkpoint every N steps (and at the end and on Ctrl-C); 0: only then", low=0)
+    keep_last: int = _opt(3, "loadable checkpoints to keep (0 = all)", low=0)
+    log_every: int = _opt(20, "decode a prior sample and print every N steps", low=1)
+    vis_every: int = _opt(1000, "PNG prediction grid every N steps and at the end (0: never)", low=0)
+    no_progress: bool = _opt(False, "no progress bar (lines at log steps instead)")
+    dist_timeout: float = _opt(600.0, "seconds a process waits for its peers before it fails", above=0.0)
+
+    def __post_init__(self) -> None:
+        _check_fields(self, "run")
+        if not self.output_dir:
+            raise ValueError("--output_dir must name a folder")
+
+
+# Where the authors' parser default differs from the paper's recipe (ModelConfig): their README
+# command passes --norm_pix_loss, the bare flag default is off.
+AUTHORS_MODEL_DEFAULTS: dict[str, Any] = {"norm_pix_loss": False}
+
+
+def _authors_model() -> ModelConfig:
+    return ModelConfig(**AUTHORS_MODEL_DEFAULTS)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The whole run: ``TrainConfig()`` is what ``pretrain.py`` gives with no flag (the authors' defaults)."""
+
+    model: ModelConfig = field(default_factory=_authors_model)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A config from :meth:`to_dict`'s layout, any field left out taking its default.
+
+        A model section's left-out sizes are its architecture's (``model_config``). Unknown
+        sections or fields are an error naming them (a typo, or a newer version's file).
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"a config must be a mapping of the sections {', '.join(SECTIONS)}; got {data!r}")
+        unknown = sorted(set(data) - set(SECTIONS))
+        if unknown:
+            raise ValueError(f"unknown config sections {unknown}; the sections are {', '.join(SECTIONS)}")
+        given: dict[str, dict[str, Any]] = {}
+        for name, section in SECTIONS.items():
+            values = data.get(name) or {}
+            if not isinstance(values, dict):
+                raise ValueError(f"config section {name!r} must be a mapping of fields, got {values!r}")
+            known = {f.name for f in fields(section)}
+            extra = sorted(set(values) - known)
+            if extra:
+                raise ValueError(f"unknown {name} config fields {extra}; is the file from a newer version?")
+            given[name] = values
+        model = dict(given["model"])
+        arch = model.pop("arch", _authors_model().arch)
+        if arch not in ARCHS:
+            raise ValueError(f"--model (model.arch) must be one of {', '.join(ARCHS)}; got {arch!r}")
+        return cls(
+            model=model_config(arch, **{**AUTHORS_MODEL_DEFAULTS, **model}),
+            data=DataConfig(**given["data"]),
+            optim=OptimConfig(**given["optim"]),
+            run=RunConfig(**given["run"]),
+        )
+
+    @classmethod
+    def from_flat(cls, args: dict[str, Any], model: dict[str, Any] | None = None) -> TrainConfig:
+        """A config from a flat ``{field: value}`` dict: what older checkpoints stored (``vars(args)``).
+
+        Keys that are no field (the authors' launcher flags) are left out; ``model`` is the
+        checkpoint's ``model_config`` when it has one.
+        """
+        data = {
+            name: {f.name: args[f.name] for f in fields(section) if f.name in args}
+            for name, section in SECTIONS.items()
+        }
+        if model is not None:
+            data["model"] = model
+        return cls.from_dict(data)
+
+    def replace(self, section: str, **changes: Any) -> TrainConfig:
+        """A copy with fields of one section changed (``cfg.replace("data", data_path=...)``)."""
+        return replace(self, **{section: replace(getattr(self, section), **changes)})
+
+
+SECTIONS: dict[str, type] = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "run": RunConfig}
+
+
+def config_fields() -> list[tuple[str, Field]]:
+    """(section, field) of every field of :class:`TrainConfig`, in flag order."""
+    return [(name, f) for name, section in SECTIONS.items() for f in fields(section)]
+
+
 def flag_of(name: str) -> str:
-    """The command-line flag of a :class:`ModelConfig` field (``arch`` -> ``--model``)."""
-    spelled = next(f.metadata["flags"] for f in fields(ModelConfig) if f.name == name)
-    return spelled[0] if spelled else f"--{name}"
+    """The command-line flag of a config field, of any section (``arch`` -> ``--model``)."""
+    return next(flags_of(f)[0] for _, f in config_fields() if f.name == name)
+
+
+def resume_differences(saved: TrainConfig, cfg: TrainConfig) -> dict[str, list[str]]:
+    """The fields that differ between a checkpoint's config and this run's, by what a resume does with them.
+
+    Returns ``{FIXED: [...], WARN: [...]}``, each item ``"--flag THEIRS (flags: OURS)"``.
+    """
+    found: dict[str, list[str]] = {FIXED: [], WARN: []}
+    for section, f in config_fields():
+        theirs, ours = getattr(getattr(saved, section), f.name), getattr(getattr(cfg, section), f.name)
+        if theirs != ours and f.metadata["resume"] in found:
+            found[f.metadata["resume"]].append(f"{flags_of(f)[0]} {theirs} (flags: {ours})")
+    return found
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """The sections of a ``--config`` file (``.json``, or ``.yaml`` / ``.yml``), as mappings to merge flags into."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ValueError(f"--config {path}: cannot read it ({err.strerror or err})") from None
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--config {path} is not valid JSON: {err}") from None
+    elif suffix in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ValueError(f"--config {path} is not valid YAML: {' '.join(str(err).split())}") from None
+    else:
+        raise ValueError(f"--config {path}: name a .json, .yaml or .yml file")
+    if data is None:
+        return {}
+    if not isinstance(data, dict) or not all(isinstance(v, dict) or v is None for v in data.values()):
+        raise ValueError(f"--config {path} must map the sections {', '.join(SECTIONS)} to their fields")
+    return {name: dict(values or {}) for name, values in data.items()}

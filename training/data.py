@@ -25,10 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, DistributedSampler
 
-from rsp_zoo.fileio import atomic_write
-from rsp_zoo.preprocess import normalize
-from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
-from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
+from .zoo import IMAGENET_MEAN, IMAGENET_STD, VIDEO_SUFFIXES, atomic_write, normalize, probe, read_frames
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +74,7 @@ def build_index(
                     if "num_frames" in e:  # probed fine: a too-short reason depends on min_frames, recompute it
                         e.pop("reason", None)
                     cached[e["path"]] = e
-        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, AttributeError):  # e.g. a JSON list
             log.warning("ignoring unreadable video index %s; rebuilding it", index_path)
     videos, skipped, changed = [], [], False
     iterator: Any = files

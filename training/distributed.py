@@ -10,7 +10,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from rsp_zoo.memory import reuse_freed_memory
+from .zoo import reuse_freed_memory
 
 
 @dataclass(frozen=True)

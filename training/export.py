@@ -26,16 +26,21 @@ from typing import Any
 
 import torch
 
-import rsp_zoo
-from rsp_zoo import registry
-from rsp_zoo.convert import encoder_state_dict
-from rsp_zoo.errors import RspZooError
-from rsp_zoo.factory import create_encoder
-from rsp_zoo.fileio import atomic_write
-from rsp_zoo.hub import safetensors_bytes, sha256_file
-from rsp_zoo.verify import golden_stats
-from training.checkpoint import load_checkpoint
-from training.config import ModelConfig
+from .checkpoint import load_checkpoint, saved_config
+from .config import ModelConfig, config_fields
+from .zoo import (
+    PACKAGE_DIR,
+    RspZooError,
+    add_user_model,
+    atomic_write,
+    create_encoder,
+    encoder_state_dict,
+    golden_stats,
+    safetensors_bytes,
+    sha256_file,
+    validate_entry,
+    validate_manifest,
+)
 
 # Entry fields a re-export keeps from an existing manifest entry of the same name.
 _KEPT_FIELDS = ("description", "aliases", "license", "paper")
@@ -55,7 +60,7 @@ _ABLATION_FIELDS = (
 def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
     """One line describing how the weights were trained (the manifest's ``recipe``).
 
-    ``args`` is the checkpoint's, with ``_precision`` the precision the run resolved ``auto`` to.
+    ``args`` is the run's settings by field name, with ``_precision`` the precision the run resolved ``auto`` to.
     """
     defaults = ModelConfig()
     ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
@@ -74,11 +79,16 @@ def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
 
 def _package_relative(path: Path) -> str | None:
     """The path relative to the installed rsp_zoo package when the file lies inside it."""
-    package = Path(rsp_zoo.__file__).resolve().parent
+    package = PACKAGE_DIR
     try:
         return path.resolve().relative_to(package).as_posix()
     except ValueError:
         return None
+
+
+def _listed(keys: list[str], shown: int = 4) -> str:
+    more = f" and {len(keys) - shown} more" if len(keys) > shown else ""
+    return ", ".join(keys[:shown]) + more if keys else "none"
 
 
 def export_encoder(
@@ -89,7 +99,7 @@ def export_encoder(
     ``dtype`` is the stored precision (float16 halves the file; the zoo loads it into float32).
 
     Returns:
-        (the file, the model config, the checkpoint's args dict plus ``_step`` and the ``_golden`` record).
+        (the file, the model config, the run's settings by field name plus ``_step`` and the ``_golden`` record).
     """
     state = load_checkpoint(checkpoint)
     if "model_config" not in state:
@@ -97,17 +107,28 @@ def export_encoder(
             f"{checkpoint} has no 'model_config': it was not written by training/pretrain.py "
             "(import the authors' release with `rsp-zoo import NAME FILE` instead)"
         )
-    cfg = ModelConfig.from_dict(state["model_config"])
+    run = saved_config(checkpoint, state)
+    cfg = run.model
     tensors = {k: v.detach().to(dtype).contiguous() for k, v in encoder_state_dict(state["model"]).items()}
     # Check against the architecture the zoo will build (strict: no missing or extra key).
     entry = {**cfg.encoder_entry(), "name": "export-check", "license": "MIT"}
     encoder = create_encoder(entry)
-    encoder.load_state_dict(tensors, strict=True)
+    expected = set(encoder.state_dict())
+    missing, unexpected = sorted(expected - set(tensors)), sorted(set(tensors) - expected)
+    if missing or unexpected:
+        raise ValueError(
+            f"{checkpoint} does not hold the encoder its model_config describes (missing {_listed(missing)}, "
+            f"unexpected {_listed(unexpected)}): was it cut or edited? Export a checkpoint pretrain.py wrote whole"
+        )
+    try:
+        encoder.load_state_dict(tensors, strict=True)
+    except RuntimeError as err:  # a tensor of another shape than the model_config's
+        raise ValueError(f"{checkpoint}: {' '.join(str(err).split())[:400]}") from None
     # The golden [CLS] record `rsp-zoo verify` checks, from the stored (possibly float16) weights.
     golden = golden_stats(encoder.eval())
     metadata = {"format": "pt", "architecture": cfg.timm_arch, "model_kwargs": json.dumps(entry["model_kwargs"])}
     out = atomic_write(out, safetensors_bytes(tensors, metadata))
-    args = dict(state.get("args") or {})
+    args: dict[str, Any] = {f.name: getattr(getattr(run, section), f.name) for section, f in config_fields()}
     args["_world_size"] = int(state.get("world_size", 1))
     args["_step"] = int(state.get("step", 0))
     args["_golden"] = golden
@@ -139,7 +160,7 @@ def make_entry(
         "recipe": recipe(cfg, args, args["_step"]),
         "golden": args["_golden"],
     }
-    registry.validate_entry("exported", entry)
+    validate_entry("exported", entry)
     return entry
 
 
@@ -159,7 +180,7 @@ def merge_into_manifest(
         if field in old and field not in given:
             merged[field] = old[field]
     manifest["models"][name] = merged
-    registry.validate_manifest(manifest)
+    validate_manifest(manifest)
     target = path.resolve()  # write through a symlink (rsp_zoo/weights_manifest.json is one)
     atomic_write(target, json.dumps(manifest, indent=2) + "\n")
     return merged
@@ -168,7 +189,7 @@ def merge_into_manifest(
 def register_user_model(name: str, entry: dict[str, Any], path: Path) -> Path:
     """Add the entry to the user's manifest (``rsp_zoo.registry.add_user_model``); returns that manifest."""
     source = {**entry["source"], "package_file": None, "local_file": str(path.resolve()), "release_note": None}
-    return registry.add_user_model({**entry, "name": name, "source": source})
+    return add_user_model({**entry, "name": name, "source": source})
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -8,15 +8,15 @@ Rank 0 alone writes files. Ctrl-C or SIGTERM finishes the current step, writes a
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import logging
+import os
 import random
 import signal
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +25,6 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
-
-from rsp_zoo.runtime import autocast, training_precision
 
 from .checkpoint import (
     FORMAT,
@@ -37,16 +35,19 @@ from .checkpoint import (
     remove_partials,
     rng_state,
     save_checkpoint,
+    saved_config,
     set_rng_state,
 )
-from .config import LOSS_FIELDS, ModelConfig, flag_of, model_config
+from .config import FIXED, WARN, TrainConfig, resume_differences
 from .data import FramePairDataset, ResumableDistributedSampler, build_index
 from .distributed import DistInfo, gather_objects, param_checksum, setup_cpu_process, setup_distributed
+from .errors import Interrupted, NonFiniteLossError, TrainingError
 from .model import RSP, adamw, from_release_state_dict, fused_attention_pays, release_state_dict
 from .objectives import copy_frame_mse
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
 from .visualize import save_prediction_grid
+from .zoo import autocast, training_precision
 
 log = logging.getLogger("rsp.train")
 
@@ -55,43 +56,44 @@ PARTS = ("loss", "loss_post", "kl_loss", "kl_value", "mae_loss")
 PRIOR, COPY, NONFINITE, STOP = range(len(PARTS), len(PARTS) + 4)
 
 
-class TrainingError(RuntimeError):
-    """A run stopped for a reason the user can act on; the message says what and how."""
-
-
-class NonFiniteLossError(TrainingError):
-    """The loss became NaN or infinite; the run stopped before the optimizer applied it."""
-
-
-class Interrupted(TrainingError):
-    """Ctrl-C (SIGINT): the run stopped at a step boundary, with a checkpoint when a step was done."""
-
-
 # ----------------------------------------------------------------------------------------------
 # Set-up helpers
 
 
-def config_from_args(args: argparse.Namespace) -> ModelConfig:
-    """The model config the command line describes: the architecture's defaults, then the flags given."""
-    return model_config(args.arch, **{f.name: getattr(args, f.name) for f in fields(ModelConfig) if f.name != "arch"})
+def default_workers() -> int:
+    """Loader processes: the authors' 6, but never more than the cores left beside the training process."""
+    return max(0, min(6, (os.cpu_count() or 1) - 1))
 
 
-def check_resume_config(path: Path, saved: dict[str, Any] | None, cfg: ModelConfig) -> None:
-    """Refuse a checkpoint whose weights have other shapes than the flags describe; say which flags differ."""
-    if not saved:
-        return
-    old = ModelConfig.from_dict(saved)
-    shapes = old.shape_differences(cfg)
-    if shapes:
-        listed = ", ".join(f"{flag_of(k)} {theirs} (flags: {ours})" for k, (theirs, ours) in shapes.items())
+def check_resume(path: Path, saved: TrainConfig, cfg: TrainConfig) -> None:
+    """Refuse a checkpoint of another run (other shapes, data stream or seed), naming every differing flag;
+    warn about the loss weights and optimiser settings a resumed run takes from the flags."""
+    found = resume_differences(saved, cfg)
+    if found[FIXED]:
         raise TrainingError(
-            f"{path} was trained with {listed}: pass the checkpoint's values to resume it, or start a new --output_dir"
+            f"{path} was trained with {', '.join(found[FIXED])}: pass the checkpoint's values to resume it, "
+            "or start a new --output_dir"
         )
-    for name in LOSS_FIELDS:
-        if getattr(old, name) != getattr(cfg, name):
-            log.warning(
-                "resuming with %s %s (the checkpoint had %s)", flag_of(name), getattr(cfg, name), getattr(old, name)
-            )
+    for item in found[WARN]:
+        log.warning("resuming with another setting than the checkpoint's: %s", item)
+
+
+def resume_batch(path: Path, samples: int, epoch: int, batch_size: int, accum_iter: int, world_size: int) -> int:
+    """The micro-batches of this pass already consumed, from the checkpoint's count of samples.
+
+    The sampler deals one shuffled order of the pass to the processes in turn, so its first
+    ``samples`` are the consumed ones whatever the batch size and world size were; the run goes on
+    from there when that is a whole number of optimizer steps under the new ones.
+    """
+    per_micro = batch_size * world_size
+    micro = samples // per_micro
+    if samples % per_micro or micro % accum_iter:
+        raise TrainingError(
+            f"{path} stopped {samples} samples into pass {epoch}, not a whole number of optimizer steps of "
+            f"--batch_size {batch_size} x --accum_iter {accum_iter} x {world_size} process(es): resume with a "
+            "batch size, accumulation and process count whose product divides it (the checkpoint's do)"
+        )
+    return micro
 
 
 def _seed_everything(seed: int) -> None:
@@ -106,40 +108,40 @@ def _worker_init(_: int) -> None:
 
 
 def build_loader(
-    args: argparse.Namespace, cfg: ModelConfig, info: DistInfo, out_dir: Path
+    cfg: TrainConfig, workers: int, info: DistInfo, out_dir: Path
 ) -> tuple[DataLoader, ResumableDistributedSampler, torch.Generator, dict[str, Any]]:
     """The frame-pair loader; rank 0 indexes the videos (and writes the JSON index), the others then read it."""
-    index_path = Path(args.index_file) if args.index_file else out_dir / "video_index.json"
+    data, seed = cfg.data, cfg.run.seed
+    index_path = Path(data.index_file) if data.index_file else out_dir / "video_index.json"
     if info.is_main:
-        index = build_index(args.data_path, index_path, progress=sys.stderr.isatty() and not args.no_progress)
+        index = build_index(data.data_path, index_path, progress=sys.stderr.isatty() and not cfg.run.no_progress)
     if info.distributed:
         dist.barrier()
     if not info.is_main:
-        index = build_index(args.data_path, index_path)
+        index = build_index(data.data_path, index_path)
     dataset = FramePairDataset(
-        args.data_path,
+        data.data_path,
         index["videos"],
-        input_size=cfg.img_size,
-        repeated_sampling=args.repeated_sampling,
-        gap=(args.min_distance, args.max_distance),
-        scale=(args.min_crop_scale, 1.0),
-        independent_aug=args.independent_aug,
-        seed=args.seed,
+        input_size=cfg.model.img_size,
+        repeated_sampling=data.repeated_sampling,
+        gap=(data.min_distance, data.max_distance),
+        scale=(data.min_crop_scale, 1.0),
+        independent_aug=data.independent_aug,
+        seed=seed,
     )
     sampler = ResumableDistributedSampler(
-        dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=args.seed
+        dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=seed
     )
     generator = torch.Generator()  # worker seeds come from here, never from the global generator
-    workers = args.num_workers
     loader = DataLoader(
         dataset,
-        batch_size=args.batch_size,
+        batch_size=cfg.optim.batch_size,
         sampler=sampler,
         num_workers=workers,
-        pin_memory=args.pin_mem and info.device.type == "cuda",
+        pin_memory=data.pin_mem and info.device.type == "cuda",
         drop_last=True,
         persistent_workers=workers > 0,
-        prefetch_factor=args.prefetch_factor if workers > 0 else None,
+        prefetch_factor=data.prefetch_factor if workers > 0 else None,
         worker_init_fn=_worker_init if workers > 0 else None,
         generator=generator,
     )
@@ -160,28 +162,34 @@ class Position:
 
 
 class Trainer:
-    """One run: everything :func:`train` needs, built from ``args`` and ``info``."""
+    """One run: everything :func:`train` needs, built from ``cfg`` and ``info``."""
 
-    def __init__(self, args: argparse.Namespace, info: DistInfo) -> None:
-        self.args, self.info, self.device = args, info, info.device
-        self.precision = training_precision(args.precision, self.device)
-        self.out_dir = Path(args.output_dir)
+    def __init__(self, cfg: TrainConfig, info: DistInfo) -> None:
+        if not cfg.data.data_path:
+            raise ValueError("--data_path is required (or data.data_path in the --config file)")
+        # The resolved path, so a checkpoint names the data wherever the run was started from.
+        self.cfg = cfg = cfg.replace("data", data_path=str(Path(cfg.data.data_path).resolve()))
+        self.info, self.device = info, info.device
+        self.precision = training_precision(cfg.run.precision, self.device)
+        self.out_dir = Path(cfg.run.output_dir)
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise TrainingError(f"--output_dir {self.out_dir} is a file, not a folder: name a folder (new or a run's)")
         if info.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             for stale in remove_partials(self.out_dir):
                 log.info("removed %s, left by a checkpoint write that was killed", stale.name)
+        self.workers = default_workers() if cfg.data.num_workers is None else cfg.data.num_workers
         if self.device.type == "cpu":
-            setup_cpu_process(args.num_workers)
-        _seed_everything(args.seed)  # the same initial weights on every rank
-        self.cfg = config_from_args(args)
-        self.model = RSP(self.cfg).to(self.device)
-        self.fused_attn = self.cfg.fused_attn and fused_attention_pays(self.device, self.precision)  # speed only
+            setup_cpu_process(self.workers)
+        _seed_everything(cfg.run.seed)  # the same initial weights on every rank
+        self.model = RSP(cfg.model).to(self.device)
+        self.fused_attn = cfg.model.fused_attn and fused_attention_pays(self.device, self.precision)  # speed only
         self.model.set_fused_attention(self.fused_attn)
-        self.loader, self.sampler, self.loader_gen, self.index = build_loader(args, self.cfg, info, self.out_dir)
-        self.sched = make_schedule(args, self.sampler.num_samples, info, len(self.index["videos"]))
-        self.optimizer = adamw(self.model, self.sched.base_lr, args.weight_decay)
+        self.loader, self.sampler, self.loader_gen, self.index = build_loader(cfg, self.workers, info, self.out_dir)
+        self.sched = make_schedule(cfg, self.sampler.num_samples, info, len(self.index["videos"]))
+        self.optimizer = adamw(self.model, self.sched.base_lr, cfg.optim.weight_decay)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.precision == "fp16")
-        self.pos = Position(epoch=args.start_epoch)
+        self.pos = Position(epoch=cfg.optim.start_epoch)
         self.last_ckpt = self._resume()
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp = (
@@ -189,7 +197,7 @@ class Trainer:
             if info.distributed
             else self.model
         )
-        self.reporter = Reporter(args, self.sched.total_steps, self.pos.step, info.is_main)
+        self.reporter = Reporter(cfg.run, self.sched.total_steps, self.pos.step, info.is_main)
         self.sums = torch.zeros(STOP + 1, dtype=torch.float64)
         self.stop_signal: str | None = None  # set by SIGINT (Ctrl-C) or SIGTERM (torchrun, schedulers)
         self.skipped_reads = 0
@@ -200,28 +208,34 @@ class Trainer:
 
     def _resume(self) -> Path | None:
         """Model, optimizer, scaler, position and RNG from ``--resume`` (``auto``: the newest checkpoint that loads)."""
-        args, info = self.args, self.info
-        if args.resume == "auto":
+        resume, seed, info = self.cfg.run.resume, self.cfg.run.seed, self.info
+        if resume == "auto":
             found = newest_loadable_on_every_rank(self.out_dir, info)
         else:
-            found = (Path(args.resume), load_checkpoint(args.resume)) if args.resume else None
+            found = (Path(resume), load_checkpoint(resume)) if resume else None
         if found is None:
-            torch.manual_seed(args.seed + info.rank)  # different noise, masks and samples per rank
+            torch.manual_seed(seed + info.rank)  # different noise, masks and samples per rank
             return None
         path, ckpt = found
-        check_resume_config(path, ckpt.get("model_config"), self.cfg)
+        saved = saved_config(path, ckpt)
+        check_resume(path, saved, self.cfg)
+        epoch, optim = int(ckpt["epoch"]), self.cfg.optim
+        # Older checkpoints count micro-batches of their own batch size and world size.
+        old_per_micro = saved.optim.batch_size * int(ckpt.get("world_size", 1))
+        samples = int(ckpt.get("samples_in_pass", int(ckpt.get("batch_in_epoch", 0)) * old_per_micro))
+        batch = resume_batch(path, samples, epoch, optim.batch_size, optim.accum_iter, info.world_size)
         self.model.load_state_dict(from_release_state_dict(self.model, ckpt["model"]))
         if "optimizer" in ckpt:
             self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
-        self.pos = Position(int(ckpt.get("step", 0)), int(ckpt["epoch"]), int(ckpt.get("batch_in_epoch", 0)))
+        self.pos = Position(int(ckpt.get("step", 0)), epoch, batch)
         rngs = ckpt.get("rng") or []
         if len(rngs) == info.world_size:
             set_rng_state(rngs[info.rank])
         else:
             log.warning("checkpoint RNG states are for %d process(es), not %d: reseeding", len(rngs), info.world_size)
-            _seed_everything(args.seed + info.rank + 1000 * self.pos.step)
+            _seed_everything(seed + info.rank + 1000 * self.pos.step)
         if info.is_main:
             log.info(
                 "resumed from %s at step %d (pass %d, batch %d)", path, self.pos.step, self.pos.epoch, self.pos.batch
@@ -236,17 +250,18 @@ class Trainer:
         rngs = gather_objects(rng_state(), self.info)
         if not self.info.is_main:
             return None
-        args = {**vars(self.args), "data_path": str(Path(self.args.data_path).resolve())}
         state = {
             "model": release_state_dict(self.model),
             "optimizer": self.optimizer.state_dict(),
             "epoch": pos.epoch,
             "scaler": self.scaler.state_dict(),
-            "args": args,
-            "model_config": self.cfg.to_dict(),
+            "args": {"model": self.cfg.model.arch},
+            "config": self.cfg.to_dict(),
+            "model_config": self.cfg.model.to_dict(),
             "precision": self.precision,
             "step": pos.step,
             "batch_in_epoch": pos.batch,
+            "samples_in_pass": pos.batch * self.cfg.optim.batch_size * self.info.world_size,
             "total_steps": self.sched.total_steps,
             "world_size": self.info.world_size,
             "rng": rngs,
@@ -261,7 +276,7 @@ class Trainer:
                 f"cannot write the step-{pos.step} checkpoint in {self.out_dir.resolve()}: {reason}; {previous}. "
                 "Free space there (or lower --keep_last), then rerun with --resume auto"
             ) from err
-        prune_checkpoints(self.out_dir, self.args.keep_last)
+        prune_checkpoints(self.out_dir, self.cfg.run.keep_last)
         self.last_ckpt = path
         return path
 
@@ -270,7 +285,7 @@ class Trainer:
         # (B, R, C, H, W) -> (B * R, C, H, W): the repeated samples are independent pairs.
         x_t = src.flatten(0, 1).to(self.device, non_blocking=True)
         x_tk = tgt.flatten(0, 1).to(self.device, non_blocking=True)
-        accum = self.args.accum_iter
+        accum = self.cfg.optim.accum_iter
         last_micro = self.pos.batch % accum == accum - 1
         sync = contextlib.nullcontext() if last_micro or not self.info.distributed else self.ddp.no_sync()
         with sync:
@@ -286,13 +301,15 @@ class Trainer:
                 prior = self.model.decode_prior(out)  # monitoring only, on logging steps
             if prior is not None:
                 self.sums[PRIOR] += float(prior[1])
-            self.sums[COPY] += float(copy_frame_mse(x_t, out.target, self.cfg.patch_size, self.cfg.norm_pix_loss))
+            self.sums[COPY] += float(
+                copy_frame_mse(x_t, out.target, self.cfg.model.patch_size, self.cfg.model.norm_pix_loss)
+            )
         self.vis_batch = (x_t, x_tk)
         return parts
 
     def optimizer_step(self, lr: float, log_step: bool) -> None:
         """Reduce the step's sums over ranks, stop on a non-finite loss, apply the update, log, save."""
-        args, sums = self.args, self.sums
+        optim, run, sums = self.cfg.optim, self.cfg.run, self.sums
         sums[STOP] = float(self.stop_signal is not None)
         if self.info.distributed:
             dist.all_reduce(sums)  # every rank sees the same losses and the same stop request
@@ -304,9 +321,9 @@ class Trainer:
                 f"The last good checkpoint is {self.last_ckpt or 'none (none saved yet)'}. "
                 "Try a lower --blr, --clip_grad 1.0, or --precision fp32, then --resume it."
             )
-        if args.clip_grad is not None:
+        if optim.clip_grad is not None:
             self.scaler.unscale_(self.optimizer)
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), args.clip_grad)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), optim.clip_grad)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.optimizer.zero_grad(set_to_none=True)
@@ -317,7 +334,9 @@ class Trainer:
         rate = (step - self.start_step) * sched.pairs_per_step / max(now - self.t_start, 1e-9)
         self.record = {
             "step": step,
-            "epoch": round((self.pos.epoch + self.pos.batch / sched.micro_per_pass) * args.repeated_sampling, 4),
+            "epoch": round(
+                (self.pos.epoch + self.pos.batch / sched.micro_per_pass) * self.cfg.data.repeated_sampling, 4
+            ),
             **{n: float(v) for n, v in zip(PARTS, sums[: len(PARTS)].tolist(), strict=True)},
             "lr": lr,
             "pairs_per_s": round(rate, 3),
@@ -333,9 +352,9 @@ class Trainer:
         self.reporter.write(self.record, console=log_step)
         stop = sums[STOP] > 0
         sums.zero_()
-        if self.info.is_main and args.vis_every and step % args.vis_every == 0:
+        if self.info.is_main and run.vis_every and step % run.vis_every == 0:
             self._save_vis()
-        if (args.save_every and step % args.save_every == 0) or step == sched.total_steps or stop:
+        if (run.save_every and step % run.save_every == 0) or step == sched.total_steps or stop:
             self.save()
         if stop:
             raise Interrupted(
@@ -345,23 +364,24 @@ class Trainer:
 
     def train_pass(self) -> None:
         """The rest of the current pass over the videos (from the position a checkpoint recorded)."""
-        args, sched, pos = self.args, self.sched, self.pos
+        optim, sched, pos = self.cfg.optim, self.sched, self.pos
+        accum, log_every = optim.accum_iter, self.cfg.run.log_every
         self.sampler.set_epoch(pos.epoch)
-        self.sampler.skip = pos.batch * args.batch_size
-        self.loader_gen.manual_seed(args.seed + pos.epoch)
+        self.sampler.skip = pos.batch * optim.batch_size
+        self.loader_gen.manual_seed(self.cfg.run.seed + pos.epoch)
         lr = 0.0
         for src, tgt, failed in self.loader:
             if pos.batch >= sched.micro_per_pass or pos.step >= sched.total_steps:
                 break
-            first_micro = pos.batch % args.accum_iter == 0
-            log_step = (pos.step + 1) % args.log_every == 0 or pos.step + 1 == sched.total_steps or pos.step == 0
+            first_micro = pos.batch % accum == 0
+            log_step = (pos.step + 1) % log_every == 0 or pos.step + 1 == sched.total_steps or pos.step == 0
             if first_micro:
-                lr = lr_at(pos.step, sched.total_steps, sched.warmup_steps, sched.base_lr, args.min_lr)
+                lr = lr_at(pos.step, sched.total_steps, sched.warmup_steps, sched.base_lr, optim.min_lr)
                 for group in self.optimizer.param_groups:
                     group["lr"] = lr
             self.skipped_reads += int(failed.sum())
             self.micro_step(src, tgt, log_step)
-            if pos.batch % args.accum_iter == 0:
+            if pos.batch % accum == 0:
                 self.optimizer_step(lr, log_step)
         if pos.batch >= sched.micro_per_pass:
             pos.epoch, pos.batch = pos.epoch + 1, 0
@@ -395,10 +415,10 @@ class Trainer:
             "device": str(self.device),
             "precision": self.precision,
             "attention": "sdpa" if self.fused_attn else "explicit softmax",
-            "num_workers": self.args.num_workers,
+            "num_workers": self.workers,
             "videos": len(self.index["videos"]),
             "skipped_in_index": len(self.index["skipped"]),
-            "model_config": self.cfg.to_dict(),
+            "model_config": self.cfg.model.to_dict(),
         }
 
     def run(self) -> dict[str, Any]:
@@ -419,8 +439,8 @@ class Trainer:
         if (
             self.info.is_main
             and self.vis_batch is not None
-            and self.args.vis_every
-            and self.pos.step % self.args.vis_every
+            and self.cfg.run.vis_every
+            and self.pos.step % self.cfg.run.vis_every
         ):
             self._save_vis()  # the final grid (unless this step just drew one)
         final = {
@@ -436,11 +456,11 @@ class Trainer:
         return final
 
 
-def train(args: argparse.Namespace) -> dict[str, Any]:
-    """Pre-train RSP as ``args`` (from ``pretrain.py``'s parser) describes; returns the final record."""
-    info = setup_distributed(args.device, args.dist_timeout)
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Pre-train RSP as ``cfg`` describes; returns the final record."""
+    info = setup_distributed(cfg.run.device, cfg.run.dist_timeout)
     try:
-        return Trainer(args, info).run()
+        return Trainer(cfg, info).run()
     finally:
         if info.distributed and dist.is_initialized():
             dist.destroy_process_group()

@@ -21,9 +21,6 @@ import torch.nn.functional as F
 from timm.layers import Mlp
 from timm.models.vision_transformer import VisionTransformer
 
-from rsp_zoo.factory import create_encoder as create_zoo_encoder
-from rsp_zoo.pos_embed import sincos_2d
-
 from .config import ModelConfig
 from .objectives import (
     categorical_kl,
@@ -37,6 +34,8 @@ from .objectives import (
     restore_order,
     straight_through_onehot,
 )
+from .zoo import create_encoder as create_zoo_encoder
+from .zoo import sincos_2d
 
 # ----------------------------------------------------------------------------------------------
 # Decoder blocks: cross-attention -> self-attention -> MLP, each pre-norm and residual

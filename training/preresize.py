@@ -20,8 +20,8 @@ import av
 import numpy as np
 from tqdm import tqdm
 
-from rsp_zoo.video import probe
-from training.data import find_videos
+from .data import find_videos
+from .zoo import probe
 
 
 def target_size(width: int, height: int, short_side: int) -> tuple[int, int]:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any
+
+from .config import RunConfig
+from .errors import TrainingError
 
 log = logging.getLogger("rsp.train")
 
@@ -15,23 +18,23 @@ log = logging.getLogger("rsp.train")
 class Reporter:
     """Rank 0's outputs: JSONL (always), TensorBoard (when installed and --log_dir is set), a bar or lines."""
 
-    def __init__(self, args: argparse.Namespace, total_steps: int, start_step: int, enabled: bool) -> None:
+    def __init__(self, run: RunConfig, total_steps: int, start_step: int, enabled: bool) -> None:
         self.enabled = enabled
         self.file = None
         self.tb = None
         self.bar = None
         if not enabled:
             return
-        out = Path(args.output_dir)
-        self.file = open(out / "log.jsonl", "a")  # closed in close()
-        if args.log_dir:
+        self.path = Path(run.output_dir) / "log.jsonl"
+        self.file = open(self.path, "a")  # closed in close()
+        if run.log_dir:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(log_dir=args.log_dir)
+                self.tb = SummaryWriter(log_dir=run.log_dir)
             except ImportError:  # TensorBoard is optional
-                log.info("tensorboard is not installed; logging to %s only", out / "log.jsonl")
-        if sys.stderr.isatty() and not args.no_progress:
+                log.info("tensorboard is not installed; logging to %s only", self.path)
+        if sys.stderr.isatty() and not run.no_progress:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True)
@@ -39,8 +42,14 @@ class Reporter:
     def write(self, record: dict[str, Any], console: bool = False) -> None:
         if not self.enabled:
             return
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+        try:
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
+        except OSError as err:  # a full disk: the checkpoints already written stay as they are
+            raise TrainingError(
+                f"cannot write {self.path.resolve()}: {err.strerror or err}. Free space there, "
+                "then rerun with --resume auto (the checkpoints written so far are intact)"
+            ) from err
         step = record.get("step", 0)
         if self.tb is not None:
             for key, value in record.items():
@@ -62,4 +71,5 @@ class Reporter:
         if self.tb is not None:
             self.tb.close()
         if self.file is not None:
-            self.file.close()
+            with contextlib.suppress(OSError):  # the write that failed already raised the error to report
+                self.file.close()

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import dataclass
 
+from .config import TrainConfig
 from .distributed import DistInfo
 
 
@@ -29,27 +29,28 @@ class Schedule:
     pairs_per_step: int
 
 
-def make_schedule(args: argparse.Namespace, samples_per_rank: int, info: DistInfo, videos: int) -> Schedule:
-    micro = samples_per_rank // args.batch_size
-    steps_per_pass = micro // args.accum_iter
+def make_schedule(cfg: TrainConfig, samples_per_rank: int, info: DistInfo, videos: int) -> Schedule:
+    optim = cfg.optim
+    micro = samples_per_rank // optim.batch_size
+    steps_per_pass = micro // optim.accum_iter
     if steps_per_pass == 0:
         raise ValueError(
             f"{videos} usable videos over {info.world_size} process(es) give {micro} batches of "
-            f"--batch_size {args.batch_size} per pass, fewer than --accum_iter {args.accum_iter}: "
+            f"--batch_size {optim.batch_size} per pass, fewer than --accum_iter {optim.accum_iter}: "
             "lower --batch_size or --accum_iter, or add videos"
         )
-    eff_batch = args.batch_size * args.accum_iter * info.world_size
-    passes = max(1, round(args.epochs / args.repeated_sampling))
-    total = args.max_steps if args.max_steps else passes * steps_per_pass
-    if args.warmup_steps is not None:
-        warmup = args.warmup_steps
+    eff_batch = optim.batch_size * optim.accum_iter * info.world_size
+    passes = max(1, round(optim.epochs / cfg.data.repeated_sampling))
+    total = optim.max_steps if optim.max_steps is not None else passes * steps_per_pass
+    if optim.warmup_steps is not None:
+        warmup = optim.warmup_steps
     else:
-        warmup = round(total * min(1.0, args.warmup_epochs / max(args.epochs, 1e-9)))
+        warmup = round(total * min(1.0, optim.warmup_epochs / max(optim.epochs, 1e-9)))
     return Schedule(
-        base_lr=args.lr if args.lr is not None else args.blr * eff_batch / 256,
+        base_lr=optim.lr if optim.lr is not None else optim.blr * eff_batch / 256,
         total_steps=total,
         warmup_steps=warmup,
-        micro_per_pass=steps_per_pass * args.accum_iter,
+        micro_per_pass=steps_per_pass * optim.accum_iter,
         effective_batch=eff_batch,
-        pairs_per_step=eff_batch * args.repeated_sampling,
+        pairs_per_step=eff_batch * cfg.data.repeated_sampling,
     )

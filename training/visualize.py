@@ -14,11 +14,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from rsp_zoo.preprocess import denormalize_to_uint8
-from rsp_zoo.registry import IMAGENET_MEAN, IMAGENET_STD
-
 from .model import RSP
 from .objectives import patchify, unpatchify
+from .zoo import IMAGENET_MEAN, IMAGENET_STD, denormalize_to_uint8
 
 
 def _to_uint8(imgs: torch.Tensor) -> np.ndarray:

@@ -275,7 +275,7 @@ def test_every_ablation_trains_all_its_parameters(overrides):
 
 
 def test_config_rejects_bad_values_with_the_fix():
-    with pytest.raises(ValueError, match="latent must be one of"):
+    with pytest.raises(ValueError, match=r"--latent \(model\.latent\) must be one of"):
         tiny(latent="discrete")
     with pytest.raises(ValueError, match="multiple of patch_size"):
         tiny(img_size=30)

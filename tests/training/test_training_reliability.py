@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -130,3 +131,104 @@ def test_a_zero_byte_checkpoint_gives_a_reason(tmp_path):
         checkpoint.load_checkpoint(cut)
     reason = str(info.value).split("weights_only=True:")[1].split(". Is it")[0].strip()
     assert reason and "40 bytes" in str(info.value)
+
+
+def test_pruning_counts_only_checkpoints_that_load(tmp_path, caplog):
+    for step in (2, 4, 6):
+        checkpoint.save_checkpoint(checkpoint.checkpoint_path(tmp_path, step), {"model": {}, "step": step})
+    for step in (8, 10, 12):  # newer, but empty: writes cut off outside atomic_write
+        checkpoint.checkpoint_path(tmp_path, step).write_bytes(b"")
+    with caplog.at_level("WARNING"):
+        deleted = checkpoint.prune_checkpoints(tmp_path, 1)
+    assert [p.name for p in deleted] == ["checkpoint-00000002.pth", "checkpoint-00000004.pth"]
+    left = [p.name for p in checkpoint.list_checkpoints(tmp_path)]
+    assert left == ["checkpoint-00000006.pth", "checkpoint-00000008.pth", "checkpoint-00000010.pth",
+                    "checkpoint-00000012.pth"]  # fmt: skip
+    reported = [r.getMessage() for r in caplog.records if "not counting" in r.getMessage()]
+    assert len(reported) == 3 and all("is empty (0 bytes)" in m for m in reported)
+    assert checkpoint.newest_loadable(tmp_path)[0].name == "checkpoint-00000006.pth"
+
+
+def test_resume_auto_with_empty_newer_checkpoints_keeps_the_good_ones(small_clips, tmp_path):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--max_steps", "6", "--save_every", "2", "--keep_last", "0")) == 0
+    (out / "checkpoint-00000010.pth").write_bytes(b"")
+    assert cli(_flags(small_clips, out, "--max_steps", "7", "--save_every", "2", "--keep_last", "1",
+                      "--resume", "auto")) == 0  # fmt: skip
+    names = [p.name for p in checkpoint.list_checkpoints(out)]
+    assert names == ["checkpoint-00000007.pth", "checkpoint-00000010.pth"]
+    assert checkpoint.load_checkpoint(out / "checkpoint-00000007.pth")["step"] == 7
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--accum_iter", "0"], "--accum_iter (optim.accum_iter) must be >= 1, got 0"),
+        (["--log_every", "0"], "--log_every (run.log_every) must be >= 1, got 0"),
+        (["--prefetch_factor", "0", "--num_workers", "1"], "--prefetch_factor (data.prefetch_factor) must be >= 1"),
+        (["--min_crop_scale", "2"], "--min_crop_scale (data.min_crop_scale) must be <= 1.0, got 2.0"),
+        (["--lr", "inf"], "--lr (optim.lr) must be a finite number, got inf"),
+        (["--max_steps", "-1"], "--max_steps (optim.max_steps) must be >= 1, got -1"),
+        (["--output_dir", "FILE"], "is a file, not a folder"),
+    ],
+)
+def test_a_bad_flag_is_one_line_naming_it(extra, message, small_clips, tmp_path, capsys):
+    afile = tmp_path / "a_file"
+    afile.write_text("not a folder")
+    extra = [str(afile) if e == "FILE" else e for e in extra]
+    assert cli([*_flags(small_clips, tmp_path / "run"), *extra]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pretrain.py: error: ") and message in err[0], err
+    assert afile.read_text() == "not a folder"
+
+
+def test_an_index_file_that_is_not_an_index_is_rebuilt(small_clips, tmp_path):
+    index = tmp_path / "index.json"
+    index.write_text("[1, 2]")
+    out = tmp_path / "run"
+    assert cli([*_flags(small_clips, out, "--max_steps", "1"), "--index_file", str(index)]) == 0
+    assert len(json.loads(index.read_text())["videos"]) == 4
+
+
+def test_a_full_disk_while_logging_is_one_line(small_clips, tmp_path, monkeypatch, capsys):
+    import training.reporting as reporting
+
+    class FillsUp:
+        def __init__(self, path: Path, mode: str) -> None:
+            self.real, self.writes = open(path, mode), 0
+
+        def write(self, text: str) -> int:
+            self.writes += 1
+            if self.writes > 2:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return self.real.write(text)
+
+        def flush(self) -> None:
+            self.real.flush()
+
+        def close(self) -> None:
+            self.real.close()
+
+    monkeypatch.setattr(reporting, "open", FillsUp, raising=False)
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--max_steps", "4", "--save_every", "1")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0] and "log.jsonl" in err[0], err
+    assert "--resume auto" in err[0]
+    assert checkpoint.load_checkpoint(out / "checkpoint-00000001.pth")["step"] == 1
+
+
+def test_export_of_a_checkpoint_missing_a_block_is_one_line(small_clips, tmp_path):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--max_steps", "1")) == 0
+    path = out / "checkpoint-00000001.pth"
+    state = checkpoint.load_checkpoint(path)
+    state["model"] = {k: v for k, v in state["model"].items() if not k.startswith("blocks.1.")}
+    checkpoint.save_checkpoint(path, state)
+    result = subprocess.run([sys.executable, "-m", "training.export", str(path), "--name", "cut", "--out",
+                             str(tmp_path / "cut.safetensors")], capture_output=True, text=True, cwd=REPO,
+                            env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})  # fmt: skip
+    err = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(err) == 1, result.stderr[-2000:]
+    assert err[0].startswith("export.py: error: ") and "missing blocks.1." in err[0]
+    assert not (tmp_path / "cut.safetensors").exists()

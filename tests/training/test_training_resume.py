@@ -1,0 +1,122 @@
+"""Resuming checks the whole config: another run is refused by name, another batch or world size resumes exactly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from _training_helpers import TINY_FLAGS
+
+import training.data
+from training.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
+from training.data import ResumableDistributedSampler
+from training.pretrain import cli
+
+
+def _flags(clips: Path, out: Path, *extra: str) -> list[str]:
+    return [*TINY_FLAGS, "--data_path", str(clips), "--output_dir", str(out), "--lr", "1e-3", "--warmup_steps", "1",
+            "--log_every", "1", "--vis_every", "0", "--save_every", "1", "--keep_last", "0", *extra]  # fmt: skip
+
+
+@pytest.fixture
+def reads(monkeypatch) -> list[int]:
+    """The sampler indices the loader reads, in order (the loader runs in this process: --num_workers 0)."""
+    seen: list[int] = []
+    real = training.data.FramePairDataset.__getitem__
+
+    def spy(self, index: int):
+        seen.append(int(index))
+        return real(self, index)
+
+    monkeypatch.setattr(training.data.FramePairDataset, "__getitem__", spy)
+    return seen
+
+
+def test_a_resume_with_another_batch_size_goes_on_from_the_samples_consumed(small_clips, tmp_path, reads):
+    # The four clips make a pass of 4 samples: 2 steps of batch 2, or 4 of batch 1.
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    assert cli(_flags(small_clips, ref, "--batch_size", "2", "--max_steps", "2")) == 0
+    one_pass = reads[:]
+    assert sorted(i % 4 for i in one_pass) == [0, 1, 2, 3]
+    reads.clear()
+    assert cli(_flags(small_clips, cut, "--batch_size", "2", "--max_steps", "1")) == 0
+    assert reads[:2] == one_pass[:2]  # (the loader then fetched the next batch before the loop stopped)
+    reads.clear()
+    # Batch 1 from the step-1 checkpoint: the pass's two remaining samples, then the next pass.
+    assert cli(_flags(small_clips, cut, "--batch_size", "1", "--max_steps", "3", "--resume", "auto")) == 0
+    assert reads == one_pass[2:]
+    state = load_checkpoint(checkpoint_path(cut, 3))
+    assert (state["epoch"], state["samples_in_pass"]) == (1, 0)
+    assert state["config"]["optim"]["batch_size"] == 1
+
+
+def test_a_batch_size_that_does_not_divide_the_position_is_refused(small_clips, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "1")) == 0
+    capsys.readouterr()
+    assert cli(_flags(small_clips, out, "--batch_size", "3", "--max_steps", "2", "--resume", "auto")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stopped 2 samples into pass 0" in err[0] and "--batch_size 3" in err[0], err
+
+
+def test_the_position_is_right_under_another_world_size():
+    from training.errors import TrainingError
+    from training.loop import resume_batch
+
+    # One process of batch 4 consumed 4 samples; two processes of batch 1 go on from sample 4 of the same order.
+    dataset = list(range(12))
+    alone = ResumableDistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=5)
+    order = list(alone)
+    micro = resume_batch(Path("c.pth"), samples=4, epoch=0, batch_size=1, accum_iter=1, world_size=2)
+    assert micro == 2
+    rest = []
+    for rank in range(2):
+        sampler = ResumableDistributedSampler(dataset, num_replicas=2, rank=rank, shuffle=True, seed=5)
+        sampler.skip = micro * 1  # what the loop sets: micro-batches x batch size
+        rest.append(list(sampler))
+    assert sorted(rest[0] + rest[1]) == sorted(order[4:])
+    assert [rest[r][j] for j in range(4) for r in range(2)] == order[4:]  # dealt in turn, as before
+    with pytest.raises(TrainingError, match=r"stopped 4 samples into pass 0, .* --batch_size 3 x --accum_iter 1 x 2"):
+        resume_batch(Path("c.pth"), samples=4, epoch=0, batch_size=3, accum_iter=1, world_size=2)
+    with pytest.raises(TrainingError, match="--accum_iter 2"):  # one micro-batch of 2: half a step of 2 x 2
+        resume_batch(Path("c.pth"), samples=2, epoch=0, batch_size=2, accum_iter=2, world_size=1)
+
+
+def test_a_resume_of_another_run_names_every_differing_setting(small_clips, tmp_path, capsys, caplog):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "1")) == 0
+    capsys.readouterr()
+    other = ["--seed", "3", "--min_distance", "2", "--decoder_depth", "2"]
+    assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "2", "--resume", "auto", *other)) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint-00000001.pth was trained with" in err[0], err
+    for item in ("--seed 0 (flags: 3)", "--min_distance 4 (flags: 2)", "--decoder_depth 1 (flags: 2)"):
+        assert item in err[0]
+    # What steers the optimiser may change, with a warning naming it.
+    with caplog.at_level("WARNING"):
+        assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "2", "--resume", "auto",
+                          "--clip_grad", "1.0")) == 0  # fmt: skip
+    assert any("--clip_grad None (flags: 1.0)" in r.getMessage() for r in caplog.records)
+
+
+def test_an_older_checkpoint_with_the_flags_as_a_dict_resumes(small_clips, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "1")) == 0
+    path = checkpoint_path(out, 1)
+    state = load_checkpoint(path)
+    # What the trainer wrote before TrainConfig: vars(args), micro-batches of its own batch size, no sample count.
+    flat = {k: v for section in state.pop("config").values() for k, v in section.items()}
+    state["args"] = {**flat, "world_size": 1, "local_rank": -1, "dist_url": "env://", "ratio": "1.0"}
+    del state["samples_in_pass"]
+    save_checkpoint(path, state)
+    assert cli(_flags(small_clips, out, "--batch_size", "1", "--max_steps", "3", "--resume", str(path))) == 0
+    assert load_checkpoint(checkpoint_path(out, 3))["epoch"] == 1  # samples 2 and 3 of the pass, then pass 1
+    # One that records no config at all is refused in one line.
+    del state["args"], state["model_config"]
+    save_checkpoint(path, state)
+    capsys.readouterr()
+    assert cli(_flags(small_clips, out, "--batch_size", "2", "--max_steps", "3", "--resume", str(path))) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "records no training config" in err[0], err
+    assert torch.load(path, weights_only=True)["step"] == 1  # refused, untouched

@@ -1,0 +1,63 @@
+"""The part of ``rsp_zoo`` the trainer uses, declared in one place.
+
+The trainer's modules import ``rsp_zoo`` only through this module (``tests/test_structure.py``
+enforces it), so what training depends on is this list: errors, file writes, the video reader,
+preprocessing, the encoder factory and its position table, precision, and what export needs to
+put an encoder into the zoo. ``rsp_zoo`` itself never imports ``training``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import rsp_zoo
+from rsp_zoo.convert import encoder_state_dict
+from rsp_zoo.errors import CheckpointError, RspZooError
+from rsp_zoo.factory import create_encoder
+from rsp_zoo.fileio import atomic_write
+from rsp_zoo.hub import safetensors_bytes, sha256_file
+from rsp_zoo.memory import reuse_freed_memory
+from rsp_zoo.pos_embed import sincos_2d
+from rsp_zoo.preprocess import denormalize_to_uint8, normalize
+from rsp_zoo.registry import (
+    DEFAULT_PREPROCESSING,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    add_user_model,
+    validate_entry,
+    validate_manifest,
+)
+from rsp_zoo.runtime import TRAINING_PRECISIONS, autocast, training_precision
+from rsp_zoo.verify import golden_stats
+from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
+
+# Where the installed package lies (export records a file inside it by its package-relative path).
+PACKAGE_DIR = Path(rsp_zoo.__file__).resolve().parent
+
+__all__ = [
+    "DEFAULT_PREPROCESSING",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "PACKAGE_DIR",
+    "TRAINING_PRECISIONS",
+    "VIDEO_SUFFIXES",
+    "CheckpointError",
+    "RspZooError",
+    "add_user_model",
+    "atomic_write",
+    "autocast",
+    "create_encoder",
+    "denormalize_to_uint8",
+    "encoder_state_dict",
+    "golden_stats",
+    "normalize",
+    "probe",
+    "read_frames",
+    "reuse_freed_memory",
+    "safetensors_bytes",
+    "sha256_file",
+    "sincos_2d",
+    "training_precision",
+    "validate_entry",
+    "validate_manifest",
+]
