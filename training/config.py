@@ -411,11 +411,6 @@ def config_fields() -> list[tuple[str, Field]]:
     return [(name, f) for name, section in SECTIONS.items() for f in fields(section)]
 
 
-def flag_of(name: str) -> str:
-    """The command-line flag of a config field, of any section (``arch`` -> ``--model``)."""
-    return next(flags_of(f)[0] for _, f in config_fields() if f.name == name)
-
-
 def resume_differences(saved: TrainConfig, cfg: TrainConfig) -> dict[str, list[str]]:
     """The fields that differ between a checkpoint's config and this run's, by what a resume does with them.
 

@@ -9,7 +9,7 @@ defaults; ``--norm_pix_loss`` is off unless given, as in their parser)::
 
 and a short CPU run (README.md, Training, says how long it takes)::
 
-    python training/preresize.py clips clips128 --short_side 128
+    python -m training.preresize clips clips128 --short_side 128
     python training/pretrain.py --model rsp_vit_tiny_patch16 --data_path clips128 --input_size 112 \\
         --batch_size 4 --lr 5e-4 --max_steps 200 --norm_pix_loss --device cpu --output_dir out/tiny
 
