@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import torch
-from _training_helpers import TINY_FLAGS
+from _training_helpers import REPO, TINY_FLAGS
 
 import training.data
 from training.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
@@ -120,3 +123,20 @@ def test_an_older_checkpoint_with_the_flags_as_a_dict_resumes(small_clips, tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "records no training config" in err[0], err
     assert torch.load(path, weights_only=True)["step"] == 1  # refused, untouched
+
+
+@pytest.mark.slow
+def test_a_resume_on_two_processes_goes_on_from_one_process_position(small_clips, tmp_path):
+    out = tmp_path / "run"
+    # One process, batch 1: two steps consume samples 0 and 1 of the 4-sample pass.
+    assert cli(_flags(small_clips, out, "--batch_size", "1", "--max_steps", "2")) == 0
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(REPO / "training" / "pretrain.py"),
+           *_flags(small_clips, out, "--batch_size", "1", "--max_steps", "3", "--resume", "auto")]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    # Step 3 on two processes reads samples 2 and 3: the pass ends there.
+    state = load_checkpoint(checkpoint_path(out, 3))
+    assert (state["world_size"], state["epoch"], state["batch_in_epoch"]) == (2, 1, 0)
+    assert state["samples_in_pass"] == 0
