@@ -56,9 +56,11 @@ def add_flag(group: argparse._ArgumentGroup, section: str, f: Field, default: An
     ``--config`` file can fill what the command line leaves out."""
     meta, names, dest = f.metadata, flags_of(f), f"{section}.{f.name}"
     shown = "the architecture's" if section == "model" and f.name in ARCH_FIELDS else default
-    help_text = meta["help"] if default is None else f"{meta['help']} (default: {shown})"
+    help_text = meta["help"] if default in (None, "") else f"{meta['help']} (default: {shown})"
     if meta["kind"] is bool:
-        group.add_argument(*names, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        # A flag already spelled as a negation (--no_progress) only switches on: no --no-no_progress.
+        action = "store_true" if names[0].startswith("--no_") else argparse.BooleanOptionalAction
+        group.add_argument(*names, dest=dest, action=action, default=None, help=help_text)
         for negative in meta["negative"]:  # the authors' bare spelling, e.g. --no_pin_mem
             group.add_argument(negative, dest=dest, action="store_false", default=None, help=argparse.SUPPRESS)
         return
