@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -88,9 +90,11 @@ def test_a_run_records_the_precision_auto_resolved_to(small_clips, tmp_path, mon
     # The checkpoint's config is the run's: resolved, and read back whole.
     argv = [*flags, "--data_path", str(small_clips), "--output_dir", str(out), "--batch_size", "2",
             "--max_steps", "1", "--vis_every", "0"]  # fmt: skip
-    assert TrainConfig.from_dict(state["config"]) == config_of(argv).replace(
-        "data", data_path=str(small_clips.resolve())
-    )
+    saved = TrainConfig.from_dict(state["config"])
+    assert saved == config_of(argv).replace("data", data_path=str(small_clips.resolve()))
+    # ... and a --config file of it gives it back.
+    (tmp_path / "saved.json").write_text(json.dumps(state["config"]))
+    assert config_of(["--config", str(tmp_path / "saved.json")]) == saved
 
 
 ARGV = ["--data_path", "clips", "--model", "rsp_vit_tiny_patch16", "--depth", "2", "--batch_size", "8",
