@@ -54,7 +54,7 @@ def make_demo_sequence(source: str, out: Path, clip: str, frames: int, size: tup
 
 
 def propagate_sequence(
-    model,  # noqa: ANN001
+    model,
     root: Path,
     name: str,
     size: tuple[int, int] | None = None,

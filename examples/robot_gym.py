@@ -38,7 +38,7 @@ def policy_input(obs: dict) -> np.ndarray:
     return np.concatenate([obs["pixels"].ravel(), obs["state"][:4]]).astype(np.float32)
 
 
-def rollout(env: gym.Env, act, seed: int) -> tuple[list[np.ndarray], list[np.ndarray], bool]:  # noqa: ANN001
+def rollout(env: gym.Env, act, seed: int) -> tuple[list[np.ndarray], list[np.ndarray], bool]:
     """One episode; ``act(obs) -> action``. Returns the policy inputs, the actions and whether it succeeded."""
     obs, _ = env.reset(seed=seed)
     inputs, actions, done, success = [], [], False, False

@@ -113,7 +113,7 @@ class Encoder:
         cls, tokens = session.run(["cls", "patch_tokens"], {"images": images.float().cpu().numpy()})
         return torch.from_numpy(cls), torch.from_numpy(tokens).reshape(tokens.shape[0], *grid, tokens.shape[-1])
 
-    def _session(self, size: tuple[int, int]):  # noqa: ANN202 (an onnxruntime.InferenceSession)
+    def _session(self, size: tuple[int, int]):  # an onnxruntime.InferenceSession
         """The verified graph for ``size``: exported (and quantised) on first use."""
         if size in self._sessions:
             return self._sessions[size]

@@ -33,7 +33,7 @@ INDEX_COLUMNS = ("index", "episode_index", "frame_index")
 _READ_CHUNK = 64  # frames decoded per seek when an episode is read in order
 
 
-def _pyarrow_parquet():  # noqa: ANN202 - pyarrow.parquet, an optional dependency
+def _pyarrow_parquet():  # pyarrow.parquet, an optional dependency
     try:
         import pyarrow.parquet as pq
     except ModuleNotFoundError:

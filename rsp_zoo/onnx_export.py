@@ -147,7 +147,7 @@ def fixed_size_copy(model: VisionTransformer, img_size: tuple[int, int]) -> Visi
     return fixed
 
 
-def _aa_bicubic_symbolic(g, x, output_size, align_corners, scales_h=None, scales_w=None):  # noqa: ANN001, ANN202
+def _aa_bicubic_symbolic(g, x, output_size, align_corners, scales_h=None, scales_w=None):
     """aten::_upsample_bicubic2d_aa -> ONNX Resize(cubic, a=-0.5, antialias, exclude_outside).
 
     PyTorch's anti-aliased bicubic is the PIL filter: cubic coefficient -0.5, weights renormalised

@@ -43,7 +43,7 @@ class VideoInfo:
     height: int
 
 
-def _import_av():  # noqa: ANN202 - PyAV is optional for the zoo, required for video input
+def _import_av():  # PyAV is optional for the zoo, required for video input
     try:
         import av
     except ImportError as err:  # pragma: no cover - depends on the environment
@@ -51,7 +51,7 @@ def _import_av():  # noqa: ANN202 - PyAV is optional for the zoo, required for v
     return av
 
 
-def _open(path: str | Path):  # noqa: ANN202
+def _open(path: str | Path):
     av = _import_av()
     try:
         container = av.open(str(path))
@@ -63,14 +63,14 @@ def _open(path: str | Path):  # noqa: ANN202
     return container
 
 
-def _stream_fps(stream) -> Fraction:  # noqa: ANN001
+def _stream_fps(stream) -> Fraction:
     rate = stream.average_rate or stream.guessed_rate or stream.base_rate
     if not rate:
         raise ValueError("the video stream reports no frame rate")
     return Fraction(rate)
 
 
-def _frame_index(frame, stream, fps: Fraction) -> int:  # noqa: ANN001
+def _frame_index(frame, stream, fps: Fraction) -> int:
     """The frame's index, from its timestamp (robust to seeking, unlike counting decoded frames)."""
     start = stream.start_time or 0
     if frame.pts is None or stream.time_base is None:
@@ -78,7 +78,7 @@ def _frame_index(frame, stream, fps: Fraction) -> int:  # noqa: ANN001
     return int(round(float((frame.pts - start) * stream.time_base * fps)))
 
 
-def _header_seconds(container, stream) -> float | None:  # noqa: ANN001
+def _header_seconds(container, stream) -> float | None:
     """The video stream's duration in seconds as the file's header records it; None when it records none.
 
     Matroska keeps it in the per-track ``DURATION`` tag (the segment's duration also counts audio,

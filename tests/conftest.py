@@ -13,7 +13,7 @@ from rsp_zoo.video import sample_clips
 _real_connect = socket.socket.connect
 
 
-def _loopback_only(self: socket.socket, address, *args, **kwargs):  # noqa: ANN001
+def _loopback_only(self: socket.socket, address, *args, **kwargs):
     if isinstance(address, tuple):
         host = address[0]
         try:

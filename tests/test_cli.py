@@ -111,7 +111,7 @@ def test_unreadable_inputs_are_user_errors(tmp_path, capsys):
 
 def test_every_command_has_help(capsys):
     parser = build_parser()
-    commands = parser._subparsers._group_actions[0].choices  # noqa: SLF001 - the registered subcommands
+    commands = parser._subparsers._group_actions[0].choices  # the registered subcommands
     assert {"list", "info", "download", "import", "verify", "embed", "export"} <= set(commands)
     for command in commands:
         with pytest.raises(SystemExit) as exit_info:
@@ -174,10 +174,10 @@ def test_heavy_subcommands_are_listed_without_being_built(capsys):
     out = capsys.readouterr().out
     for command in ("embed", "export", "eval", "data"):
         assert f"    {command} " in out, out
-    full = build_parser()._subparsers._group_actions[0].choices  # noqa: SLF001
-    light = build_parser("list")._subparsers._group_actions[0].choices  # noqa: SLF001
+    full = build_parser()._subparsers._group_actions[0].choices
+    light = build_parser("list")._subparsers._group_actions[0].choices
     assert set(full) == set(light)
-    assert light["embed"]._actions == [] and len(full["embed"]._actions) > 5  # noqa: SLF001
+    assert light["embed"]._actions == [] and len(full["embed"]._actions) > 5
 
 
 @pytest.mark.parametrize(

@@ -19,7 +19,7 @@ def test_bytes_text_and_writer_content(tmp_path):
 def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
     target = atomic_write(tmp_path / "f.json", "old")
 
-    def half_then_fail(handle):  # noqa: ANN001
+    def half_then_fail(handle):
         handle.write(b"half of the new")
         raise OSError("disk full")
 

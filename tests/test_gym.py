@@ -27,19 +27,19 @@ class PixelEnv(gymnasium.Env):
         self.frames: list[np.ndarray] = []  # every frame observed, in order
         self.states: list[np.ndarray] = []
 
-    def _observation(self):  # noqa: ANN202
+    def _observation(self):
         frame = self.np_random.integers(0, 256, (40, 48, 3), dtype=np.uint8)
         state = self.np_random.uniform(-1, 1, 4).astype(np.float32)
         self.frames.append(frame)
         self.states.append(state)
         return {"state": state, "pixels": frame} if self.as_dict else frame
 
-    def reset(self, *, seed=None, options=None):  # noqa: ANN001, ANN201
+    def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self.t = 0
         return self._observation(), {}
 
-    def step(self, action):  # noqa: ANN001, ANN201
+    def step(self, action):
         self.t += 1
         return self._observation(), 0.0, self.t >= self.length, False, {}
 
@@ -59,10 +59,10 @@ def reference_cls(model, frames: list[np.ndarray]) -> np.ndarray:
 class CountingEncoder:
     """Stands in for the wrapper's encoder: counts the calls and the batch sizes."""
 
-    def __init__(self, encoder) -> None:  # noqa: ANN001
+    def __init__(self, encoder) -> None:
         self.encoder, self.batches = encoder, []
 
-    def __call__(self, images):  # noqa: ANN001, ANN204
+    def __call__(self, images):
         self.batches.append(len(images))
         return self.encoder(images)
 

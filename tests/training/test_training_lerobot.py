@@ -40,7 +40,7 @@ def test_no_pair_spans_two_episodes(monkeypatch):
     reads: list[tuple[dict, list[int], np.ndarray]] = []
     real_read = training.data.read_frames
 
-    def recording_read(path, indices):  # noqa: ANN001, ANN202
+    def recording_read(path, indices):
         frames = real_read(path, indices)
         reads.append((path, list(indices), frames))
         return frames
