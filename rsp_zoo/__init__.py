@@ -7,18 +7,16 @@ The public names are loaded on first use (PEP 562), so ``import rsp_zoo`` and th
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import TYPE_CHECKING, Any
 
 from .version import __version__
 
 if TYPE_CHECKING:
-    from . import hub
+    from . import weights
     from .errors import CheckpointError, ChecksumError, DatasetError, RspZooError, WeightsUnavailableError
     from .factory import load
     from .features import Features, extract_features
-    from .preprocess import Preprocess, preprocess
+    from .preprocessing import Preprocess, preprocess
     from .registry import list_models, model_info, resolve_name
 
 DEFAULT_MODEL = "vit_t16_metaworld"
@@ -26,11 +24,11 @@ DEFAULT_MODEL = "vit_t16_metaworld"
 # public name -> the submodule that defines it ("" for a submodule itself; the ones that were
 # imported eagerly before stay reachable as attributes after a bare `import rsp_zoo`)
 _LAZY = {
-    "hub": "",
     "errors": "",
     "factory": "",
     "features": "",
     "registry": "",
+    "weights": "",
     "CheckpointError": "errors",
     "ChecksumError": "errors",
     "DatasetError": "errors",
@@ -39,8 +37,8 @@ _LAZY = {
     "load": "factory",
     "Features": "features",
     "extract_features": "features",
-    "Preprocess": "preprocess",
-    "preprocess": "preprocess",
+    "Preprocess": "preprocessing",
+    "preprocess": "preprocessing",
     "list_models": "registry",
     "model_info": "registry",
     "resolve_name": "registry",
@@ -57,12 +55,12 @@ __all__ = [
     "WeightsUnavailableError",
     "__version__",
     "extract_features",
-    "hub",
     "list_models",
     "load",
     "model_info",
     "preprocess",
     "resolve_name",
+    "weights",
 ]
 
 
@@ -79,16 +77,3 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
-
-
-class _Package(types.ModuleType):
-    """The package module. Importing a submodule binds it as a package attribute; the function
-    ``preprocess`` shares its module's name, and ``rsp_zoo.preprocess`` must stay the function."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name == "preprocess" and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

@@ -99,11 +99,11 @@ def _param_count(entry: dict[str, Any]) -> int:
 
 def _cache_state(name: str) -> tuple[str | None, str]:
     """(local path or None, state) without touching the network; a corrupt copy reads as 'corrupt'."""
-    from . import hub
+    from . import weights
     from .errors import ChecksumError
 
     try:
-        path = hub.cached_path(name)
+        path = weights.cached_path(name)
     except ChecksumError as err:
         return None, f"corrupt ({err})"
     return (str(path), "cached") if path is not None else (None, "not cached")
@@ -145,9 +145,9 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print a model's manifest entry, its cache path, state and sha256, and its release (pinned, imported)."""
-    from .hub import sha256_file
     from .registry import model_info
     from .release_download import release_status
+    from .weights import sha256_file
 
     entry = model_info(args.name)
     path, state = _cache_state(entry["name"])
@@ -168,10 +168,10 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_download(args: argparse.Namespace) -> int:
     """Fetch and verify a model's weights: the Hub copy, or the authors' release file, imported safely."""
-    from . import hub
+    from . import weights
 
     # stdout is the path alone (scripts read it); the release importer's notes go to stderr.
-    print(hub.download(args.name, progress=not args.no_progress))
+    print(weights.download(args.name, progress=not args.no_progress))
     return 0
 
 
@@ -192,7 +192,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Convert the authors' release checkpoint (or an encoder .safetensors) into the zoo cache."""
-    from .hub import import_release
+    from .weights import import_release
 
     print(import_release(args.name, args.file))
     return 0

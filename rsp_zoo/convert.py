@@ -8,7 +8,7 @@ here, ``argparse.Namespace``). Safetensors files have their header checked here 
 library parses them, so every broken file gives one clear sentence. The encoder keys already
 follow timm's names; the pre-training-only keys are dropped by an explicit list.
 
-Nothing here builds a model or writes a file: ``factory`` builds, ``hub`` stores.
+Nothing here builds a model or writes a file: ``factory`` builds, ``weights`` stores.
 """
 
 from __future__ import annotations

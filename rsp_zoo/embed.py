@@ -251,7 +251,7 @@ def embed_frames(
     """
     from tqdm.auto import tqdm
 
-    from .preprocess import preprocess as make_preprocess
+    from .preprocessing import preprocess as make_preprocess
 
     _check_batching(output, batch_size)
     backend, precision = resolve_engine(backend, precision, next(model.parameters()).device, total)

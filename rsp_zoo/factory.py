@@ -1,6 +1,6 @@
 """``load()``: a registry entry (or a local file, or a Hub repo) becomes a timm VisionTransformer.
 
-``create_encoder`` is the one builder (``training/`` uses it too). The weights come from ``hub.py``
+``create_encoder`` is the one builder (``training/`` uses it too). The weights come from ``weights.py``
 (verified) or from a file the caller names, and are loaded here, strictly, from that file: timm
 is asked for the architecture only (``pretrained=False``), and a file may set architecture kwargs
 only (``convert.ARCHITECTURE_KWARGS``), so it cannot point timm at other weights. The entry's
@@ -22,7 +22,7 @@ import timm
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import convert, hub
+from . import convert, weights
 from .errors import CheckpointError
 from .pos_embed import sincos_2d
 from .registry import DEFAULT_PREPROCESSING, model_info
@@ -216,7 +216,7 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
 
 
 def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
-    weights, config = hub.resolve_hf_repo(spec)
+    path, config = weights.resolve_hf_repo(spec)
     hub_cfg = config.get("pretrained_cfg", {})
     model_args = config.get("model_args", {})
     if not isinstance(model_args, dict) or not isinstance(hub_cfg, dict):
@@ -234,7 +234,7 @@ def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> V
         raise ValueError(f"{spec}: config.json names no architecture")
     if not pretrained:
         return create_encoder(entry, **timm_kwargs)
-    return _with_weights(entry, convert.read_safetensors(weights), f"{spec} weights", timm_kwargs, file=weights)
+    return _with_weights(entry, convert.read_safetensors(path), f"{spec} weights", timm_kwargs, file=path)
 
 
 def _is_path(name_or_path: str | os.PathLike[str]) -> bool:
@@ -270,11 +270,11 @@ def load(
     Raises:
         ValueError: unknown model name (with close matches) or unsupported file.
         FileNotFoundError: a named file does not exist.
-        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.hub`` and ``rsp_zoo.convert``
+        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.weights`` and ``rsp_zoo.convert``
             (a weights file that sets non-architecture kwargs, holds NaN/Inf, or does not fit, is refused).
     """
-    if isinstance(name_or_path, str) and name_or_path.startswith(hub.HF_PREFIX):
-        registered = hub.registry_name_for_hf(name_or_path)
+    if isinstance(name_or_path, str) and name_or_path.startswith(weights.HF_PREFIX):
+        registered = weights.registry_name_for_hf(name_or_path)
         if registered is None:
             model = _load_hf_repo(name_or_path, pretrained, timm_kwargs)
             return model.to(device or "cpu").eval()
@@ -284,7 +284,7 @@ def load(
     else:
         entry = model_info(str(name_or_path))
         if pretrained:
-            path = hub.resolve_weights(entry)
+            path = weights.resolve_weights(entry)
             model = _with_weights(entry, convert.read_safetensors(path), str(path), timm_kwargs, file=path)
         else:
             model = create_encoder(entry, **timm_kwargs)

@@ -32,7 +32,7 @@ from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from .errors import RspZooError
-from .preprocess import denormalize_to_uint8, normalize
+from .preprocessing import denormalize_to_uint8, normalize
 
 OUTPUT_NAMES = ("cls", "patch_tokens")
 DEFAULT_OPSET = 18

@@ -23,7 +23,7 @@ from timm.models.vision_transformer import VisionTransformer
 
 from . import runtime
 from .onnx_export import ExportableEncoder, default_real_frames, fixed_size_copy, frames_to_input
-from .preprocess import denormalize_to_uint8
+from .preprocessing import denormalize_to_uint8
 
 # Lowest cosine to eager fp32 the int8 graph may reach on real frames. Dynamic int8 ViTs reach
 # 0.997-0.9995 ([CLS]) on the sample clips; a graph under these has lost more than rounding.

@@ -17,11 +17,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from . import hub
 from .factory import load
 from .fileio import atomic_write
 from .registry import model_info
 from .version import __version__
+from .weights import resolve_weights, sha256_file
 
 FILES = ("config.json", "model.safetensors", "README.md")
 _PAPER_URL = "https://sites.google.com/view/2024rsp"
@@ -118,7 +118,7 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
     from timm.models._hub import save_config_for_hf
 
     entry = model_info(name)
-    weights = hub.resolve_weights(entry)
+    weights_file = resolve_weights(entry)
     model = load(entry["name"])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,8 +129,8 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
     # The top-level num_classes (0) already gives timm the headless model; rsp_zoo.load refuses it in model_args.
     config.get("model_args", {}).pop("num_classes", None)
     atomic_write(out / "config.json", json.dumps(config, indent=2) + "\n")
-    atomic_write(out / "model.safetensors", lambda handle: _copy(weights, handle))
-    sha = hub.sha256_file(out / "model.safetensors", use_memo=False)
+    atomic_write(out / "model.safetensors", lambda handle: _copy(weights_file, handle))
+    sha = sha256_file(out / "model.safetensors", use_memo=False)
     atomic_write(out / "README.md", model_card(entry, sha, (out / "model.safetensors").stat().st_size, repo_id))
     return out
 

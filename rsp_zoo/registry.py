@@ -2,7 +2,7 @@
 
 The manifest is data (as open_clip's pretrained table is): one entry per model naming its timm
 architecture, preprocessing, weight source, sha256, licence and the paper's numbers. Nothing
-here touches the network or the weights; ``hub.py`` resolves weights. A user's own models live in
+here touches the network or the weights; ``weights.py`` resolves weights. A user's own models live in
 ``cache_dir()/user_manifest.json`` (same schema, ``source.local_file``; written by :func:`add_user_model`),
 read after the package manifest, which they may not shadow.
 

@@ -34,7 +34,7 @@ from typing import Any
 
 from .errors import ChecksumError, RspZooError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
-from .hfhub import OFFLINE_ENV, downloads_off
+from .hf_hub import OFFLINE_ENV, downloads_off
 from .registry import cache_dir
 
 DRIVE_ENDPOINT_ENV = "RSP_ZOO_DRIVE_ENDPOINT"  # where Drive links are fetched from (a loopback server in tests)
@@ -293,7 +293,7 @@ def fetch_release(
 
     Args:
         entry: the model's manifest entry (``model_info(name)``) with a ``source.release_url``.
-        importer: the safe import into the cache (``hub.import_release``).
+        importer: the safe import into the cache (``weights.import_release``).
         cached: the verified cached copy or None (asked again once this process holds the lock).
         progress: a progress bar on stderr (shown only on a terminal).
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import hub
+from . import weights
 from .errors import RspZooError
 from .registry import model_info
 
@@ -35,7 +35,7 @@ def golden_image() -> np.ndarray:
 
 def golden_stats(model: torch.nn.Module) -> dict[str, Any]:
     """The manifest's ``golden`` record for a model: [CLS] statistics of :func:`golden_image`."""
-    from .preprocess import preprocess
+    from .preprocessing import preprocess
 
     batch = preprocess(model)(golden_image())
     param = next(model.parameters())
@@ -87,7 +87,7 @@ def _hash_check(entry: dict[str, Any], path: Path, actual: str) -> tuple[bool, s
     """(passed, what was compared with what): the manifest's sha256, the import record's, or only the file name."""
     if entry["sha256"]:
         return actual == entry["sha256"], f"{actual} (manifest: {entry['sha256']})"
-    record = hub.import_record(path)
+    record = weights.import_record(path)
     if record is None:
         detail = f"{actual}; no import record: only the file's own hash (its name) was checked, not where it came from"
         return actual == path.stem, detail
@@ -110,15 +110,15 @@ def verify(name: str) -> VerifyReport:
     entry = model_info(name)
     report = VerifyReport(name=entry["name"], ok=False)
     try:
-        path = hub.cached_path(entry["name"])
+        path = weights.cached_path(entry["name"])
     except RspZooError as err:  # a bad copy was found (and removed)
         report.checks.append(("weights", False, str(err)))
         return report
     if path is None:
-        report.checks.append(("weights", False, f"not available locally: {hub.how_to_get(entry)}"))
+        report.checks.append(("weights", False, f"not available locally: {weights.how_to_get(entry)}"))
         return report
     report.path = path
-    actual = hub.sha256_file(path, use_memo=False)  # re-read the bytes now, not a remembered hash
+    actual = weights.sha256_file(path, use_memo=False)  # re-read the bytes now, not a remembered hash
     passed, detail = _hash_check(entry, path, actual)
     report.checks.append(("sha256", passed, detail))
     if not passed:

@@ -1,4 +1,4 @@
-"""convert.py + hub.import_release: the authors' .pth checkpoints are imported safely and exactly."""
+"""convert.py + weights.import_release: the authors' .pth checkpoints are imported safely and exactly."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from _core_helpers import TINY_KWARGS, tiny_entry, tiny_state_dict, write_manife
 
 import rsp_zoo
 from rsp_zoo import convert as release
-from rsp_zoo import hub
+from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError, ChecksumError
 
 
@@ -56,8 +56,9 @@ def _direct_model(state_dict):
 def test_import_gives_the_same_features_as_the_weights_loaded_directly(tiny, tmp_path):
     pth = tmp_path / "rsp.pth"
     torch.save(authors_checkpoint(tiny), pth)
-    path = hub.import_release("tiny", pth)
-    assert path.parent == hub.cache_dir() / "weights" / "tiny" and path.name == f"{hub.sha256_file(path)}.safetensors"
+    path = weights.import_release("tiny", pth)
+    assert path.parent == weights.cache_dir() / "weights" / "tiny"
+    assert path.name == f"{weights.sha256_file(path)}.safetensors"
     images = torch.randn(2, 3, 32, 32)
     with torch.inference_mode():
         expected = _direct_model(tiny).forward_features(images)
@@ -71,7 +72,7 @@ def test_import_gives_the_same_features_as_the_weights_loaded_directly(tiny, tmp
     assert (imported - expected).abs().max() <= 1e-6
     assert (from_pth - expected).abs().max() <= 1e-6
     # Importing the same release again writes the same bytes (the file is content-addressed).
-    assert hub.import_release("tiny", pth) == path
+    assert weights.import_release("tiny", pth) == path
 
 
 def test_architecture_is_read_from_args_or_from_tensor_shapes(tiny, tmp_path):
@@ -98,7 +99,7 @@ def test_a_pickle_that_would_run_code_is_refused_without_running_it(tiny, tmp_pa
     pth = tmp_path / "evil.pth"
     torch.save(checkpoint, pth)
     with pytest.raises(CheckpointError, match="system") as err:
-        hub.import_release("tiny", pth)
+        weights.import_release("tiny", pth)
     assert "could run code" in str(err.value)
     with pytest.raises(CheckpointError):
         rsp_zoo.load(pth)
@@ -113,9 +114,9 @@ def test_missing_encoder_keys_are_refused_by_name(tiny, tmp_path, dropped):
     pth = tmp_path / "partial.pth"
     torch.save(checkpoint, pth)
     with pytest.raises(CheckpointError) as err:
-        hub.import_release("tiny", pth)
+        weights.import_release("tiny", pth)
     assert all(key in str(err.value) for key in dropped)
-    assert hub.cached_path("tiny") is None
+    assert weights.cached_path("tiny") is None
 
 
 def test_unexpected_keys_and_the_wrong_architecture_are_refused(tiny, tmp_path):
@@ -123,20 +124,20 @@ def test_unexpected_keys_and_the_wrong_architecture_are_refused(tiny, tmp_path):
     checkpoint["model"]["head.weight"] = torch.zeros(10, 192)
     torch.save(checkpoint, tmp_path / "extra.pth")
     with pytest.raises(CheckpointError, match="head.weight"):
-        hub.import_release("tiny", tmp_path / "extra.pth")
+        weights.import_release("tiny", tmp_path / "extra.pth")
     torch.save(authors_checkpoint(tiny, args_model="rsp_vit_small_patch16"), tmp_path / "small.pth")
     with pytest.raises(CheckpointError, match="vit_small_patch16_224"):
-        hub.import_release("tiny", tmp_path / "small.pth")
+        weights.import_release("tiny", tmp_path / "small.pth")
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not a readable"):
-        hub.import_release("tiny", tmp_path / "junk.pth")
+        weights.import_release("tiny", tmp_path / "junk.pth")
     with pytest.raises(FileNotFoundError):
-        hub.import_release("tiny", tmp_path / "absent.pth")
+        weights.import_release("tiny", tmp_path / "absent.pth")
 
 
 def test_import_of_other_weights_than_the_manifest_records_is_refused(tiny, tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(sha256="0" * 64, size_bytes=123))
     torch.save(authors_checkpoint(tiny), tmp_path / "rsp.pth")
     with pytest.raises(ChecksumError, match="0" * 64):
-        hub.import_release("tiny", tmp_path / "rsp.pth")
-    assert not list((hub.cache_dir() / "weights" / "tiny").glob("*.safetensors"))
+        weights.import_release("tiny", tmp_path / "rsp.pth")
+    assert not list((weights.cache_dir() / "weights" / "tiny").glob("*.safetensors"))

@@ -9,7 +9,7 @@ from _core_helpers import TINY_KWARGS, safetensors_bytes, tiny_entry, tiny_state
 from timm.models.vision_transformer import VisionTransformer
 
 import rsp_zoo
-from rsp_zoo import hub
+from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError
 from rsp_zoo.pos_embed import sincos_2d
 
@@ -30,7 +30,7 @@ def test_random_init_uses_the_fixed_mae_layout_sincos_table(tiny):
 
 def test_pretrained_cfg_is_ours_and_names_the_verified_file(tiny):
     state_dict = tiny_state_dict(seed=5)
-    path, _, _ = hub.store_weights("tiny", state_dict)
+    path, _, _ = weights.store_weights("tiny", state_dict)
     model = rsp_zoo.load("tiny")
     cfg = model.pretrained_cfg
     assert cfg["file"] == str(path) and cfg["architecture"] == "vit_tiny_patch16_224"
@@ -41,14 +41,14 @@ def test_pretrained_cfg_is_ours_and_names_the_verified_file(tiny):
 
 def test_a_classifier_head_can_be_added_for_fine_tuning(tiny):
     state_dict = tiny_state_dict(seed=5)
-    hub.store_weights("tiny", state_dict)
+    weights.store_weights("tiny", state_dict)
     model = rsp_zoo.load("tiny", num_classes=5)
     assert model.head.out_features == 5
     assert torch.equal(model.state_dict()["blocks.0.attn.qkv.weight"], state_dict["blocks.0.attn.qkv.weight"])
 
 
 def test_other_input_sizes_resample_the_position_table(tiny):
-    hub.store_weights("tiny", tiny_state_dict(seed=5))
+    weights.store_weights("tiny", tiny_state_dict(seed=5))
     model = rsp_zoo.load("tiny", img_size=64)
     assert model.pos_embed.shape == (1, 1 + 16, 192)
     assert rsp_zoo.extract_features(model, torch.randn(1, 3, 64, 64)).patch_grid.shape == (1, 4, 4, 192)

@@ -10,7 +10,7 @@ from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 from timm.models.vision_transformer import VisionTransformer
 
 import rsp_zoo
-from rsp_zoo import hub
+from rsp_zoo import weights
 
 REPO_DIR = str(Path(__file__).resolve().parents[1])
 
@@ -39,7 +39,7 @@ def test_load_a_release_architecture_without_weights():
 def test_load_verified_weights_through_torch_hub(tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
     state_dict = tiny_state_dict(seed=7)
-    hub.store_weights("tiny", state_dict)
+    weights.store_weights("tiny", state_dict)
     model = torch.hub.load(REPO_DIR, "tiny", source="local")
     assert torch.equal(model.state_dict()["blocks.1.mlp.fc2.weight"], state_dict["blocks.1.mlp.fc2.weight"])
     assert "rsp_zoo.load" in _hubconf().tiny.__doc__

@@ -18,7 +18,7 @@ from _drive_server import DriveFile, FakeDrive
 from test_convert import authors_checkpoint
 
 import rsp_zoo
-from rsp_zoo import cli, hub, release_download
+from rsp_zoo import cli, release_download, weights
 from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
 
 FILE_ID = "1TinyRspReleaseFileId_for-tests"
@@ -60,7 +60,7 @@ def release(drive, encoder, tmp_path, monkeypatch) -> DriveFile:
 
 
 def _downloads() -> list[str]:
-    folder = hub.cache_dir() / "downloads"
+    folder = weights.cache_dir() / "downloads"
     return sorted(p.name for p in folder.iterdir() if not p.name.endswith(".lock")) if folder.is_dir() else []
 
 
@@ -92,7 +92,7 @@ def test_first_load_fetches_imports_and_records_then_later_loads_are_offline(
     model = rsp_zoo.load("tiny")
     _assert_encoder(model, encoder)
     path = Path(model.pretrained_cfg["file"])
-    assert path.parent == hub.cache_dir() / "weights" / "tiny"
+    assert path.parent == weights.cache_dir() / "weights" / "tiny"
     record = json.loads(path.with_suffix(".json").read_text())
     release_sha = hashlib.sha256(release.content).hexdigest()
     assert record["release_sha256"] == release_sha and record["release_size_bytes"] == len(release.content)
@@ -124,13 +124,13 @@ def test_drive_error_pages_are_one_clear_error(mode, file_id, reason, drive, enc
         rsp_zoo.load("tiny")
     message = str(err.value)
     assert reason in message and LINK in message and "rsp-zoo import tiny FILE" in message and "\n" not in message
-    assert _downloads() == [] and hub.cached_path("tiny") is None
+    assert _downloads() == [] and weights.cached_path("tiny") is None
 
 
 def test_cut_transfer_resumes_on_the_next_call(release, drive, encoder):
     release.cuts_left = 1
     with pytest.raises(WeightsUnavailableError, match="cut at"):
-        hub.download("tiny", progress=False)
+        weights.download("tiny", progress=False)
     assert _downloads() == [".tiny.pth.partial", ".tiny.pth.validator"]  # nothing under a final name
     assert "partly downloaded" in release_download.release_status(rsp_zoo.model_info("tiny"), imported=False)["state"]
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
@@ -140,14 +140,14 @@ def test_cut_transfer_resumes_on_the_next_call(release, drive, encoder):
 def test_cut_transfer_restarts_when_the_file_changed(release, drive, encoder):
     release.cuts_left = 1
     with pytest.raises(WeightsUnavailableError):
-        hub.download("tiny", progress=False)
+        weights.download("tiny", progress=False)
     release.etag = "changed"  # If-Range no longer matches: the server sends the whole file
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
     assert drive.ranged_gets == 0 and drive.body_gets == 2
 
 
 def test_a_kept_part_longer_than_the_file_restarts_the_transfer(release, drive, encoder):
-    folder = hub.cache_dir() / "downloads"
+    folder = weights.cache_dir() / "downloads"
     folder.mkdir(parents=True)
     (folder / ".tiny.pth.partial").write_bytes(b"\0" * (len(release.content) + 10))
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
@@ -170,14 +170,14 @@ def test_a_code_running_pickle_is_refused_and_nothing_runs(release, encoder, tmp
     with pytest.raises(CheckpointError, match="could run code"):
         rsp_zoo.load("tiny")
     assert not marker.exists()
-    assert _downloads() == [] and hub.cached_path("tiny") is None
+    assert _downloads() == [] and weights.cached_path("tiny") is None
 
 
 def test_a_pinned_release_is_checked_before_the_import(release, drive, encoder, tmp_path, monkeypatch, capsys):
     _register(tmp_path, monkeypatch, release_sha256="0" * 64, release_size_bytes=len(release.content))
     with pytest.raises(ChecksumError, match="manifest pins 0000"):
         rsp_zoo.load("tiny")
-    assert _downloads() == [] and hub.cached_path("tiny") is None
+    assert _downloads() == [] and weights.cached_path("tiny") is None
     sha = hashlib.sha256(release.content).hexdigest()
     _register(tmp_path, monkeypatch, release_sha256=sha, release_size_bytes=len(release.content))
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
@@ -199,7 +199,7 @@ def test_cli_download_and_info(release, drive, capsys):
     assert info["release"] == {"url": LINK, "pinned": False, "state": "not yet fetched"}
     assert cli.main(["download", "tiny", "--no-progress"]) == 0
     out = capsys.readouterr().out.strip()
-    assert out == str(hub.cached_path("tiny"))
+    assert out == str(weights.cached_path("tiny"))
     assert cli.main(["info", "tiny", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["release"]["state"] == "imported"
 

@@ -6,7 +6,7 @@ import pytest
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import hub, verify
+from rsp_zoo import verify, weights
 
 
 @pytest.fixture
@@ -14,7 +14,7 @@ def stored(tmp_path, monkeypatch):
     """'tiny' with imported weights and the golden record computed from them."""
     manifest = tmp_path / "m.json"
     write_manifest(manifest, monkeypatch, tiny=tiny_entry())
-    path, _, _ = hub.store_weights("tiny", tiny_state_dict(seed=8))
+    path, _, _ = weights.store_weights("tiny", tiny_state_dict(seed=8))
     golden = verify.golden_stats(rsp_zoo.load("tiny"))
     write_manifest(manifest, monkeypatch, tiny=tiny_entry(golden=golden))
     return manifest, path, golden
@@ -35,7 +35,7 @@ def test_verify_passes_for_the_right_weights_and_preprocessing(stored):
 
 
 def test_verify_catches_wrong_weights(stored):
-    hub.store_weights("tiny", tiny_state_dict(seed=9))  # other weights, hash-consistent in themselves
+    weights.store_weights("tiny", tiny_state_dict(seed=9))  # other weights, hash-consistent in themselves
     report = verify.verify("tiny")
     assert not report.ok and "[FAIL] golden" in report.summary
 

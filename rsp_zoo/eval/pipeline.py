@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from ..errors import WeightsUnavailableError
 from ..features import extract_features
-from ..preprocess import normalize
+from ..preprocessing import normalize
 from ..registry import IMAGENET_MEAN
 from . import labelprop
 from .labelprop import PropagationConfig

@@ -11,7 +11,7 @@ import torch
 from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli, hub
+from rsp_zoo import cli, weights
 from rsp_zoo.errors import CheckpointError
 
 
@@ -54,7 +54,7 @@ def test_broken_file_is_one_line_error(kind, tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("rsp-zoo: error: ") and err.count("\n") == 1 and "Traceback" not in err, err
     assert str(path) in err and "safetensors" in err
-    assert not list((hub.cache_dir() / "weights").rglob("*.safetensors"))
+    assert not list((weights.cache_dir() / "weights").rglob("*.safetensors"))
     with pytest.raises(CheckpointError, match=str(path)):
         rsp_zoo.load(path)
 
@@ -64,4 +64,4 @@ def test_a_good_safetensors_file_imports(tmp_path, monkeypatch, capsys):
     path = tmp_path / "good.safetensors"
     path.write_bytes(_good())
     assert cli.main(["import", "tiny", str(path)]) == 0
-    assert hub.cached_path("tiny") is not None
+    assert weights.cached_path("tiny") is not None

@@ -6,7 +6,7 @@ import pytest
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli, hub
+from rsp_zoo import cli, weights
 from rsp_zoo.errors import ChecksumError
 
 
@@ -16,7 +16,7 @@ def linked(tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
     precious = tmp_path / "precious.safetensors"
     precious.write_bytes(b"x" * 1000)
-    link = hub.cache_dir() / "weights" / "tiny" / f"{'ab' * 32}.safetensors"
+    link = weights.cache_dir() / "weights" / "tiny" / f"{'ab' * 32}.safetensors"
     link.parent.mkdir(parents=True)
     link.symlink_to(precious)
     return precious, link
@@ -40,7 +40,7 @@ def test_removal_unlinks_the_link_only(linked):
 
 def test_a_corrupt_file_goes_with_its_record(tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
-    path, _, _ = hub.store_weights("tiny", tiny_state_dict(seed=4))
+    path, _, _ = weights.store_weights("tiny", tiny_state_dict(seed=4))
     record = path.with_suffix(".json")
     assert record.is_file()
     path.write_bytes(path.read_bytes()[:-8] + b"\0" * 8)

@@ -10,7 +10,7 @@ import sys
 import torch
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
-from rsp_zoo import hub
+from rsp_zoo import weights
 
 
 def test_parallel_imports_of_two_files_leave_one_good_copy(tmp_path, monkeypatch):
@@ -21,8 +21,8 @@ def test_parallel_imports_of_two_files_leave_one_good_copy(tmp_path, monkeypatch
         torch.save(
             {"model": tiny_state_dict(seed=seed), "args": argparse.Namespace(model="vit_tiny_patch16")}, files[-1]
         )
-    env = {**os.environ, "RSP_ZOO_MANIFEST": str(manifest), "RSP_ZOO_HOME": str(hub.cache_dir())}
-    folder = hub.cache_dir() / "weights" / "tiny"
+    env = {**os.environ, "RSP_ZOO_MANIFEST": str(manifest), "RSP_ZOO_HOME": str(weights.cache_dir())}
+    folder = weights.cache_dir() / "weights" / "tiny"
     for _ in range(3):
         procs = [
             subprocess.Popen(
@@ -39,7 +39,7 @@ def test_parallel_imports_of_two_files_leave_one_good_copy(tmp_path, monkeypatch
         written = {out.strip().splitlines()[-1] for out, _ in outputs}
         left = sorted(folder.glob("*.safetensors"))
         assert len(left) == 1 and str(left[0]) in written, (left, written)
-        assert left[0].name == f"{hub.sha256_file(left[0], use_memo=False)}.safetensors"
+        assert left[0].name == f"{weights.sha256_file(left[0], use_memo=False)}.safetensors"
         assert sorted(p.name for p in folder.glob("*.json")) == [left[0].with_suffix(".json").name]
         assert not [p for p in folder.iterdir() if p.name.startswith(".") and not p.name.endswith(".lock")]
-        assert hub.cached_path("tiny") == left[0]
+        assert weights.cached_path("tiny") == left[0]

@@ -10,7 +10,7 @@ from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 from safetensors.torch import save_file
 
 import rsp_zoo
-from rsp_zoo import cli, hub
+from rsp_zoo import cli, weights
 from rsp_zoo.errors import CheckpointError
 
 
@@ -28,7 +28,7 @@ def test_import_refuses_a_nan_checkpoint_naming_the_tensor(nan_weights, tmp_path
     assert cli.main(["import", "tiny", str(pth)]) == 1
     err = capsys.readouterr().err
     assert "blocks.1.mlp.fc2.weight" in err and "NaN" in err
-    assert not list((hub.cache_dir() / "weights").rglob("*.safetensors"))
+    assert not list((weights.cache_dir() / "weights").rglob("*.safetensors"))
 
 
 def test_load_and_verify_refuse_a_nan_file(nan_weights, tmp_path, capsys):
@@ -37,7 +37,7 @@ def test_load_and_verify_refuse_a_nan_file(nan_weights, tmp_path, capsys):
     with pytest.raises(CheckpointError, match=r"blocks\.1\.mlp\.fc2\.weight"):
         rsp_zoo.load(path)
     # A NaN file that reached the cache by other means: load refuses it and verify fails.
-    cached = hub.cache_dir() / "weights" / "tiny" / f"{hub.sha256_file(path)}.safetensors"
+    cached = weights.cache_dir() / "weights" / "tiny" / f"{weights.sha256_file(path)}.safetensors"
     cached.parent.mkdir(parents=True)
     cached.write_bytes(path.read_bytes())
     with pytest.raises(CheckpointError, match="not finite"):

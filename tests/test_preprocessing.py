@@ -1,4 +1,4 @@
-"""preprocess.py: the model's preprocessing from its pretrained_cfg, for every input type."""
+"""preprocessing.py: the model's preprocessing from its pretrained_cfg, for every input type."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""hub.py: the one weights resolver, against the real huggingface_hub code and a local HTTP Hub."""
+"""weights.py: the one weights resolver, against the real huggingface_hub code and a local HTTP Hub."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from _core_hfserver import FakeHub, Hosted
 from safetensors.torch import load_file
 
 import rsp_zoo
-from rsp_zoo import hub
+from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
 
 REPO = "rsp-test/tiny"
@@ -31,16 +31,16 @@ def fake_hub(monkeypatch):
 
 
 @pytest.fixture
-def weights():
+def tiny_weights():
     state_dict = tiny_state_dict(seed=1)
     blob, sha = safetensors_bytes(state_dict)
     return state_dict, blob, sha
 
 
 @pytest.fixture
-def hosted(fake_hub, weights, tmp_path, monkeypatch):
+def hosted(fake_hub, tiny_weights, tmp_path, monkeypatch):
     """The tiny model hosted on the fake Hub and registered as 'tiny'."""
-    _, blob, sha = weights
+    _, blob, sha = tiny_weights
     fake_hub.files[(REPO, "model.safetensors")] = Hosted(blob)
     write_manifest(tmp_path / "manifest.json", monkeypatch, tiny=hosted_entry(REPO, blob, sha))
     return fake_hub.files[(REPO, "model.safetensors")]
@@ -48,7 +48,7 @@ def hosted(fake_hub, weights, tmp_path, monkeypatch):
 
 def _hf_weight_files() -> list[Path]:
     """Files under the Hub cache's blobs/ and snapshots/ (locks and temporary downloads excluded)."""
-    files = [p for p in Path(hub.hf_cache_dir()).rglob("*") if p.is_file() or p.is_symlink()]
+    files = [p for p in Path(weights.hf_cache_dir()).rglob("*") if p.is_file() or p.is_symlink()]
     return [p for p in files if {"blobs", "snapshots"} & set(p.parts) and not p.name.endswith(".incomplete")]
 
 
@@ -61,19 +61,19 @@ def _assert_same_weights(model: torch.nn.Module, state_dict: dict[str, torch.Ten
 
 def test_cache_dir_honours_rsp_zoo_home(tmp_path, monkeypatch):
     monkeypatch.setenv("RSP_ZOO_HOME", str(tmp_path / "elsewhere"))
-    assert hub.cache_dir() == tmp_path / "elsewhere"
+    assert weights.cache_dir() == tmp_path / "elsewhere"
     monkeypatch.delenv("RSP_ZOO_HOME")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert hub.cache_dir() == tmp_path / "xdg" / "rsp_zoo"
+    assert weights.cache_dir() == tmp_path / "xdg" / "rsp_zoo"
 
 
-def test_good_download_is_verified_cached_and_then_works_offline(hosted, fake_hub, weights, monkeypatch):
-    state_dict, blob, sha = weights
-    assert hub.cached_path("tiny") is None
-    path = hub.download("tiny", progress=False)
-    assert hub.sha256_file(path, use_memo=False) == sha
-    assert str(path).startswith(hub.hf_cache_dir())  # the Hub's own cache holds Hub downloads
-    assert hub.cached_path("tiny") == path
+def test_good_download_is_verified_cached_and_then_works_offline(hosted, fake_hub, tiny_weights, monkeypatch):
+    state_dict, blob, sha = tiny_weights
+    assert weights.cached_path("tiny") is None
+    path = weights.download("tiny", progress=False)
+    assert weights.sha256_file(path, use_memo=False) == sha
+    assert str(path).startswith(weights.hf_cache_dir())  # the Hub's own cache holds Hub downloads
+    assert weights.cached_path("tiny") == path
     model = rsp_zoo.load("tiny")
     _assert_same_weights(model, state_dict)
     assert model.pretrained_cfg["file"] == str(path)
@@ -89,16 +89,16 @@ def test_corrupted_download_is_refused_and_not_kept(hosted, fake_hub):
     with pytest.raises(ChecksumError, match="deleted"):
         rsp_zoo.load("tiny")
     assert not _hf_weight_files()
-    assert hub.cached_path("tiny") is None
+    assert weights.cached_path("tiny") is None
     hosted.corrupt = False  # the Hub is fixed: the next call downloads a good copy
-    assert hub.sha256_file(hub.download("tiny", progress=False)) == hosted.sha256
+    assert weights.sha256_file(weights.download("tiny", progress=False)) == hosted.sha256
 
 
 def test_transfer_cut_once_resumes_and_verifies(hosted, fake_hub, monkeypatch):
     monkeypatch.setattr("huggingface_hub.file_download.time", types.SimpleNamespace(sleep=lambda s: None))
     hosted.cuts_left = 1
-    path = hub.download("tiny", progress=False)
-    assert hub.sha256_file(path, use_memo=False) == hosted.sha256
+    path = weights.download("tiny", progress=False)
+    assert weights.sha256_file(path, use_memo=False) == hosted.sha256
     assert fake_hub.gets == 2
 
 
@@ -106,11 +106,11 @@ def test_transfer_cut_every_time_leaves_nothing_trusted(hosted, fake_hub, monkey
     monkeypatch.setattr("huggingface_hub.file_download.time", types.SimpleNamespace(sleep=lambda s: None))
     hosted.cuts_left = 1000
     with pytest.raises(WeightsUnavailableError, match="retry"):
-        hub.download("tiny", progress=False)
-    assert hub.cached_path("tiny") is None
+        weights.download("tiny", progress=False)
+    assert weights.cached_path("tiny") is None
     assert not _hf_weight_files()
     hosted.cuts_left = 0
-    assert hub.sha256_file(hub.download("tiny", progress=False)) == hosted.sha256
+    assert weights.sha256_file(weights.download("tiny", progress=False)) == hosted.sha256
 
 
 @pytest.mark.parametrize("flag", ["HF_HUB_OFFLINE", "RSP_ZOO_OFFLINE"])
@@ -124,7 +124,7 @@ def test_offline_not_cached_says_what_to_do(flag, hosted, fake_hub, monkeypatch)
 
 def _fetch_in_child(queue) -> None:
     try:
-        queue.put(("ok", str(hub.download("tiny", progress=False))))
+        queue.put(("ok", str(weights.download("tiny", progress=False))))
     except BaseException as err:  # report, never hang the parent
         queue.put(("error", repr(err)))
 
@@ -151,7 +151,7 @@ def test_concurrent_loaders_all_succeed_with_one_good_copy(hosted, fake_hub):
     blobs = [p for p in _hf_weight_files() if "blobs" in p.parts]
     assert [p.name for p in blobs] == [hosted.sha256]
     path = paths.pop()
-    assert hub.sha256_file(path, use_memo=False) == hosted.sha256
+    assert weights.sha256_file(path, use_memo=False) == hosted.sha256
     assert rsp_zoo.load("tiny").pretrained_cfg["file"] == path
 
 
@@ -162,11 +162,11 @@ def test_no_hosted_copy_points_to_the_release(tmp_path, monkeypatch):
         rsp_zoo.load("tiny")
     assert "https://example.org/rsp.pth" in str(err.value) and "rsp-zoo import tiny FILE" in str(err.value)
     with pytest.raises(WeightsUnavailableError):
-        hub.download("tiny")
+        weights.download("tiny")
 
 
-def test_package_file_loads_offline_with_an_empty_cache(tmp_path, monkeypatch, weights):
-    state_dict, blob, sha = weights
+def test_package_file_loads_offline_with_an_empty_cache(tmp_path, monkeypatch, tiny_weights):
+    state_dict, blob, sha = tiny_weights
     shipped = tmp_path / "shipped" / "tiny.safetensors"
     shipped.parent.mkdir()
     shipped.write_bytes(blob)
@@ -179,7 +179,7 @@ def test_package_file_loads_offline_with_an_empty_cache(tmp_path, monkeypatch, w
     }
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(source=source, sha256=sha, size_bytes=len(blob)))
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    assert not hub.cache_dir().exists()
+    assert not weights.cache_dir().exists()
     model = rsp_zoo.load("tiny")
     _assert_same_weights(model, state_dict)
     assert Path(model.pretrained_cfg["file"]).samefile(shipped)
@@ -190,53 +190,53 @@ def test_package_file_loads_offline_with_an_empty_cache(tmp_path, monkeypatch, w
     assert shipped.exists()
 
 
-def test_store_weights_is_content_addressed_and_checks_the_manifest(tmp_path, monkeypatch, weights):
-    state_dict, blob, sha = weights
+def test_store_weights_is_content_addressed_and_checks_the_manifest(tmp_path, monkeypatch, tiny_weights):
+    state_dict, blob, sha = tiny_weights
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
-    path, got_sha, size = hub.store_weights("tiny", state_dict, provenance={"note": "test"})
+    path, got_sha, size = weights.store_weights("tiny", state_dict, provenance={"note": "test"})
     assert path.name == f"{got_sha}.safetensors" and size == path.stat().st_size
-    assert hub.sha256_file(path, use_memo=False) == got_sha
+    assert weights.sha256_file(path, use_memo=False) == got_sha
     assert json.loads(path.with_suffix(".json").read_text())["note"] == "test"
     assert not list(path.parent.glob("*.partial"))
-    assert hub.cached_path("tiny") == path
+    assert weights.cached_path("tiny") == path
     for key, value in load_file(path).items():
         assert torch.equal(value, state_dict[key])
     # From a file, and a second model's weights replace the first (one copy per model).
     other = tmp_path / "other.safetensors"
     other.write_bytes(safetensors_bytes(tiny_state_dict(seed=2))[0])
-    path2, sha2, _ = hub.store_weights("tiny", other)
-    assert hub.cached_path("tiny") == path2 and not path.exists()
+    path2, sha2, _ = weights.store_weights("tiny", other)
+    assert weights.cached_path("tiny") == path2 and not path.exists()
     (tmp_path / "junk.safetensors").write_bytes(b"junk")
     with pytest.raises(CheckpointError, match="not a valid safetensors"):
-        hub.store_weights("tiny", tmp_path / "junk.safetensors")
+        weights.store_weights("tiny", tmp_path / "junk.safetensors")
     assert sorted(p.name for p in path2.parent.iterdir()) == sorted([".lock", path2.name, f"{sha2}.json"])
     # The manifest records other weights: refused, nothing kept.
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(sha256="f" * 64, size_bytes=len(blob)))
     with pytest.raises(ChecksumError, match="not the published weights"):
-        hub.store_weights("tiny", state_dict)
+        weights.store_weights("tiny", state_dict)
     assert not (path.parent / f"{got_sha}.safetensors").exists()
 
 
-def test_damaged_cache_file_is_deleted_and_refused(tmp_path, monkeypatch, weights):
+def test_damaged_cache_file_is_deleted_and_refused(tmp_path, monkeypatch, tiny_weights):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
-    path, _, _ = hub.store_weights("tiny", weights[0])
+    path, _, _ = weights.store_weights("tiny", tiny_weights[0])
     data = bytearray(path.read_bytes())
     data[-1] ^= 1
     path.write_bytes(bytes(data))
     with pytest.raises(ChecksumError, match="deleted"):
         rsp_zoo.load("tiny")
     assert not path.exists()
-    assert hub.cached_path("tiny") is None
+    assert weights.cached_path("tiny") is None
 
 
-def test_hf_hub_name_of_a_registry_model_uses_the_manifest(hosted, weights):
+def test_hf_hub_name_of_a_registry_model_uses_the_manifest(hosted, tiny_weights):
     model = rsp_zoo.load(f"hf-hub:{REPO}")
-    _assert_same_weights(model, weights[0])
+    _assert_same_weights(model, tiny_weights[0])
     assert model.pretrained_cfg["tag"] == "tiny"
 
 
-def test_hf_hub_timm_repo_outside_the_registry(fake_hub, weights):
-    state_dict, blob, _ = weights
+def test_hf_hub_timm_repo_outside_the_registry(fake_hub, tiny_weights):
+    state_dict, blob, _ = tiny_weights
     config = {
         "architecture": "vit_tiny_patch16_224",
         "num_classes": 0,

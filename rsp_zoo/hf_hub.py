@@ -1,4 +1,4 @@
-"""Hugging Face Hub plumbing for ``hub.py``: call-time environment, cache look-ups, classified failures.
+"""Hugging Face Hub access for ``weights.py``: call-time environment, cache look-ups, classified failures.
 
 huggingface_hub reads its environment at import time, so the endpoint, cache and offline flag are
 read here at call time and passed explicitly. Cache look-ups read the disk only (no request);

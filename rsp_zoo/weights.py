@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
-from .hfhub import downloads_off, hf_cache_dir, hf_cached, hf_download
+from .hf_hub import downloads_off, hf_cache_dir, hf_cached, hf_download
 from .registry import HOME_ENV, cache_dir, model_info, resolve_name
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
