@@ -107,7 +107,7 @@ def cached_path(name: str) -> Path | None:
     Raises:
         ChecksumError: a local copy exists but has the wrong hash (it is left in place; loading removes it).
     """
-    return _cached(model_info(name), repair=False)
+    return _local_copy(model_info(name), delete_bad=False)
 
 
 def import_record(path: Path) -> dict[str, Any] | None:
@@ -119,8 +119,8 @@ def import_record(path: Path) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-def _cached(entry: dict[str, Any], *, repair: bool) -> Path | None:
-    """The first verified local copy; with ``repair`` a bad cached copy is deleted, else only reported."""
+def _local_copy(entry: dict[str, Any], *, delete_bad: bool) -> Path | None:
+    """The first verified local copy; with ``delete_bad`` a bad cached copy is deleted, else only reported."""
     name, sha, size, source = entry["name"], entry["sha256"], entry["size_bytes"], entry["source"]
     shipped = _package_file(entry)
     if shipped is not None and shipped.is_file():
@@ -132,14 +132,14 @@ def _cached(entry: dict[str, Any], *, repair: bool) -> Path | None:
     for path in _zoo_candidates(entry):
         if path.is_file():
             fix = f"Import or download {name} again ({how_to_get(entry)})."
-            root = cache_dir() if repair else None
+            root = cache_dir() if delete_bad else None
             return _check(path, sha or path.stem, size, what=f"cached weights of {name}", fix=fix, root=root)
     hub = source["hf_hub"]
     if hub is not None:
         path = hf_cached(hub["repo_id"], hub["filename"], hub["revision"])
         if path is not None:
             fix = f"Run `rsp-zoo download {name}` to fetch it again."
-            root = Path(hf_cache_dir()) if repair else None
+            root = Path(hf_cache_dir()) if delete_bad else None
             return _check(path, sha, size, what=f"Hub-cached weights of {name}", fix=fix, root=root)
     return None
 
@@ -173,7 +173,7 @@ def resolve_weights(entry: dict[str, Any], *, progress: bool = True) -> Path:
             limited, server error, no hosted copy); the message says which, and what to do.
         ChecksumError: the only copy has the wrong sha256 (it is deleted).
     """
-    path = _cached(entry, repair=True)
+    path = _local_copy(entry, delete_bad=True)
     if path is not None:
         return path
     name, hub = entry["name"], entry["source"]["hf_hub"]
@@ -181,7 +181,7 @@ def resolve_weights(entry: dict[str, Any], *, progress: bool = True) -> Path:
         from .release_download import fetch_release  # the authors' file from its link, then import_release
 
         return fetch_release(
-            entry, importer=import_release, cached=lambda: _cached(entry, repair=True), progress=progress
+            entry, importer=import_release, cached=lambda: _local_copy(entry, delete_bad=True), progress=progress
         )
     if hub is None:
         raise WeightsUnavailableError(f"no weights of {name} are available here: {how_to_get(entry)}.")
