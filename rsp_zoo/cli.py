@@ -145,8 +145,8 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print a model's manifest entry, its cache path, state and sha256, and its release (pinned, imported)."""
+    from .cache import release_status
     from .registry import model_info
-    from .release_download import release_status
     from .weights import sha256_file
 
     entry = model_info(args.name)

@@ -178,7 +178,7 @@ def safetensors_shapes(path: str | Path) -> tuple[dict[str, list[int]], dict[str
 
 
 def read_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
-    """A checked safetensors file's tensors (CPU), refused if any is not finite."""
+    """A checked safetensors file's tensors (CPU). Finiteness is checked where they are used (``check_finite``)."""
     from safetensors.torch import load_file
 
     safetensors_header(path)
@@ -186,7 +186,6 @@ def read_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
         tensors = load_file(str(path), device="cpu")
     except Exception as err:  # safetensors has its own error types; the header check caught the usual ones
         raise CheckpointError(f"{path} is not a valid safetensors file ({' '.join(str(err).split())})") from None
-    check_finite(tensors, str(path))
     return tensors
 
 

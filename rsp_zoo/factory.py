@@ -22,7 +22,7 @@ import timm
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import convert, weights
+from . import convert, hf_hub, weights
 from .errors import CheckpointError
 from .pos_embed import sincos_2d
 from .registry import DEFAULT_PREPROCESSING, model_info
@@ -107,11 +107,12 @@ def create_encoder(entry: dict[str, Any], **timm_kwargs: Any) -> VisionTransform
 def load_weights_(model: VisionTransformer, tensors: Mapping[str, torch.Tensor], source: str) -> None:
     """Load encoder weights strictly into ``model``; only a fresh classifier head may be missing.
 
-    The position table is resampled when the model was built for another input size.
+    The position table is resampled when the model was built for another input size. The loaded
+    values are checked to be finite once, here, after the cast to the model's dtype (a float64 value
+    can overflow float32).
     """
     from timm.models.vision_transformer import checkpoint_filter_fn
 
-    convert.check_finite(tensors, source)
     state = checkpoint_filter_fn(dict(tensors), model)
     fresh_head = {f"head.{k}" for k, _ in model.head.named_parameters()} if model.num_classes else set()
     try:
@@ -124,6 +125,7 @@ def load_weights_(model: VisionTransformer, tensors: Mapping[str, torch.Tensor],
             f"{source} does not fit the model: missing keys {sorted(missing)[:6]}, "
             f"unexpected keys {sorted(result.unexpected_keys)[:6]}"
         )
+    convert.check_finite(model.state_dict(), source)
 
 
 def _with_weights(
@@ -216,7 +218,7 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
 
 
 def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> VisionTransformer:
-    path, config = weights.resolve_hf_repo(spec)
+    path, config = hf_hub.resolve_hf_repo(spec)
     hub_cfg = config.get("pretrained_cfg", {})
     model_args = config.get("model_args", {})
     if not isinstance(model_args, dict) or not isinstance(hub_cfg, dict):
@@ -273,8 +275,8 @@ def load(
         WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.weights`` and ``rsp_zoo.convert``
             (a weights file that sets non-architecture kwargs, holds NaN/Inf, or does not fit, is refused).
     """
-    if isinstance(name_or_path, str) and name_or_path.startswith(weights.HF_PREFIX):
-        registered = weights.registry_name_for_hf(name_or_path)
+    if isinstance(name_or_path, str) and name_or_path.startswith(hf_hub.HF_PREFIX):
+        registered = hf_hub.registry_name_for_hf(name_or_path)
         if registered is None:
             model = _load_hf_repo(name_or_path, pretrained, timm_kwargs)
             return model.to(device or "cpu").eval()

@@ -1,4 +1,4 @@
-"""Hugging Face Hub access for ``weights.py``: call-time environment, cache look-ups, classified failures.
+"""Hugging Face Hub access: call-time environment, cache look-ups, classified failures, ``hf-hub:`` names.
 
 huggingface_hub reads its environment at import time, so the endpoint, cache and offline flag are
 read here at call time and passed explicitly. Cache look-ups read the disk only (no request);
@@ -9,13 +9,17 @@ no connection), instead of huggingface_hub's long back-off and generic "check yo
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
 from typing import Any
 
-from .errors import WeightsUnavailableError
+from .cache import SHA256_RE, check_file
+from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from .registry import list_models, model_info, resolve_name
 
+HF_PREFIX = "hf-hub:"
 OFFLINE_ENV = "RSP_ZOO_OFFLINE"
 # Status codes worth a short retry; anything else is answered at once.
 _RETRY_STATUS = frozenset({429, 500, 502, 503, 504})
@@ -134,3 +138,65 @@ def _quiet_tqdm_class() -> type:
 
 
 _QuietTqdm = _quiet_tqdm_class()
+
+
+# ----------------------------------------------------------------------------------------------
+# hf-hub:ORG/REPO names: a registry model's hosted copy, or a timm-layout repo outside the registry.
+
+
+def parse_hf_name(spec: str) -> tuple[str, str | None]:
+    """``hf-hub:ORG/REPO[@REVISION]`` -> (repo id, revision or None)."""
+    body = spec[len(HF_PREFIX) :] if spec.startswith(HF_PREFIX) else spec
+    repo_id, _, revision = body.partition("@")
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise ValueError(f"{spec!r} is not a Hub model name: expected 'hf-hub:ORG/REPO' or 'hf-hub:ORG/REPO@REVISION'")
+    return repo_id, revision or None
+
+
+def registry_name_for_hf(spec: str) -> str | None:
+    """The registry name whose hosted copy is ``spec``'s repo (and revision, if given), else None."""
+    repo_id, revision = parse_hf_name(spec)
+    for name in list_models():
+        hub = model_info(name)["source"]["hf_hub"]
+        if hub and hub["repo_id"] == repo_id and revision in (None, hub["revision"]):
+            return resolve_name(name)
+    return None
+
+
+def resolve_hf_repo(spec: str, *, progress: bool = True) -> tuple[Path, dict[str, Any]]:
+    """Weights and timm ``config.json`` of a Hub repo that is not in the registry.
+
+    The repo follows timm's layout (``config.json`` + ``model.safetensors``). With no manifest
+    sha256 to compare with, the file is checked against the sha256 the Hub reports for it (the
+    git-lfs object id, which names the blob in the Hub cache).
+
+    Returns:
+        (verified weights path, parsed config.json).
+    """
+    repo_id, revision = parse_hf_name(spec)
+    revision = revision or "main"
+    if downloads_off():
+        config_path = hf_cached(repo_id, "config.json", revision)
+        path = hf_cached(repo_id, "model.safetensors", revision)
+        if config_path is None or path is None:
+            raise WeightsUnavailableError(
+                f"{spec} is not in the Hub cache ({hf_cache_dir()}) and HF_HUB_OFFLINE is set: unset it to download."
+            )
+    else:
+        try:
+            config_path = hf_download(repo_id, "config.json", revision, progress=progress)
+            path = hf_download(repo_id, "model.safetensors", revision, progress=progress)
+        except WeightsUnavailableError as err:
+            raise WeightsUnavailableError(f"{spec}: {err}") from None
+    blob_sha = Path(os.path.realpath(path)).name
+    if not SHA256_RE.fullmatch(blob_sha):
+        raise ChecksumError(f"the Hub gave no sha256 for {spec}'s model.safetensors, so it cannot be verified")
+    fix = "Load it again to re-download."
+    check_file(path, blob_sha, None, what=f"{spec} weights", fix=fix, root=Path(hf_cache_dir()))
+    try:
+        config = json.loads(config_path.read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"{spec}: its config.json is not valid JSON ({err})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{spec}: its config.json must be a JSON object")
+    return path, config

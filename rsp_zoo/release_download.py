@@ -1,18 +1,11 @@
-"""The authors' release file fetched from its link (Google Drive aware), then imported safely.
+"""Transport of the authors' release files: a link (Google Drive aware) fetched to a local file.
 
-A registry model with ``source.release_url`` and no Hub copy (the two release models) is fetched
-on first use: the file is streamed into ``cache_dir()/downloads/`` under a ``.partial`` name (a
-cut transfer resumes with an HTTP Range request, or restarts when the server cannot resume), it
-is checked against ``release_sha256`` / ``release_size_bytes`` when the manifest pins them, and
-``import_release`` (``torch.load(weights_only=True)``, strict keys) writes the encoder-only
-safetensors into the cache. The downloaded pickle is deleted afterwards: the cache keeps only the
-safetensors and its JSON record, so later loads need no network.
-
-Google Drive answers a large file's link with a "can't scan for viruses" page holding a form
-(``confirm``, ``uuid``, the download host); the form is followed. A quota or permission page, or
-any other HTML where a checkpoint was expected, is an error naming the link and the manual route
-(``rsp-zoo import``). One process downloads at a time per model (a file lock); the others wait and
-use its result.
+The bytes are streamed under a ``.partial`` name beside the destination; a cut transfer resumes
+with an HTTP Range request (guarded by the server's ETag or Last-Modified), or restarts when the
+server cannot resume. Google Drive answers a large file's link with a "can't scan for viruses" page
+holding a form (``confirm``, ``uuid``, the download host); the form is followed. A quota or
+permission page, or any other HTML where a checkpoint was expected, is a :class:`TransferError`
+saying which. What is fetched, checked and imported is ``rsp_zoo.weights``' release source.
 """
 
 from __future__ import annotations
@@ -20,22 +13,16 @@ from __future__ import annotations
 import html
 import http.client
 import http.cookiejar
-import json
 import os
 import re
-import sys
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Callable
 from html.parser import HTMLParser
 from pathlib import Path
-from typing import Any
 
-from .errors import ChecksumError, RspZooError, WeightsUnavailableError
-from .fileio import atomic_write, locked, sha256_file
-from .hf_hub import OFFLINE_ENV, downloads_off
-from .registry import cache_dir
+from .errors import RspZooError
+from .fileio import atomic_write
 
 DRIVE_ENDPOINT_ENV = "RSP_ZOO_DRIVE_ENDPOINT"  # where Drive links are fetched from (a loopback server in tests)
 DRIVE_ENDPOINT = "https://drive.google.com"
@@ -48,7 +35,7 @@ _MAX_CONFIRM_PAGES = 3
 
 
 class TransferError(RspZooError):
-    """Why a transfer failed, in words; :func:`fetch_release` adds the link and the manual route."""
+    """Why a transfer failed, in words; ``rsp_zoo.weights`` adds the link and the manual route."""
 
 
 def download_url(release_url: str) -> str:
@@ -230,122 +217,3 @@ def fetch_file(url: str, dest: Path, *, progress: bool = True) -> Path:
         validator_file.unlink(missing_ok=True)
         return dest
     raise TransferError(f"Google Drive answered with {_MAX_CONFIRM_PAGES + 1} confirmation pages in a row")
-
-
-# ----------------------------------------------------------------------------------------------
-# Registry models.
-
-
-def _manual_route(entry: dict[str, Any]) -> str:
-    return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
-
-
-def _check_release_file(entry: dict[str, Any], path: Path) -> str:
-    """The file's sha256, after checking it against the pinned ``release_sha256``/``release_size_bytes``."""
-    sha, size = entry.get("release_sha256"), entry.get("release_size_bytes")
-    actual_size = path.stat().st_size
-    actual = sha256_file(path, use_memo=False)
-    if sha is not None and (actual != sha or actual_size != size):
-        path.unlink(missing_ok=True)
-        raise ChecksumError(
-            f"the release file of {entry['name']} from {entry['source']['release_url']} has sha256 {actual} "
-            f"({actual_size} bytes), but the manifest pins {sha} ({size} bytes); it was deleted. "
-            "Run the command again, or report it if the authors changed the file."
-        )
-    return actual
-
-
-def _record_release(entry: dict[str, Any], weights: Path, release_sha: str, release_size: int) -> None:
-    """Note where the cached safetensors came from in its JSON record; say how to pin an unpinned release."""
-    record_path = weights.with_suffix(".json")
-    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
-    url = entry["source"]["release_url"]
-    record.update(
-        imported_from=url,
-        release_url=url,
-        release_sha256=release_sha,
-        release_size_bytes=release_size,
-        release_pinned=entry.get("release_sha256") is not None,
-    )
-    atomic_write(record_path, json.dumps(record, indent=2))
-    if entry.get("release_sha256") is None:
-        pins = {
-            "release_sha256": release_sha,
-            "release_size_bytes": release_size,
-            "sha256": record.get("sha256", weights.stem),
-            "size_bytes": record.get("size_bytes", weights.stat().st_size),
-        }
-        print(
-            f"rsp-zoo: note: the release of {entry['name']} is not pinned yet. To pin it, put these fields "
-            f"in its weights_manifest.json entry: {json.dumps(pins)[1:-1]}",
-            file=sys.stderr,
-        )
-
-
-def fetch_release(
-    entry: dict[str, Any],
-    *,
-    importer: Callable[[str, Path], Path],
-    cached: Callable[[], Path | None],
-    progress: bool = True,
-) -> Path:
-    """Download a registry model's release file, verify it, import it; returns the cached safetensors.
-
-    Args:
-        entry: the model's manifest entry (``model_info(name)``) with a ``source.release_url``.
-        importer: the safe import into the cache (``weights.import_release``).
-        cached: the verified cached copy or None (asked again once this process holds the lock).
-        progress: a progress bar on stderr (shown only on a terminal).
-
-    Raises:
-        WeightsUnavailableError: offline, or the download failed (the message names the link and
-            the manual ``rsp-zoo import`` route).
-        ChecksumError: the file is not the pinned release (it is deleted).
-        CheckpointError: the file is unsafe or is not an RSP checkpoint of this architecture (deleted).
-    """
-    name, link = entry["name"], entry["source"]["release_url"]
-    if downloads_off():
-        raise WeightsUnavailableError(
-            f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
-            f"or {_manual_route(entry)}."
-        )
-    folder = cache_dir() / "downloads"
-    folder.mkdir(parents=True, exist_ok=True)
-    with locked(folder / f"{name}.lock"):
-        done = cached()
-        if done is not None:  # another process fetched it while this one waited for the lock
-            return done
-        try:
-            path = fetch_file(download_url(link), folder / f"{name}.pth", progress=progress)
-        except TransferError as err:
-            raise WeightsUnavailableError(
-                f"could not download the release file of {name} from {link}: {err}. "
-                f"Run the command again, or {_manual_route(entry)}."
-            ) from err
-        try:
-            release_sha, release_size = _check_release_file(entry, path), path.stat().st_size
-            weights = importer(name, path)
-        finally:
-            path.unlink(missing_ok=True)  # only the safetensors is kept (the pickle is large and untrusted)
-        _record_release(entry, weights, release_sha, release_size)
-    return weights
-
-
-def release_status(entry: dict[str, Any], *, imported: bool) -> dict[str, Any] | None:
-    """The release of a model for ``rsp-zoo info``: its link, whether it is pinned, and its state.
-
-    Args:
-        entry: the model's manifest entry.
-        imported: whether a verified copy of the weights is cached.
-    """
-    link = entry["source"]["release_url"]
-    if not link:
-        return None
-    partial = cache_dir() / "downloads" / f".{entry['name']}.pth.partial"
-    if imported:
-        state = "imported"
-    elif partial.is_file():
-        state = f"partly downloaded ({partial.stat().st_size} bytes; the next load resumes)"
-    else:
-        state = "not yet fetched"
-    return {"url": link, "pinned": entry.get("release_sha256") is not None, "state": state}

@@ -1,104 +1,252 @@
-"""The one place weight files are resolved, verified and written into the cache.
+"""Where a registry model's weights come from, verified, and how they get into the zoo cache.
 
-Sources, in the order they are tried:
-
-1. a file shipped inside the package (``source.package_file``), or a user model's own file
-   (``source.local_file``, see ``registry.add_user_model``), which need no network;
-2. the zoo cache, ``cache_dir()/weights/NAME/SHA256.safetensors``: files written by
-   :func:`store_weights` (the release importer, ``rsp-zoo import``). Files are content-addressed,
-   so a file's name is its own checksum;
-3. the Hugging Face Hub (``source.hf_hub``: repo, filename and a pinned revision), through
-   ``huggingface_hub`` and its own cache (``$HF_HUB_CACHE``, ``$HF_HOME/hub``); ``HF_HUB_OFFLINE``
-   is honoured.
-
-Every file is checked against its sha256 (and size) before it is used. A cached file with the wrong
-hash is deleted (with its import record) and refused when weights are resolved; looking at the cache
-(``cached_path``: ``rsp-zoo list``/``info``/``verify``) never deletes, and a deletion never follows a
-link out of the cache. Writes go to a temporary name in the target folder and are renamed into
-place under a per-model lock, so an interrupted write never leaves a file under its final name, and
-of concurrent imports the last writer's file stays, with its record. Only ``resolve_weights`` uses
-the network; Hub failures are told apart (not found, rate limited, server error) and retried briefly.
+``SOURCES`` is the one ordered table: the package's own file, a user model's file, the zoo cache,
+the Hugging Face Hub cache, a Hub download (pinned revision; ``HF_HUB_OFFLINE`` is honoured), the
+authors' release link. Each source says whether it has the weights, fetches them, verifies them
+against the manifest's sha256 (and size) and says what a user can do when it has none. A cached file
+with the wrong hash is deleted (with its import record) when weights are resolved; looking at the
+cache (``cached_path``: ``rsp-zoo list``/``info``/``verify``) never deletes. Only ``resolve_weights``
+uses the network. ``store_weights`` and ``import_release`` write into the cache (``rsp_zoo.cache``):
+of concurrent imports the last writer's file stays, with its record.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
-import time
 from collections.abc import Mapping
-from contextlib import AbstractContextManager
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .cache import (
+    SHA256_RE,
+    check_file,
+    check_release_file,
+    lock_folder,
+    record_release,
+    safetensors_bytes,
+    write_incoming,
+    zoo_folder,
+)
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
-from .hf_hub import downloads_off, hf_cache_dir, hf_cached, hf_download
-from .registry import HOME_ENV, cache_dir, model_info, resolve_name
+from .hf_hub import OFFLINE_ENV, downloads_off, hf_cache_dir, hf_cached, hf_download
+from .registry import HOME_ENV, cache_dir, model_info
+from .release_download import TransferError, download_url, fetch_file
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
     import torch
 
-__all__ = ["HOME_ENV", "cache_dir", "cached_path", "download", "import_release", "resolve_weights", "store_weights"]
-
-HF_PREFIX = "hf-hub:"
-
-_SHA256_RE = re.compile(r"[0-9a-f]{64}")
-_CHUNK = 1 << 20
-
-
-def _check(path: Path, sha256: str, size: int | None, *, what: str, fix: str, root: Path | None) -> Path:
-    """Return ``path`` if it has the expected sha256/size; otherwise remove it (when ``root`` is given) and raise.
-
-    ``root`` is the cache folder ``path`` belongs to: a link's target is removed only if it lies inside.
-    """
-    actual_size = path.stat().st_size
-    actual = sha256_file(path) if size is None or actual_size == size else None
-    if actual == sha256:
-        return path
-    found = f"sha256 {actual}" if actual else f"{actual_size} bytes"
-    expected = f"sha256 {sha256}" if actual else f"{size} bytes"
-    if root is not None:
-        _remove(path, root)
-    kept = "It was deleted. " if root is not None else ""
-    raise ChecksumError(f"{what} {path} has {found}, expected {expected}. {kept}{fix}")
-
-
-def _remove(path: Path, root: Path) -> None:
-    """Delete a bad cache file and its import record; a link is unlinked itself, its target only inside ``root``.
-
-    A Hub snapshot entry is a link to a blob in the same cache: both go, or the bad blob would be linked again.
-    """
-    target = Path(os.path.realpath(path))
-    doomed = [path, path.with_suffix(".json")] if path.suffix == ".safetensors" else [path]
-    if path.is_symlink() and target.is_relative_to(os.path.realpath(root)):
-        doomed.append(target)
-    for p in doomed:
-        p.unlink(missing_ok=True)
+__all__ = [
+    "HOME_ENV",
+    "SOURCES",
+    "cache_dir",
+    "cached_path",
+    "download",
+    "how_to_get",
+    "import_release",
+    "resolve_weights",
+    "safetensors_bytes",
+    "sha256_file",
+    "store_weights",
+]
 
 
 # ----------------------------------------------------------------------------------------------
-# Resolution of registry entries.
+# Where a registry model's weights come from: SOURCES, tried top to bottom.
 
 
-def _package_file(entry: dict[str, Any]) -> Path | None:
-    rel = entry["source"]["package_file"]
-    if rel is None:
+class _Source:
+    """One place a registry model's weights can come from.
+
+    ``available`` looks on disk only; ``fetch`` gives the file (a remote source downloads it);
+    ``verify`` checks it against the manifest, deleting a bad copy of a cache when ``delete_bad``;
+    ``how_to_get`` is what a user can do to get the weights this way, or None.
+    """
+
+    remote = False  # fetch sends requests: only resolve_weights asks a remote source
+
+    def available(self, entry: dict[str, Any]) -> bool:
+        return self._path(entry) is not None
+
+    def fetch(self, entry: dict[str, Any], *, progress: bool) -> Path:
+        path = self._path(entry)
+        assert path is not None, "fetch a local source only when it is available"
+        return path
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        return path
+
+    def how_to_get(self, entry: dict[str, Any]) -> str | None:
         return None
-    return Path(str(resources.files("rsp_zoo").joinpath(rel)))
+
+    def _path(self, entry: dict[str, Any]) -> Path | None:
+        """A local source's file, if it is there."""
+        return None
 
 
-def _zoo_folder(entry: dict[str, Any]) -> Path:
-    return cache_dir() / "weights" / entry["name"]
+class _PackageFile(_Source):
+    """A file shipped inside the package (``source.package_file``)."""
+
+    def _shipped(self, entry: dict[str, Any]) -> Path | None:
+        rel = entry["source"]["package_file"]
+        return None if rel is None else Path(str(resources.files("rsp_zoo").joinpath(rel)))
+
+    def _path(self, entry: dict[str, Any]) -> Path | None:
+        shipped = self._shipped(entry)
+        return shipped if shipped is not None and shipped.is_file() else None
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        what, fix = f"the file shipped for {entry['name']}", "Reinstall rsp-zoo."
+        return check_file(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=None)
+
+    def how_to_get(self, entry: dict[str, Any]) -> str | None:
+        shipped = self._shipped(entry)
+        if shipped is None or shipped.is_file():
+            return None
+        return f"the file shipped with the package ({shipped}) is missing: reinstall rsp-zoo"
 
 
-def _zoo_candidates(entry: dict[str, Any]) -> list[Path]:
-    folder = _zoo_folder(entry)
-    if entry["sha256"]:
-        return [folder / f"{entry['sha256']}.safetensors"]
-    files = [p for p in folder.glob("*.safetensors") if _SHA256_RE.fullmatch(p.stem)]
-    return sorted(files, key=lambda p: p.lstat().st_mtime_ns, reverse=True)
+class _UserFile(_Source):
+    """A user model's own file (``source.local_file``, see ``registry.add_user_model``)."""
+
+    def _path(self, entry: dict[str, Any]) -> Path | None:
+        local = entry["source"].get("local_file")
+        return Path(local) if local and Path(local).is_file() else None
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        what = f"the file registered for {entry['name']}"
+        fix = f"Export {entry['name']} again, or remove it from {cache_dir() / 'user_manifest.json'}."
+        return check_file(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=None)
+
+    def how_to_get(self, entry: dict[str, Any]) -> str | None:
+        local = entry["source"].get("local_file")
+        return f"its file {local} is missing: export it again" if local else None
+
+
+class _ZooCache(_Source):
+    """``cache_dir()/weights/NAME/SHA256.safetensors``, written by :func:`store_weights`: a file's name is its hash."""
+
+    def _path(self, entry: dict[str, Any]) -> Path | None:
+        folder = zoo_folder(entry)
+        if entry["sha256"]:
+            candidates = [folder / f"{entry['sha256']}.safetensors"]
+        else:  # no hash in the manifest (a release not pinned yet): the newest import
+            files = [p for p in folder.glob("*.safetensors") if SHA256_RE.fullmatch(p.stem)]
+            candidates = sorted(files, key=lambda p: p.lstat().st_mtime_ns, reverse=True)
+        return next((p for p in candidates if p.is_file()), None)
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        what = f"cached weights of {entry['name']}"
+        fix = f"Import or download {entry['name']} again ({how_to_get(entry)})."
+        root = cache_dir() if delete_bad else None
+        return check_file(path, entry["sha256"] or path.stem, entry["size_bytes"], what=what, fix=fix, root=root)
+
+
+class _HubCache(_Source):
+    """The Hugging Face Hub cache's copy of ``source.hf_hub`` (repo, filename, pinned revision)."""
+
+    def _path(self, entry: dict[str, Any]) -> Path | None:
+        hub = entry["source"]["hf_hub"]
+        return None if hub is None else hf_cached(hub["repo_id"], hub["filename"], hub["revision"])
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        what = f"Hub-cached weights of {entry['name']}"
+        fix = f"Run `rsp-zoo download {entry['name']}` to fetch it again."
+        root = Path(hf_cache_dir()) if delete_bad else None
+        return check_file(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=root)
+
+
+class _HubDownload(_Source):
+    """A download of ``source.hf_hub`` into the Hub cache (``HF_HUB_OFFLINE`` is honoured)."""
+
+    remote = True
+
+    def available(self, entry: dict[str, Any]) -> bool:
+        return entry["source"]["hf_hub"] is not None
+
+    def fetch(self, entry: dict[str, Any], *, progress: bool) -> Path:
+        if downloads_off():
+            raise WeightsUnavailableError(
+                f"{entry['name']} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set), so it "
+                f"cannot be downloaded: unset it, or {how_to_get(entry)} (the Hub cache is {hf_cache_dir()})."
+            )
+        hub = entry["source"]["hf_hub"]
+        return hf_download(hub["repo_id"], hub["filename"], hub["revision"], progress=progress)
+
+    def verify(self, entry: dict[str, Any], path: Path, *, delete_bad: bool) -> Path:
+        what = f"downloaded weights of {entry['name']}"
+        fix = "The download was corrupted or the Hub copy changed; run `rsp-zoo download` again or report it."
+        return check_file(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=Path(hf_cache_dir()))
+
+    def how_to_get(self, entry: dict[str, Any]) -> str | None:
+        if entry["source"]["hf_hub"] is None:
+            return None
+        return f"`rsp-zoo download {entry['name']}` on a machine with network access"
+
+
+class _Release(_Source):
+    """The authors' release file from ``source.release_url`` (no Hub copy), imported into the zoo cache.
+
+    The file goes to ``cache_dir()/downloads/`` (``release_download`` resumes a cut transfer), is
+    checked against ``release_sha256`` / ``release_size_bytes`` when the manifest pins them, and
+    :func:`import_release` writes the encoder-only safetensors; the pickle is deleted afterwards.
+    One process fetches a model at a time (a file lock); the others use its result.
+    """
+
+    remote = True
+
+    def available(self, entry: dict[str, Any]) -> bool:
+        return entry["source"]["hf_hub"] is None and bool(entry["source"]["release_url"])
+
+    def fetch(self, entry: dict[str, Any], *, progress: bool) -> Path:
+        name, link = entry["name"], entry["source"]["release_url"]
+        if downloads_off():
+            raise WeightsUnavailableError(
+                f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
+                f"or {_manual_route(entry)}."
+            )
+        folder = cache_dir() / "downloads"
+        folder.mkdir(parents=True, exist_ok=True)
+        with locked(folder / f"{name}.lock"):
+            done = _local_copy(entry, delete_bad=True)
+            if done is not None:  # another process fetched it while this one waited for the lock
+                return done
+            try:
+                path = fetch_file(download_url(link), folder / f"{name}.pth", progress=progress)
+            except TransferError as err:
+                raise WeightsUnavailableError(
+                    f"could not download the release file of {name} from {link}: {err}. "
+                    f"Run the command again, or {_manual_route(entry)}."
+                ) from err
+            try:
+                release_sha, release_size = check_release_file(entry, path), path.stat().st_size
+                weights = import_release(name, path)
+            finally:
+                path.unlink(missing_ok=True)  # only the safetensors is kept (the pickle is large and untrusted)
+            record_release(entry, weights, release_sha, release_size)
+        return weights
+
+    def how_to_get(self, entry: dict[str, Any]) -> str | None:
+        link = entry["source"]["release_url"]
+        if not link:
+            return None
+        return f"download the authors' release file from {link} and run `rsp-zoo import {entry['name']} FILE`"
+
+
+# Read top to bottom: the first available source gives the weights (a bad local copy is an error,
+# not a reason to look further). The local ones need no network; store_weights has verified the
+# release's import already.
+SOURCES: tuple[_Source, ...] = (_PackageFile(), _UserFile(), _ZooCache(), _HubCache(), _HubDownload(), _Release())
+
+
+def _local_copy(entry: dict[str, Any], *, delete_bad: bool) -> Path | None:
+    """The first verified local copy; with ``delete_bad`` a bad cached copy is deleted, else only reported."""
+    for source in SOURCES:
+        if not source.remote and source.available(entry):
+            return source.verify(entry, source.fetch(entry, progress=False), delete_bad=delete_bad)
+    return None
 
 
 def cached_path(name: str) -> Path | None:
@@ -110,61 +258,6 @@ def cached_path(name: str) -> Path | None:
     return _local_copy(model_info(name), delete_bad=False)
 
 
-def import_record(path: Path) -> dict[str, Any] | None:
-    """The JSON record ``store_weights`` wrote beside a cached file; None if there is none or it is unreadable."""
-    try:
-        record = json.loads(path.with_suffix(".json").read_text())
-    except (OSError, ValueError):
-        return None
-    return record if isinstance(record, dict) else None
-
-
-def _local_copy(entry: dict[str, Any], *, delete_bad: bool) -> Path | None:
-    """The first verified local copy; with ``delete_bad`` a bad cached copy is deleted, else only reported."""
-    name, sha, size, source = entry["name"], entry["sha256"], entry["size_bytes"], entry["source"]
-    shipped = _package_file(entry)
-    if shipped is not None and shipped.is_file():
-        return _check(shipped, sha, size, what=f"the file shipped for {name}", fix="Reinstall rsp-zoo.", root=None)
-    local = source.get("local_file")
-    if local and Path(local).is_file():
-        fix = f"Export {name} again, or remove it from {cache_dir() / 'user_manifest.json'}."
-        return _check(Path(local), sha, size, what=f"the file registered for {name}", fix=fix, root=None)
-    for path in _zoo_candidates(entry):
-        if path.is_file():
-            fix = f"Import or download {name} again ({how_to_get(entry)})."
-            root = cache_dir() if delete_bad else None
-            return _check(path, sha or path.stem, size, what=f"cached weights of {name}", fix=fix, root=root)
-    hub = source["hf_hub"]
-    if hub is not None:
-        path = hf_cached(hub["repo_id"], hub["filename"], hub["revision"])
-        if path is not None:
-            fix = f"Run `rsp-zoo download {name}` to fetch it again."
-            root = Path(hf_cache_dir()) if delete_bad else None
-            return _check(path, sha, size, what=f"Hub-cached weights of {name}", fix=fix, root=root)
-    return None
-
-
-def how_to_get(entry: dict[str, Any]) -> str:
-    """What a user can do to get a model's weights (for error messages), from its manifest entry."""
-    name, source = entry["name"], entry["source"]
-    ways = []
-    shipped = _package_file(entry)
-    if shipped is not None and not shipped.is_file():
-        ways.append(f"the file shipped with the package ({shipped}) is missing: reinstall rsp-zoo")
-    if source.get("local_file"):
-        ways.append(f"its file {source['local_file']} is missing: export it again")
-    if source["hf_hub"] is not None:
-        ways.append(f"`rsp-zoo download {name}` on a machine with network access")
-    if source["release_url"]:
-        ways.append(
-            f"download the authors' release file from {source['release_url']} and run `rsp-zoo import {name} FILE`"
-        )
-    if not ways:
-        # Callers end the sentence themselves.
-        return (source["release_note"] or f"no hosted copy of {name} exists yet").rstrip(".")
-    return "; or ".join(ways)
-
-
 def resolve_weights(entry: dict[str, Any], *, progress: bool = True) -> Path:
     """A verified local weights file for a registry entry (``model_info(name)``), downloading if needed.
 
@@ -173,27 +266,19 @@ def resolve_weights(entry: dict[str, Any], *, progress: bool = True) -> Path:
             limited, server error, no hosted copy); the message says which, and what to do.
         ChecksumError: the only copy has the wrong sha256 (it is deleted).
     """
-    path = _local_copy(entry, delete_bad=True)
-    if path is not None:
-        return path
-    name, hub = entry["name"], entry["source"]["hf_hub"]
-    if hub is None and entry["source"]["release_url"]:
-        from .release_download import fetch_release  # the authors' file from its link, then import_release
+    for source in SOURCES:
+        if source.available(entry):
+            return source.verify(entry, source.fetch(entry, progress=progress), delete_bad=True)
+    raise WeightsUnavailableError(f"no weights of {entry['name']} are available here: {how_to_get(entry)}.")
 
-        return fetch_release(
-            entry, importer=import_release, cached=lambda: _local_copy(entry, delete_bad=True), progress=progress
-        )
-    if hub is None:
-        raise WeightsUnavailableError(f"no weights of {name} are available here: {how_to_get(entry)}.")
-    if downloads_off():
-        raise WeightsUnavailableError(
-            f"{name} is not cached and downloads are off (RSP_ZOO_OFFLINE or HF_HUB_OFFLINE is set), so it cannot "
-            f"be downloaded: unset it, or {how_to_get(entry)} (the Hub cache is {hf_cache_dir()})."
-        )
-    path = hf_download(hub["repo_id"], hub["filename"], hub["revision"], progress=progress)
-    fix = "The download was corrupted or the Hub copy changed; run `rsp-zoo download` again or report it."
-    what = f"downloaded weights of {name}"
-    return _check(path, entry["sha256"], entry["size_bytes"], what=what, fix=fix, root=Path(hf_cache_dir()))
+
+def how_to_get(entry: dict[str, Any]) -> str:
+    """What a user can do to get a model's weights (for error messages), from its manifest entry."""
+    ways = [way for source in SOURCES if (way := source.how_to_get(entry))]
+    if not ways:
+        # Callers end the sentence themselves.
+        return (entry["source"]["release_note"] or f"no hosted copy of {entry['name']} exists yet").rstrip(".")
+    return "; or ".join(ways)
 
 
 def download(name: str, *, progress: bool = True) -> Path:
@@ -202,50 +287,15 @@ def download(name: str, *, progress: bool = True) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
+# The authors' release files.
+
+
+def _manual_route(entry: dict[str, Any]) -> str:
+    return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
+
+
+# ----------------------------------------------------------------------------------------------
 # Writing into the zoo cache.
-
-
-def _canonical_header(blob: bytes) -> bytes:
-    """The same safetensors file with its JSON header in one canonical form.
-
-    safetensors writes the metadata from a hash map, so with several metadata keys the bytes (and
-    the sha256) would change from run to run; sorted keys make equal weights give equal files.
-    """
-    length = int.from_bytes(blob[:8], "little")
-    header = json.dumps(json.loads(blob[8 : 8 + length]), sort_keys=True, separators=(",", ":")).encode()
-    header += b" " * (-len(header) % 8)  # keep the tensor data 8-byte aligned, as safetensors does
-    return len(header).to_bytes(8, "little") + header + blob[8 + length :]
-
-
-def safetensors_bytes(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str] | None = None) -> bytes:
-    """A safetensors file's bytes, header in canonical form: equal weights and metadata give an equal sha256."""
-    from safetensors.torch import save
-
-    tensors = {k: v.detach().to("cpu").contiguous() for k, v in sorted(tensors.items())}
-    return _canonical_header(save(tensors, metadata=dict(metadata or {"format": "pt"})))
-
-
-def _locked(folder: Path) -> AbstractContextManager[None]:
-    """Hold the model folder's lock: renames into the folder and its clean-up happen one process at a time."""
-    return locked(folder / ".lock")
-
-
-def _incoming(folder: Path, weights: Mapping[str, torch.Tensor] | Path, metadata: Mapping[str, str] | None) -> Path:
-    """Write the weights under a private temporary name in ``folder``, checked (readable, finite)."""
-    from . import convert
-
-    tmp = folder / f".incoming-{os.getpid()}-{time.monotonic_ns()}.partial"
-    if isinstance(weights, Mapping):
-        convert.check_finite(weights, "the weights given")
-        return atomic_write(tmp, safetensors_bytes(weights, metadata))
-    convert.read_safetensors(weights)  # one-line refusal of a broken or non-finite file, before copying
-
-    def copy(handle: Any) -> None:
-        with open(weights, "rb") as src:
-            while chunk := src.read(_CHUNK):
-                handle.write(chunk)
-
-    return atomic_write(tmp, copy)
 
 
 def store_weights(
@@ -274,10 +324,23 @@ def store_weights(
         ChecksumError: the weights are not the ones the manifest records (nothing is kept).
         CheckpointError: a file that is not valid safetensors, or weights holding NaN/Inf.
     """
-    entry = model_info(name)
-    folder = _zoo_folder(entry)
+    if isinstance(weights, Mapping):
+        return _store(model_info(name), weights, metadata, provenance, source="the weights given")
+    return _store(model_info(name), Path(weights), metadata, provenance, source=str(weights))
+
+
+def _store(
+    entry: dict[str, Any],
+    weights: Mapping[str, torch.Tensor] | Path,
+    metadata: Mapping[str, str] | None,
+    provenance: Mapping[str, Any] | None,
+    *,
+    source: str,
+) -> tuple[Path, str, int]:
+    """:func:`store_weights`; ``source`` names the weights in a refusal of non-finite values."""
+    folder = zoo_folder(entry)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = _incoming(folder, weights if isinstance(weights, Mapping) else Path(weights), metadata)
+    tmp = write_incoming(folder, weights, metadata, source=source)
     try:
         sha, size = sha256_file(tmp, use_memo=False), tmp.stat().st_size
         if entry["sha256"] and sha != entry["sha256"]:
@@ -287,7 +350,7 @@ def store_weights(
             )
         path = folder / f"{sha}.safetensors"
         record = {"name": entry["name"], "sha256": sha, "size_bytes": size, **(provenance or {})}
-        with _locked(folder):
+        with lock_folder(folder):
             if path.is_symlink():
                 path.unlink()
             os.replace(tmp, path)
@@ -306,7 +369,7 @@ def import_release(name: str, file: str | Path) -> Path:
 
     The encoder is read without running code (``convert``), must hold only finite values and fit the
     model's timm architecture exactly (no missing, extra or mis-shaped key), and is written into the
-    cache through :func:`store_weights` with an import record of where it came from.
+    cache as :func:`store_weights` writes, with an import record of where it came from.
 
     Args:
         name: the registry model the file is the release of (e.g. ``vit_s16_k400``).
@@ -333,9 +396,9 @@ def import_release(name: str, file: str | Path) -> Path:
         raise CheckpointError(
             f"{file} is a {named} checkpoint (args.model), but {entry['name']} is a {entry['architecture']}"
         )
-    convert.check_finite(encoder, str(file))
     convert.check_fits(encoder, entry["architecture"], entry["model_kwargs"], str(file))
-    # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype.
+    # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype
+    # (and the finiteness check, when the file is written, sees the values the model will hold).
     encoder = {k: v.float() if v.is_floating_point() else v for k, v in encoder.items()}
     args = checkpoint.get("args")
     provenance = {
@@ -345,68 +408,4 @@ def import_release(name: str, file: str | Path) -> Path:
         "args_model": getattr(args, "model", None),
     }
     metadata = {"format": "pt", "architecture": entry["architecture"]}
-    return store_weights(entry["name"], encoder, metadata=metadata, provenance=provenance)[0]
-
-
-# ----------------------------------------------------------------------------------------------
-# hf-hub:ORG/REPO names.
-
-
-def parse_hf_name(spec: str) -> tuple[str, str | None]:
-    """``hf-hub:ORG/REPO[@REVISION]`` -> (repo id, revision or None)."""
-    body = spec[len(HF_PREFIX) :] if spec.startswith(HF_PREFIX) else spec
-    repo_id, _, revision = body.partition("@")
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise ValueError(f"{spec!r} is not a Hub model name: expected 'hf-hub:ORG/REPO' or 'hf-hub:ORG/REPO@REVISION'")
-    return repo_id, revision or None
-
-
-def registry_name_for_hf(spec: str) -> str | None:
-    """The registry name whose hosted copy is ``spec``'s repo (and revision, if given), else None."""
-    from .registry import list_models
-
-    repo_id, revision = parse_hf_name(spec)
-    for name in list_models():
-        hub = model_info(name)["source"]["hf_hub"]
-        if hub and hub["repo_id"] == repo_id and revision in (None, hub["revision"]):
-            return resolve_name(name)
-    return None
-
-
-def resolve_hf_repo(spec: str, *, progress: bool = True) -> tuple[Path, dict[str, Any]]:
-    """Weights and timm ``config.json`` of a Hub repo that is not in the registry.
-
-    The repo follows timm's layout (``config.json`` + ``model.safetensors``). With no manifest
-    sha256 to compare with, the file is checked against the sha256 the Hub reports for it (the
-    git-lfs object id, which names the blob in the Hub cache).
-
-    Returns:
-        (verified weights path, parsed config.json).
-    """
-    repo_id, revision = parse_hf_name(spec)
-    revision = revision or "main"
-    if downloads_off():
-        config_path = hf_cached(repo_id, "config.json", revision)
-        weights = hf_cached(repo_id, "model.safetensors", revision)
-        if config_path is None or weights is None:
-            raise WeightsUnavailableError(
-                f"{spec} is not in the Hub cache ({hf_cache_dir()}) and HF_HUB_OFFLINE is set: unset it to download."
-            )
-    else:
-        try:
-            config_path = hf_download(repo_id, "config.json", revision, progress=progress)
-            weights = hf_download(repo_id, "model.safetensors", revision, progress=progress)
-        except WeightsUnavailableError as err:
-            raise WeightsUnavailableError(f"{spec}: {err}") from None
-    blob_sha = Path(os.path.realpath(weights)).name
-    if not _SHA256_RE.fullmatch(blob_sha):
-        raise ChecksumError(f"the Hub gave no sha256 for {spec}'s model.safetensors, so it cannot be verified")
-    fix = "Load it again to re-download."
-    _check(weights, blob_sha, None, what=f"{spec} weights", fix=fix, root=Path(hf_cache_dir()))
-    try:
-        config = json.loads(config_path.read_text())
-    except (OSError, ValueError) as err:
-        raise CheckpointError(f"{spec}: its config.json is not valid JSON ({err})") from None
-    if not isinstance(config, dict):
-        raise CheckpointError(f"{spec}: its config.json must be a JSON object")
-    return weights, config
+    return _store(entry, encoder, metadata, provenance, source=str(file))[0]

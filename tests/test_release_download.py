@@ -18,7 +18,7 @@ from _drive_server import DriveFile, FakeDrive
 from test_convert import authors_checkpoint
 
 import rsp_zoo
-from rsp_zoo import cli, release_download, weights
+from rsp_zoo import cache, cli, hf_hub, release_download, weights
 from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
 
 FILE_ID = "1TinyRspReleaseFileId_for-tests"
@@ -41,7 +41,7 @@ def drive(monkeypatch):
     server = FakeDrive().start()
     monkeypatch.setenv(release_download.DRIVE_ENDPOINT_ENV, server.endpoint)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
-    monkeypatch.delenv(release_download.OFFLINE_ENV, raising=False)
+    monkeypatch.delenv(hf_hub.OFFLINE_ENV, raising=False)
     yield server
     server.stop()
 
@@ -103,7 +103,7 @@ def test_first_load_fetches_imports_and_records_then_later_loads_are_offline(
     assert drive.body_gets == 1
 
     drive.stop()  # later loads never touch the network
-    monkeypatch.setenv(release_download.OFFLINE_ENV, "1")
+    monkeypatch.setenv(hf_hub.OFFLINE_ENV, "1")
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
     assert "not pinned" not in capsys.readouterr().err
 
@@ -132,7 +132,7 @@ def test_cut_transfer_resumes_on_the_next_call(release, drive, encoder):
     with pytest.raises(WeightsUnavailableError, match="cut at"):
         weights.download("tiny", progress=False)
     assert _downloads() == [".tiny.pth.partial", ".tiny.pth.validator"]  # nothing under a final name
-    assert "partly downloaded" in release_download.release_status(rsp_zoo.model_info("tiny"), imported=False)["state"]
+    assert "partly downloaded" in cache.release_status(rsp_zoo.model_info("tiny"), imported=False)["state"]
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
     assert drive.ranged_gets == 1 and _downloads() == []
 
