@@ -1,11 +1,11 @@
 """What glibc's freed-memory reuse (``rsp_zoo.memory.reuse_freed_memory``) buys the encoder's CPU paths.
 
 By default glibc maps each large block afresh and unmaps it when it is freed, so every batch
-faults its activations' pages in again. The trainer turns reuse on (its bf16 step gained 4-7%,
-benchmarks/train_step.py). This script measures each encoder path with glibc's defaults and with
+faults its activations' pages in again. The trainer turns reuse on (its gain is in
+benchmarks/train_step.py's rows). This script measures each encoder path with glibc's defaults and with
 reuse, each in a fresh process (the setting is process-wide and cannot be undone), as images/s and
-page faults per call. On an idle 2-core Xeon (AMX) no path gained beyond noise (0.96x-1.07x), so
-the command line keeps glibc's defaults.
+page faults per call. docs/inference.md records what it found, and why the command line keeps
+glibc's defaults.
 
     python benchmarks/freed_memory.py                     # ViT-S/16 at 224, batch 1 and 32
     python benchmarks/freed_memory.py --paths "eager fp32" --batch-sizes 8

@@ -95,7 +95,7 @@ def train_step_rows(data: dict[str, Any], _peak: float) -> list[dict[str, Any]]:
         if name != "release"
     ]
     authors = results.get("authors fp32")
-    if authors:  # the issue's yardstick: the authors' own fp32 step (run with --authors_repo)
+    if authors:  # the yardstick: the authors' own fp32 step (run with --authors_repo)
         rows += [
             _pairs_row(f"{name} vs the authors' code", r, "authors fp32", authors)
             for name, r in results.items()

@@ -1,9 +1,10 @@
 """Process memory for CPU work: glibc keeps freed tensor memory for reuse.
 
-The trainer calls :func:`reuse_freed_memory` at start-up: its bf16 step got 4-7% faster
-(benchmarks/train_step.py, ``ours bf16`` against ``ours bf16 no reuse``). The encoder's inference
-paths gained nothing measurable on an idle machine (benchmarks/freed_memory.py), so the command
-line leaves glibc's defaults; a library user can still call it. The module imports no torch.
+The trainer calls :func:`reuse_freed_memory` at start-up: its step no longer faults its
+activations' pages in anew (benchmarks/train_step.py compares ``ours bf16`` with ``ours bf16 no
+reuse``). The encoder's inference paths gain nothing measurable from it (benchmarks/freed_memory.py;
+docs/inference.md), so the command line leaves glibc's defaults; a library user can still call it.
+The module imports no torch.
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ def reuse_freed_memory() -> bool:
     """Make glibc keep freed tensor memory for the next allocation instead of handing it back to the kernel.
 
     By default glibc maps each large block afresh and unmaps it when freed, so a CPU training step
-    touches all its activations' pages anew: 233k page faults a step for ViT-S/16 in bf16 at batch 8
-    (about 0.9 GiB), against a few thousand with this setting, which the next step reuses. It costs
+    touches all its activations' pages anew; with this setting the next step reuses them. It costs
     resident memory staying at the peak. Blocks over 32 MiB are still mapped afresh. Returns False
     where the C library has no ``mallopt`` (not glibc).
     """
