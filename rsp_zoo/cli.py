@@ -55,8 +55,6 @@ def _source_label(entry: dict[str, Any]) -> str:
     return "none yet"
 
 
-# timm's ViT sizes: width, depth (vit_<size>_patch<P>_<IMG>)
-_VIT_SIZES = {"tiny": (192, 12), "small": (384, 12), "base": (768, 12), "large": (1024, 24)}
 _VIT_COUNTED_KWARGS = {"img_size", "patch_size", "embed_dim", "depth", "mlp_ratio", "in_chans"}
 
 
@@ -68,10 +66,12 @@ def _vit_param_count(architecture: str, model_kwargs: dict[str, Any]) -> int | N
     """
     import re
 
-    match = re.fullmatch(r"vit_(tiny|small|base|large)_patch(\d+)_(\d+)", architecture)
+    from .registry import VIT_SIZES
+
+    match = re.fullmatch(rf"vit_({'|'.join(VIT_SIZES)})_patch(\d+)_(\d+)", architecture)
     if match is None or not set(model_kwargs) <= _VIT_COUNTED_KWARGS:
         return None
-    width, depth = _VIT_SIZES[match[1]]
+    width, _, depth = VIT_SIZES[match[1]]
     kw = {"patch_size": int(match[2]), "img_size": int(match[3]), "embed_dim": width, "depth": depth, **model_kwargs}
     dim, patch, img = kw["embed_dim"], kw["patch_size"], kw["img_size"]
     height, width = (img, img) if isinstance(img, int) else img
@@ -84,16 +84,28 @@ def _vit_param_count(architecture: str, model_kwargs: dict[str, Any]) -> int | N
     return patch_embed + dim + tokens * dim + kw["depth"] * block + 2 * dim
 
 
-def _param_count(entry: dict[str, Any]) -> int:
-    """Parameters of the encoder: counted from the architecture, or by timm on the meta device (no weights)."""
-    count = _vit_param_count(entry["architecture"], entry["model_kwargs"])
+def _param_count(entry: dict[str, Any]) -> int | None:
+    """Parameters of the encoder: counted from the architecture, or by timm on the meta device (no weights).
+
+    None when they cannot be counted. timm sees checked architecture kwargs only: anything else (a
+    ``checkpoint_path``, say) would make it read a file.
+    """
+    from .registry import ARCHITECTURE_RE, model_kwargs_problem
+
+    architecture, kwargs = entry["architecture"], entry["model_kwargs"]
+    if not ARCHITECTURE_RE.fullmatch(architecture) or model_kwargs_problem(kwargs) is not None:
+        return None
+    count = _vit_param_count(architecture, kwargs)
     if count is not None:
         return count
     import timm
     import torch
 
-    with torch.device("meta"):
-        model = timm.create_model(entry["architecture"], pretrained=False, num_classes=0, **entry["model_kwargs"])
+    try:
+        with torch.device("meta"):
+            model = timm.create_model(architecture, pretrained=False, num_classes=0, **kwargs)
+    except (TypeError, ValueError, AssertionError, RuntimeError):  # an unknown architecture, or kwargs it refuses
+        return None
     return sum(p.numel() for p in model.parameters())
 
 
@@ -135,7 +147,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(json.dumps(rows, indent=2))
         return 0
     for row in rows:
-        row["params"] = f"{row['params'] / 1e6:.1f}M"
+        row["params"] = "?" if row["params"] is None else f"{row['params'] / 1e6:.1f}M"
         row["cached"] = "yes" if row["cached"] else "no"
         row["name"] += " (user)" if row["user"] else ""
     columns = ("name", "architecture", "params", "cached", "source")

@@ -28,6 +28,7 @@ import timm
 import torch
 
 from .errors import CheckpointError
+from .registry import VIT_SIZES, model_kwargs_problem
 
 # Pre-training-only parts of the RSP model (paper Sec. 3): the decoder, its [MASK] token, posterior
 # and prior (``mae_decoder_``: the separate MAE decoder of that ablation, in training/pretrain.py checkpoints).
@@ -43,35 +44,8 @@ REQUIRED_ENCODER_KEYS = (
     "norm.weight",
     "norm.bias",
 )
-# The timm VisionTransformer kwargs a weights file (safetensors metadata, a Hub config.json) may set:
-# they shape the network and nothing else. Anything naming a weights source (pretrained_cfg,
-# pretrained_cfg_overlay, checkpoint_path, ...) would let the file choose other weights.
-ARCHITECTURE_KWARGS = frozenset(
-    {
-        "img_size",
-        "patch_size",
-        "in_chans",
-        "embed_dim",
-        "depth",
-        "num_heads",
-        "mlp_ratio",
-        "qkv_bias",
-        "qk_norm",
-        "init_values",
-        "class_token",
-        "reg_tokens",
-        "no_embed_class",
-        "pos_embed",
-        "pre_norm",
-        "final_norm",
-        "fc_norm",
-        "global_pool",
-        "dynamic_img_size",
-        "dynamic_img_pad",
-    }
-)
 # ViT sizes by width: (name, heads, depth) as in timm's vit_*_patch16_224.
-_VIT_SIZES = {192: ("tiny", 3, 12), 384: ("small", 6, 12), 768: ("base", 12, 12), 1024: ("large", 16, 24)}
+_VIT_SIZES = {width: (size, heads, depth) for size, (width, heads, depth) in VIT_SIZES.items()}
 _ARGS_MODEL_RE = re.compile(r"vit_(tiny|small|base|large|huge)_patch(\d+)")
 # safetensors dtype codes -> bytes per element.
 _DTYPE_BYTES = {
@@ -100,13 +74,11 @@ def require_file(path: str | Path, what: str = "weights file") -> Path:
 
 
 def check_model_kwargs(kwargs: Mapping[str, Any], source: str) -> dict[str, Any]:
-    """``kwargs`` if every key is an architecture kwarg (``ARCHITECTURE_KWARGS``); else CheckpointError."""
-    refused = sorted(set(kwargs) - ARCHITECTURE_KWARGS)
-    if refused:
-        raise CheckpointError(
-            f"{source} sets the model kwargs {refused}, which a weights file may not set "
-            f"(allowed: {', '.join(sorted(ARCHITECTURE_KWARGS))}); remove them from the file's model_kwargs"
-        )
+    """``kwargs`` if each is an architecture kwarg with a valid value (``registry.ARCHITECTURE_KWARGS``); else
+    CheckpointError."""
+    problem = model_kwargs_problem(kwargs)
+    if problem:
+        raise CheckpointError(f"{source} {problem}; remove or fix them in its model_kwargs")
     return dict(kwargs)
 
 

@@ -22,6 +22,9 @@ import copy
 import difflib
 import json
 import os
+import re
+import warnings
+from collections.abc import Callable, Mapping
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -32,6 +35,65 @@ HOME_ENV = "RSP_ZOO_HOME"
 USER_MANIFEST = "user_manifest.json"  # in cache_dir(): the user's own models (add_user_model)
 
 _SHA256_CHARS = set("0123456789abcdef")
+# A model name or alias: it names a cache folder, so no "/", "\\", "..", NUL or leading dot.
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}")
+# A timm architecture name: no "hf-hub:" / "local-dir:" prefix, no ".tag" (those make timm fetch or pick weights).
+ARCHITECTURE_RE = re.compile(r"[a-z][a-z0-9_]*")
+
+# timm's plain ViT sizes by name: (width, heads, depth), as in vit_<size>_patch16_224.
+VIT_SIZES: dict[str, tuple[int, int, int]] = {
+    "tiny": (192, 3, 12),
+    "small": (384, 6, 12),
+    "base": (768, 12, 12),
+    "large": (1024, 16, 24),
+}
+
+
+def _positive_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value > 0
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value  # not NaN
+
+
+def _flag(value: Any) -> bool:
+    return isinstance(value, bool)
+
+
+def _image_size(value: Any) -> bool:
+    pair = isinstance(value, (list, tuple)) and len(value) == 2 and all(_positive_int(v) for v in value)
+    return _positive_int(value) or pair
+
+
+# The timm VisionTransformer kwargs an entry or a weights file may set, each with its check and the words
+# for it: they shape the network and nothing else. Anything naming a weights source (pretrained_cfg,
+# pretrained_cfg_overlay, checkpoint_path, ...) would let the entry choose other weights, or run a pickle.
+ARCHITECTURE_KWARGS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "img_size": (_image_size, "a positive int or [H, W]"),
+    "patch_size": (_positive_int, "a positive int"),
+    "in_chans": (_positive_int, "a positive int"),
+    "embed_dim": (_positive_int, "a positive int"),
+    "depth": (_positive_int, "a positive int"),
+    "num_heads": (_positive_int, "a positive int"),
+    "mlp_ratio": (lambda v: _number(v) and v > 0, "a positive number"),
+    "qkv_bias": (_flag, "true or false"),
+    "qk_norm": (_flag, "true or false"),
+    "init_values": (lambda v: v is None or _number(v), "a number or null"),
+    "class_token": (_flag, "true or false"),
+    "reg_tokens": (lambda v: v == 0 or _positive_int(v), "an int >= 0"),
+    "no_embed_class": (_flag, "true or false"),
+    "pos_embed": (lambda v: v in ("learn", "none", ""), "'learn', 'none' or ''"),
+    "pre_norm": (_flag, "true or false"),
+    "final_norm": (_flag, "true or false"),
+    "fc_norm": (lambda v: v is None or _flag(v), "true, false or null"),
+    "global_pool": (lambda v: v in ("", "avg", "avgmax", "max", "token", "map"), "'token', 'avg', 'max', ..."),
+    "dynamic_img_size": (_flag, "true or false"),
+    "dynamic_img_pad": (_flag, "true or false"),
+}
+# What preprocessing fields may say (timm.data's choices).
+INTERPOLATIONS = ("bicubic", "bilinear", "nearest", "lanczos", "box", "hamming")
+CROP_MODES = ("center", "squash", "border")
 
 # field -> (allowed types, required). Checked by validate_entry; kept beside the loader so the
 # schema and the code that reads it cannot drift apart.
@@ -88,8 +150,34 @@ class ManifestError(ValueError):
     """The manifest (or one entry of it) does not follow the schema."""
 
 
+def model_kwargs_problem(kwargs: Mapping[str, Any]) -> str | None:
+    """What is wrong with a set of timm kwargs (not architecture kwargs, or a bad value); None when nothing is."""
+    refused = sorted(str(k) for k in set(kwargs) - set(ARCHITECTURE_KWARGS))
+    if refused:
+        return (
+            f"sets the model kwargs {refused}, which are not architecture kwargs "
+            f"(allowed: {', '.join(sorted(ARCHITECTURE_KWARGS))})"
+        )
+    for key, value in kwargs.items():
+        check, words = ARCHITECTURE_KWARGS[key]
+        if not check(value):
+            return f"sets the model kwarg {key!r} to {value!r}; it must be {words}"
+    return None
+
+
+def check_name(name: Any, what: str = "model name") -> str:
+    """``name`` if it may name a model (``NAME_RE``, no ".."); else ManifestError saying what a name may hold."""
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name) or ".." in name:
+        raise ManifestError(
+            f"{what} {name!r} is not allowed: use letters, digits, '_', '-', '+' and '.' (not first, no '..'), "
+            "at most 128 characters"
+        )
+    return name
+
+
 def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> None:
     """Raise ManifestError naming the first problem with one manifest entry (``user``: of the user manifest)."""
+    check_name(name)
     if not isinstance(entry, dict):
         raise ManifestError(f"manifest entry {name!r} must be an object, got {type(entry).__name__}")
     for field, (types, required) in ENTRY_SCHEMA.items():
@@ -102,9 +190,26 @@ def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> N
             raise ManifestError(f"manifest entry {name!r}: {field!r} must be {allowed}, got {entry[field]!r}")
     if not all(isinstance(a, str) and a for a in entry.get("aliases", [])):
         raise ManifestError(f"manifest entry {name!r}: aliases must be non-empty strings")
+    for alias in entry.get("aliases", []):
+        check_name(alias, f"manifest entry {name!r}: alias")
     unknown = set(entry) - set(ENTRY_SCHEMA)
     if unknown:
         raise ManifestError(f"manifest entry {name!r} has unknown fields {sorted(unknown)}")
+    if not ARCHITECTURE_RE.fullmatch(entry["architecture"]):
+        raise ManifestError(
+            f"manifest entry {name!r}: architecture {entry['architecture']!r} is not a timm model name "
+            "(lower-case letters, digits and '_', e.g. vit_small_patch16_224)"
+        )
+    problem = model_kwargs_problem(entry["model_kwargs"])
+    if problem:
+        raise ManifestError(f"manifest entry {name!r} {problem}")
+    if entry["interpolation"] not in INTERPOLATIONS or entry["crop_mode"] not in CROP_MODES:
+        raise ManifestError(
+            f"manifest entry {name!r}: interpolation must be one of {', '.join(INTERPOLATIONS)} and crop_mode one "
+            f"of {', '.join(CROP_MODES)}; got {entry['interpolation']!r} and {entry['crop_mode']!r}"
+        )
+    if not 0 < entry["crop_pct"] <= 1:
+        raise ManifestError(f"manifest entry {name!r}: crop_pct must be in (0, 1], got {entry['crop_pct']!r}")
     if len(entry["input_size"]) != 3 or not all(isinstance(v, int) and v > 0 for v in entry["input_size"]):
         raise ManifestError(f"manifest entry {name!r}: input_size must be [C, H, W] of positive ints")
     for field in ("mean", "std"):
@@ -221,12 +326,14 @@ def _load_manifest(path: str, *, user: bool = False) -> dict[str, Any]:
 @lru_cache(maxsize=8)
 def _load_manifest_cached(path: str, mtime_ns: int, size: int, user: bool) -> dict[str, Any]:
     try:
-        manifest = json.loads(Path(path).read_text())
-    except FileNotFoundError as err:
-        raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
-    except json.JSONDecodeError as err:
-        raise ManifestError(f"manifest {path} is not valid JSON: {err}") from err
-    try:
+        try:
+            manifest = json.loads(Path(path).read_text())
+        except FileNotFoundError as err:
+            raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
+        except (OSError, UnicodeDecodeError) as err:
+            raise ManifestError(f"manifest {path} cannot be read ({err})") from None
+        except json.JSONDecodeError as err:
+            raise ManifestError(f"manifest {path} is not valid JSON: {err}") from None
         validate_manifest(manifest, user=user)
     except ManifestError as err:
         if user:
@@ -244,7 +351,26 @@ def _package_models() -> dict[str, Any]:
     return _load_manifest(str(manifest_path()))["models"]
 
 
+def user_manifest_problem() -> str | None:
+    """Why the user manifest cannot be used (one line), or None when it reads (or there is none)."""
+    try:
+        _load_manifest(str(user_manifest_path()), user=True)
+    except ManifestError as err:
+        return " ".join(str(err).split())
+    return None
+
+
+_WARNED: set[str] = set()  # user-manifest problems already reported by this process
+
+
 def _user_models() -> dict[str, Any]:
+    # A broken user manifest hides none of the package's models: its own models are left out, with a warning.
+    problem = user_manifest_problem()
+    if problem is not None:
+        if problem not in _WARNED:
+            _WARNED.add(problem)
+            warnings.warn(f"{problem} (its models are left out until then)", UserWarning, stacklevel=2)
+        return {}
     return _load_manifest(str(user_manifest_path()), user=True)["models"]
 
 
@@ -276,6 +402,7 @@ def add_user_model(entry: dict[str, Any]) -> Path:
     name = entry.pop("name", None)
     if not isinstance(name, str) or not name:
         raise ManifestError("a user model entry needs a 'name' (a non-empty string)")
+    check_name(name)
     path = user_manifest_path()
     current = copy.deepcopy(_load_manifest(str(path), user=True))
     current["models"][name] = entry
@@ -299,7 +426,11 @@ def resolve_name(name: str) -> str:
     candidates = list(models) + [a for e in models.values() for a in e.get("aliases", [])]
     close = difflib.get_close_matches(name, candidates, n=3, cutoff=0.5)
     hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    raise ValueError(f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`).")
+    problem = user_manifest_problem()
+    unread = f" The user's own models are not known: {problem}." if problem else ""
+    raise ValueError(
+        f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`).{unread}"
+    )
 
 
 def model_info(name: str) -> dict[str, Any]:
