@@ -112,12 +112,14 @@ def _param_count(entry: dict[str, Any]) -> int | None:
 def _cache_state(name: str) -> tuple[str | None, str]:
     """(local path or None, state) without touching the network; a corrupt copy reads as 'corrupt'."""
     from . import hub
-    from .errors import ChecksumError
+    from .errors import ChecksumError, RspZooError
 
     try:
         path = hub.cached_path(name)
     except ChecksumError as err:
         return None, f"corrupt ({err})"
+    except RspZooError as err:  # e.g. a cache folder that links out of the cache
+        return None, f"refused ({' '.join(str(err).split())})"
     return (str(path), "cached") if path is not None else (None, "not cached")
 
 
@@ -193,7 +195,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
 
     if args.push and not args.repo_id:
         raise ValueError("--push needs --repo-id ORG/REPO (the Hub repo to upload to)")
-    folder = publish(args.name, args.out, repo_id=args.repo_id)
+    folder = publish(args.name, args.out, repo_id=args.repo_id, overwrite=args.overwrite)
     print(f"wrote {folder} (timm.create_model('hf-hub:{args.repo_id or 'ORG/REPO'}', pretrained=True) loads it)")
     if args.push:
         commit = push(folder, args.repo_id, private=args.private)
@@ -229,9 +231,13 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _repo_id(text: str) -> str:
-    """argparse type of ``--repo-id``: ``ORG/REPO``."""
-    if text.count("/") != 1 or not all(text.split("/")):
-        raise argparse.ArgumentTypeError(f"expected ORG/REPO, got {text!r}")
+    """argparse type of ``--repo-id``: ``ORG/REPO``, each part as the Hub allows it."""
+    from .hub import is_repo_id
+
+    if not is_repo_id(text):
+        raise argparse.ArgumentTypeError(
+            f"expected ORG/REPO (letters, digits, '-', '_', '.'; no '..', not starting with '.'), got {text!r}"
+        )
     return text
 
 
@@ -266,6 +272,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("name", metavar="NAME", help="a model name or alias")
     p.add_argument("--out", required=True, metavar="DIR", help="the folder to write")
     p.add_argument("--repo-id", metavar="ORG/REPO", type=_repo_id, help="the Hub repo (named in the model card)")
+    p.add_argument("--overwrite", action="store_true", help="replace the model's files in a non-empty --out folder")
     p.add_argument("--push", action="store_true", help="upload the folder to --repo-id (huggingface_hub's token)")
     p.add_argument("--private", action="store_true", help="with --push: create the repo private")
     p.set_defaults(func=cmd_publish)

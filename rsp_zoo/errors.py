@@ -21,3 +21,7 @@ class CheckpointError(RspZooError, ValueError):
 
 class DatasetError(RspZooError, ValueError):
     """A benchmark folder does not follow the expected layout, or one of its files cannot be read."""
+
+
+class CachePathError(RspZooError, OSError):
+    """A path of the zoo cache is a link that leads out of it: the zoo writes and deletes nothing through it."""

@@ -145,6 +145,10 @@ def locked(lock_file: str | os.PathLike[str]) -> Iterator[None]:
     """Hold an inter-process lock on ``lock_file`` (created if missing, left in place) for the block."""
     from filelock import FileLock
 
+    from .errors import CachePathError
+
     Path(lock_file).parent.mkdir(parents=True, exist_ok=True)
+    if os.path.islink(lock_file):  # the lock is opened with O_TRUNC: through a link it would empty another file
+        raise CachePathError(f"the lock file {lock_file} is a symlink (to {os.readlink(lock_file)}): remove the link")
     with FileLock(str(lock_file)):
         yield

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
 from .hfhub import downloads_off, hf_cache_dir, hf_cached, hf_download
-from .registry import HOME_ENV, cache_dir, model_info, resolve_name
+from .registry import HOME_ENV, cache_dir, check_name, inside_cache, model_info, resolve_name
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
     import torch
@@ -90,7 +90,8 @@ def _package_file(entry: dict[str, Any]) -> Path | None:
 
 
 def _zoo_folder(entry: dict[str, Any]) -> Path:
-    return cache_dir() / "weights" / entry["name"]
+    """The model's cache folder; CachePathError when it (or ``weights/``) is a link out of the cache."""
+    return inside_cache(cache_dir() / "weights" / check_name(entry["name"]))
 
 
 def _zoo_candidates(entry: dict[str, Any]) -> list[Path]:
@@ -352,11 +353,21 @@ def import_release(name: str, file: str | Path) -> Path:
 # hf-hub:ORG/REPO names.
 
 
+# One part of a Hub repo id, as the Hub allows it: letters, digits, '-', '_', '.'; not first or last; no '--' or '..'.
+_REPO_PART_RE = re.compile(r"(?!.*(--|\.\.))[A-Za-z0-9](?:[A-Za-z0-9._-]{0,94}[A-Za-z0-9])?")
+
+
+def is_repo_id(text: str) -> bool:
+    """Whether ``text`` is a Hub repo id ``ORG/REPO`` (each part as the Hub allows it: no '..', no leading '.')."""
+    parts = text.split("/")
+    return len(parts) == 2 and all(_REPO_PART_RE.fullmatch(part) for part in parts)
+
+
 def parse_hf_name(spec: str) -> tuple[str, str | None]:
     """``hf-hub:ORG/REPO[@REVISION]`` -> (repo id, revision or None)."""
     body = spec[len(HF_PREFIX) :] if spec.startswith(HF_PREFIX) else spec
     repo_id, _, revision = body.partition("@")
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+    if not is_repo_id(repo_id):
         raise ValueError(f"{spec!r} is not a Hub model name: expected 'hf-hub:ORG/REPO' or 'hf-hub:ORG/REPO@REVISION'")
     return repo_id, revision or None
 

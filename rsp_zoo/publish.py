@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -107,31 +107,62 @@ Preprocessing: {entry["input_size"][1]}x{entry["input_size"][2]} input, {entry["
 """
 
 
-def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None = None) -> Path:
+def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None = None, overwrite: bool = False) -> Path:
     """Write a registry model's timm Hub folder (``FILES``) into ``out_dir``; returns the folder.
+
+    The files are written into a temporary folder beside ``out_dir`` and moved in complete, so a
+    failure part-way leaves ``out_dir`` as it was.
 
     Args:
         name: a registry model name or alias; its weights are fetched and verified if needed.
-        out_dir: the folder to write (created; existing files of the same names are replaced atomically).
-        repo_id: the Hub repo the folder is for, shown in the model card's examples.
+        out_dir: the folder to write: new or empty, unless ``overwrite``.
+        repo_id: the Hub repo the folder is for (``ORG/REPO``), shown in the model card's examples.
+        overwrite: replace ``FILES`` in a non-empty ``out_dir`` (each file whole; its other files stay).
+
+    Raises:
+        FileExistsError: ``out_dir`` is not empty and ``overwrite`` is not set.
+        NotADirectoryError: ``out_dir`` is a file.
+        ValueError: ``repo_id`` is not ``ORG/REPO``.
     """
     from timm.models._hub import save_config_for_hf
 
+    if repo_id is not None and not hub.is_repo_id(repo_id):
+        raise ValueError(f"repo id {repo_id!r} is not ORG/REPO (letters, digits, '-', '_', '.'; no '..')")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file: name a folder (new or empty)")
+    present = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if present and not overwrite:
+        shown = ", ".join(present[:4]) + (", ..." if len(present) > 4 else "")
+        raise FileExistsError(
+            f"--out {out} is not empty ({shown}): name a new or empty folder, or pass --overwrite to replace "
+            f"its {', '.join(FILES)}"
+        )
     entry = model_info(name)
     weights = hub.resolve_weights(entry)
     model = load(entry["name"])
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out, prefix=".publish-") as scratch:
-        # timm writes config.json in place; it is moved in whole, like the other two files.
-        save_config_for_hf(model, str(Path(scratch) / "config.json"), model_args=entry["model_kwargs"])
-        config = json.loads((Path(scratch) / "config.json").read_text())
-    # The top-level num_classes (0) already gives timm the headless model; rsp_zoo.load refuses it in model_args.
-    config.get("model_args", {}).pop("num_classes", None)
-    atomic_write(out / "config.json", json.dumps(config, indent=2) + "\n")
-    atomic_write(out / "model.safetensors", lambda handle: _copy(weights, handle))
-    sha = hub.sha256_file(out / "model.safetensors", use_memo=False)
-    atomic_write(out / "README.md", model_card(entry, sha, (out / "model.safetensors").stat().st_size, repo_id))
+    real = out.resolve()  # "." has no name to put beside itself
+    real.parent.mkdir(parents=True, exist_ok=True)
+    scratch = real.parent / f".{real.name}.publish-{os.getpid()}-{time.monotonic_ns()}"
+    scratch.mkdir()
+    try:
+        # timm writes config.json in place, into the scratch folder like the other two files.
+        save_config_for_hf(model, str(scratch / "config.json"), model_args=entry["model_kwargs"])
+        config = json.loads((scratch / "config.json").read_text())
+        # The top-level num_classes (0) already gives timm the headless model; rsp_zoo.load refuses it in model_args.
+        config.get("model_args", {}).pop("num_classes", None)
+        atomic_write(scratch / "config.json", json.dumps(config, indent=2) + "\n")
+        atomic_write(scratch / "model.safetensors", lambda handle: _copy(weights, handle))
+        sha = hub.sha256_file(scratch / "model.safetensors", use_memo=False)
+        size = (scratch / "model.safetensors").stat().st_size
+        atomic_write(scratch / "README.md", model_card(entry, sha, size, repo_id))
+        if present:  # --overwrite: the model's files are replaced one by one, each whole
+            for file in FILES:
+                os.replace(scratch / file, out / file)
+        else:  # a new or empty folder: all three appear at once
+            os.replace(scratch, real)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return out
 
 

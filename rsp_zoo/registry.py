@@ -307,6 +307,26 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rsp_zoo"
 
 
+def inside_cache(path: str | os.PathLike[str]) -> Path:
+    """``path`` if it really lies in the cache, links followed; else CachePathError naming the link to remove.
+
+    The zoo writes and deletes under ``cache_dir()`` only: a cache folder or file that is a link out of
+    it (to another folder of the user's) is refused, never written or deleted through.
+    """
+    from .errors import CachePathError
+
+    path, root = Path(path), os.path.realpath(cache_dir())
+    real = os.path.realpath(path)
+    if real == root or real.startswith(root.rstrip(os.sep) + os.sep):
+        return path
+    link = next((p for p in [path, *path.parents] if p.is_symlink()), path)
+    target = f"a link to {os.readlink(link)}" if link.is_symlink() else "outside it"
+    raise CachePathError(
+        f"{link} in the zoo cache ({cache_dir()}) is {target}, which leads out of the cache: nothing is written "
+        f"or deleted through it. Remove the link (or set ${HOME_ENV} to the folder you meant)"
+    )
+
+
 def user_manifest_path() -> Path:
     """The user's own models: ``cache_dir()/user_manifest.json`` (same schema; read after the package manifest)."""
     return cache_dir() / USER_MANIFEST
@@ -399,10 +419,7 @@ def add_user_model(entry: dict[str, Any]) -> Path:
     from .fileio import atomic_write
 
     entry = copy.deepcopy(entry)
-    name = entry.pop("name", None)
-    if not isinstance(name, str) or not name:
-        raise ManifestError("a user model entry needs a 'name' (a non-empty string)")
-    check_name(name)
+    name = check_name(entry.pop("name", None), "a user model's name")
     path = user_manifest_path()
     current = copy.deepcopy(_load_manifest(str(path), user=True))
     current["models"][name] = entry

@@ -17,6 +17,7 @@ use its result.
 
 from __future__ import annotations
 
+import errno
 import html
 import http.client
 import http.cookiejar
@@ -32,14 +33,18 @@ from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
 
-from .errors import ChecksumError, RspZooError, WeightsUnavailableError
+from .errors import CachePathError, ChecksumError, RspZooError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
 from .hfhub import OFFLINE_ENV, downloads_off
-from .registry import cache_dir
+from .registry import cache_dir, inside_cache
 
 DRIVE_ENDPOINT_ENV = "RSP_ZOO_DRIVE_ENDPOINT"  # where Drive links are fetched from (a loopback server in tests)
 DRIVE_ENDPOINT = "https://drive.google.com"
 _DRIVE_HOSTS = ("drive.google.com", "docs.google.com")
+# Where Drive's "download anyway" form may lead: Google's own download hosts (https), or the test endpoint.
+_DOWNLOAD_HOSTS = (*_DRIVE_HOSTS, "drive.usercontent.google.com")
+_DOWNLOAD_HOST_SUFFIX = ".googleusercontent.com"
+_OVERLAP = 1 << 16  # bytes fetched again before a resume point and compared with the kept part
 _DRIVE_ID_RES = (re.compile(r"/file/d/([\w-]+)"), re.compile(r"[?&]id=([\w-]+)"))
 _CHUNK = 1 << 20
 _TIMEOUT_S = 60
@@ -109,7 +114,20 @@ def _confirm_url(page: str, page_url: str) -> str | None:
     if target is None:
         return None
     url = urllib.parse.urljoin(page_url, target)
-    return url if urllib.parse.urlparse(url).scheme in ("http", "https") else None
+    if not _google_download_host(url):
+        host = urllib.parse.urlparse(url).netloc or url
+        raise TransferError(f"the page's download form leads to {host}, which is not one of Google's download hosts")
+    return url
+
+
+def _google_download_host(url: str) -> bool:
+    """Whether ``url`` is on one of Google's download hosts over https (or on ``$RSP_ZOO_DRIVE_ENDPOINT``)."""
+    parsed = urllib.parse.urlparse(url)
+    endpoint = os.environ.get(DRIVE_ENDPOINT_ENV)
+    if endpoint and (parsed.scheme, parsed.netloc) == urllib.parse.urlparse(endpoint)[:2]:
+        return True
+    host = parsed.hostname or ""
+    return parsed.scheme == "https" and (host in _DOWNLOAD_HOSTS or host.endswith(_DOWNLOAD_HOST_SUFFIX))
 
 
 def _page_problem(page: str, status: int) -> str:
@@ -136,8 +154,7 @@ def _open(
     headers = {"User-Agent": f"rsp-zoo/{__version__}"}
     if offset:
         headers["Range"] = f"bytes={offset}-"
-        if validator:  # a changed file comes back whole (200) instead of as a mismatched tail
-            headers["If-Range"] = validator
+        headers["If-Range"] = validator or ""  # a changed file comes back whole (200), not as a mismatched tail
     try:
         return opener.open(urllib.request.Request(url, headers=headers), timeout=_TIMEOUT_S)
     except urllib.error.HTTPError as err:
@@ -149,10 +166,51 @@ def _open(
         raise TransferError(f"network error ({getattr(err, 'reason', err)})") from err
 
 
-def _resume_offset(response: http.client.HTTPResponse, offset: int) -> int:
-    """Where the body starts: ``offset`` when the server resumed there (206), else 0."""
-    match = re.match(r"bytes (\d+)-", response.headers.get("Content-Range", ""))
-    return offset if response.status == 206 and match and int(match.group(1)) == offset else 0
+def _strong_etag(response: http.client.HTTPResponse) -> str | None:
+    """The response's ETag if it is a strong one (a weak ``W/`` tag may name other bytes)."""
+    etag = response.headers.get("ETag")
+    return etag if etag and etag.startswith('"') else None
+
+
+def _resumes(response: http.client.HTTPResponse, start: int, kept: dict[str, Any]) -> bool:
+    """Whether a ranged response continues the kept transfer: a 206 from ``start`` of the same file.
+
+    Same file: the strong ETag and the total size that the first response gave, both repeated.
+    """
+    match = re.fullmatch(r"bytes (\d+)-(\d+)/(\d+)", response.headers.get("Content-Range", "").strip())
+    return (
+        response.status == 206
+        and match is not None
+        and int(match[1]) == start
+        and int(match[3]) == kept["total"]
+        and int(match[2]) == kept["total"] - 1
+        and _strong_etag(response) == kept["etag"]
+    )
+
+
+def _link_refused(path: Path) -> CachePathError:
+    return CachePathError(f"{path} is a symlink: remove it (the zoo writes nothing through a link)")
+
+
+def _kept_transfer(partial: Path, record: Path) -> dict[str, Any] | None:
+    """The kept part's size and the validator of its first response; None when it cannot be resumed safely."""
+    for path in (partial, record):
+        if path.is_symlink():
+            raise _link_refused(path)
+    try:
+        kept = json.loads(record.read_text())
+        size = partial.stat().st_size
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(kept, dict) and isinstance(kept.get("etag"), str) and isinstance(kept.get("total"), int)):
+        return None
+    return {**kept, "size": size} if 0 < size < kept["total"] else None
+
+
+def _tail(partial: Path, count: int) -> bytes:
+    with open(partial, "rb") as handle:
+        handle.seek(-count, os.SEEK_END)
+        return handle.read(count)
 
 
 def _total_size(response: http.client.HTTPResponse, start: int) -> int | None:
@@ -174,8 +232,16 @@ def _stream(
         total=total, initial=start, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
         disable=None if progress else True,  # None: off when stderr is not a terminal
     )  # fmt: skip
-    with bar, open(partial, "ab" if start else "wb") as handle:
-        chunk = first
+    # O_NOFOLLOW: a .partial that is a link (to a file outside the cache) is never written through.
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if start else os.O_TRUNC) | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(partial, flags, 0o666)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise _link_refused(partial) from None
+        raise
+    with bar, os.fdopen(fd, "ab" if start else "wb") as handle:
+        chunk = first or response.read(_CHUNK)
         try:
             while chunk:
                 handle.write(chunk)
@@ -195,41 +261,60 @@ def fetch_file(url: str, dest: Path, *, progress: bool = True) -> Path:
     """Download ``url`` to ``dest``, following Drive's confirmation form; resumes a previous cut transfer.
 
     The bytes go to ``.DEST.partial`` beside ``dest`` (kept after a failure, so the next call resumes)
-    and are renamed to ``dest`` once complete.
+    and are renamed to ``dest`` once complete. A transfer resumes only when its first response gave a
+    strong ETag and a total size, the server repeats both, and the bytes it sends again before the
+    resume point equal the kept ones; otherwise it starts again from the first byte.
 
     Raises:
         TransferError: the transfer failed or the link gave a web page; the message says why.
+        CachePathError: the ``.partial`` (or its record) is a symlink.
     """
     partial = dest.with_name(f".{dest.name}.partial")
-    validator_file = dest.with_name(f".{dest.name}.validator")
-    offset = partial.stat().st_size if partial.is_file() else 0
-    validator = validator_file.read_text() if offset and validator_file.is_file() else None
+    record = dest.with_name(f".{dest.name}.validator")
+    kept = _kept_transfer(partial, record)
+    overlap = min(kept["size"], _OVERLAP) if kept else 0
+    start = kept["size"] - overlap if kept else 0
     # Cookies only from this transfer's own answers (Drive's older flow sets its confirm code as one).
     opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar()))
-    for _ in range(_MAX_CONFIRM_PAGES + 1):
-        response = _open(opener, url, offset, validator)
-        if response is None:
-            partial.unlink(missing_ok=True)
-            offset, validator = 0, None
-            response = _open(opener, url, offset, validator)
+    pages = 0
+    while True:
+        response = _open(opener, url, start, kept["etag"] if kept else None)
+        if response is None:  # 416: the kept part is not a prefix of the file (any longer)
+            kept, overlap, start = None, 0, 0
+            continue
         with response:
-            start = _resume_offset(response, offset)
             first = response.read(_CHUNK)
             is_page = "html" in response.headers.get("Content-Type", "") or first.lstrip()[:1] == b"<"
             if is_page and response.status != 206:  # a checkpoint (zip or pickle) never starts with "<"
+                pages += 1
+                if pages > _MAX_CONFIRM_PAGES:
+                    raise TransferError(f"Google Drive answered with {pages} confirmation pages in a row")
                 page = (first + response.read(_MAX_PAGE_BYTES)).decode("utf-8", "replace")
                 url = _confirm_url(page, response.geturl()) or ""
                 if not url:
                     raise TransferError(_page_problem(page, response.status))
                 continue
-            new_validator = response.headers.get("ETag") or response.headers.get("Last-Modified")
-            if new_validator:
-                atomic_write(validator_file, new_validator)
-            _stream(response, first, partial, start, label=dest.name, progress=progress)
-        os.replace(partial, dest)
-        validator_file.unlink(missing_ok=True)
-        return dest
-    raise TransferError(f"Google Drive answered with {_MAX_CONFIRM_PAGES + 1} confirmation pages in a row")
+            if kept and response.status == 206:
+                try:
+                    while len(first) < overlap and (more := response.read(_CHUNK)):
+                        first += more
+                except (http.client.IncompleteRead, OSError) as err:
+                    raise TransferError(f"the resumed transfer was cut at once ({err})") from err
+                if _resumes(response, start, kept) and first[:overlap] == _tail(partial, overlap):
+                    _stream(response, first[overlap:], partial, kept["size"], label=dest.name, progress=progress)
+                    break
+                kept, overlap, start = None, 0, 0  # not the kept file's continuation: start again from byte 0
+                continue
+            # The whole file (200), a fresh start: remember what a later resume must find again.
+            etag, total = _strong_etag(response), _total_size(response, 0)
+            record.unlink(missing_ok=True)
+            if etag and total:
+                atomic_write(record, json.dumps({"etag": etag, "total": total}))
+            _stream(response, first, partial, 0, label=dest.name, progress=progress)
+            break
+    os.replace(partial, dest)
+    record.unlink(missing_ok=True)
+    return dest
 
 
 # ----------------------------------------------------------------------------------------------
@@ -309,7 +394,7 @@ def fetch_release(
             f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
             f"or {_manual_route(entry)}."
         )
-    folder = cache_dir() / "downloads"
+    folder = inside_cache(cache_dir() / "downloads")
     folder.mkdir(parents=True, exist_ok=True)
     with locked(folder / f"{name}.lock"):
         done = cached()

@@ -150,8 +150,9 @@ def test_a_kept_part_longer_than_the_file_restarts_the_transfer(release, drive, 
     folder = hub.cache_dir() / "downloads"
     folder.mkdir(parents=True)
     (folder / ".tiny.pth.partial").write_bytes(b"\0" * (len(release.content) + 10))
+    (folder / ".tiny.pth.validator").write_text(json.dumps({"etag": f'"{release.etag}"', "total": 10}))
     _assert_encoder(rsp_zoo.load("tiny"), encoder)
-    assert drive.ranged_gets == 1 and _downloads() == []
+    assert drive.ranged_gets == 0 and _downloads() == []  # never resumed: the kept part is not a prefix
 
 
 class _RunsCode:
