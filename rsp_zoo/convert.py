@@ -44,6 +44,13 @@ REQUIRED_ENCODER_KEYS = (
     "norm.weight",
     "norm.bias",
 )
+# Kwargs a weights file may record (safetensors metadata, a Hub config.json, a trainer's model_config):
+# those its tensors show, which must agree with them, and the head count, which no shape shows.
+SHAPE_KWARGS = ("img_size", "patch_size", "in_chans", "embed_dim", "depth", "mlp_ratio", "qkv_bias")
+RECORDED_KWARGS = (*SHAPE_KWARGS, "num_heads")
+# Kwargs a record may repeat only with the value the zoo builds its encoders with (the first; any listed).
+_AS_BUILT: dict[str, tuple[Any, ...]] = {"global_pool": ("token",), "dynamic_img_size": (True, False)}
+_PLAIN_VIT_RE = re.compile(rf"vit_({'|'.join(VIT_SIZES)})_patch(\d+)_(\d+)")
 # ViT sizes by width: (name, heads, depth) as in timm's vit_*_patch16_224.
 _VIT_SIZES = {width: (size, heads, depth) for size, (width, heads, depth) in VIT_SIZES.items()}
 _ARGS_MODEL_RE = re.compile(r"vit_(tiny|small|base|large|huge)_patch(\d+)")
@@ -123,11 +130,16 @@ def safetensors_header(path: str | Path) -> dict[str, Any]:
             raise CheckpointError(f"{bad}: its header is not JSON ({err})") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{bad}: its header is a JSON {type(header).__name__}, not an object")
+    meta = header.get("__metadata__", {})
+    if not (isinstance(meta, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items())):
+        raise CheckpointError(f"{bad}: its __metadata__ must map strings to strings, got {str(meta)[:80]}")
     data_bytes, end = size - 8 - length, 0
     for key, info in header.items():
         if key == "__metadata__":
             continue
-        ok = isinstance(info, dict) and info.get("dtype") in _DTYPE_BYTES and isinstance(info.get("shape"), list)
+        shape = info.get("shape") if isinstance(info, dict) else None
+        ok = isinstance(info, dict) and info.get("dtype") in _DTYPE_BYTES and isinstance(shape, list)
+        ok = ok and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape)
         offsets = info.get("data_offsets") if ok else None
         if not ok or not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(v, int) for v in offsets)):
             raise CheckpointError(f"{bad}: tensor {key!r} has a malformed entry {str(info)[:80]}")
@@ -146,7 +158,7 @@ def safetensors_shapes(path: str | Path) -> tuple[dict[str, list[int]], dict[str
     """(tensor shapes, metadata) of a checked safetensors file, without reading the tensors."""
     header = safetensors_header(path)
     meta = header.pop("__metadata__", None) or {}
-    return {k: v["shape"] for k, v in header.items()}, {str(k): str(v) for k, v in meta.items()}
+    return {k: v["shape"] for k, v in header.items()}, meta
 
 
 def read_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
@@ -186,13 +198,13 @@ def read_release(path: str | Path) -> dict[str, Any]:
             f"refused to load {path}: it needs {', '.join(unsafe)} to unpickle, which could run code. "
             "Only checkpoints holding tensors, plain containers and argparse.Namespace are read."
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, AttributeError) as err:
+    except Exception as err:  # torch's unpickler fails on garbage bytes with many types (IndexError, KeyError, ...)
         raise CheckpointError(f"{path} is not a readable torch checkpoint ({_torch_reason(err)})") from None
     if isinstance(checkpoint, Mapping) and isinstance(checkpoint.get("model"), Mapping):
         return dict(checkpoint)
     if isinstance(checkpoint, Mapping) and checkpoint and all(isinstance(v, torch.Tensor) for v in checkpoint.values()):
         return {"model": dict(checkpoint)}
-    keys = sorted(checkpoint)[:10] if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
+    keys = sorted(map(str, checkpoint))[:10] if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
     raise CheckpointError(f"{path} holds no state dict under 'model' (found {keys})")
 
 
@@ -224,6 +236,9 @@ def encoder_state_dict(state_dict: Mapping[str, Any]) -> dict[str, torch.Tensor]
         CheckpointError: a value is not a tensor, or the encoder keys are missing (named).
     """
     keys = list(state_dict)
+    not_names = [k for k in keys if not isinstance(k, str)]
+    if not_names:
+        raise CheckpointError(f"state dict keys {not_names[:5]} are not strings: it is not a model's state dict")
     if keys and all(k.startswith("module.") for k in keys):  # saved from a DistributedDataParallel wrapper
         state_dict = {k[len("module.") :]: v for k, v in state_dict.items()}
     encoder = {k: v for k, v in state_dict.items() if not k.startswith(PRETRAINING_ONLY_PREFIXES)}
@@ -238,7 +253,9 @@ def encoder_state_dict(state_dict: Mapping[str, Any]) -> dict[str, torch.Tensor]
 
 def architecture_from_args(args: Any) -> str | None:
     """timm architecture named by a release's ``args.model``: ``rsp_vit_small_patch16`` -> ``vit_small_patch16_224``."""
-    model = getattr(args, "model", None) if not isinstance(args, Mapping) else args.get("model")
+    # The authors' args say model=...; training/pretrain.py's args and model_config say arch=...
+    get = args.get if isinstance(args, Mapping) else lambda key: getattr(args, key, None)
+    model = get("model") or get("arch")
     match = _ARGS_MODEL_RE.search(model) if isinstance(model, str) else None
     if match is None:
         return None
@@ -246,43 +263,158 @@ def architecture_from_args(args: Any) -> str | None:
     return arch if timm.is_model(arch) else None
 
 
+def shape_of(value: Any) -> tuple[int, ...]:
+    """A tensor's shape, or a shape given as a sequence, as a tuple."""
+    return tuple(value) if isinstance(value, (tuple, list)) else tuple(value.shape)
+
+
+def _shape_table(shapes: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
+    """Tensor shapes keyed by name, checked: string keys, shapes of non-negative ints."""
+    table = {}
+    for key, value in shapes.items():
+        shape = value if isinstance(value, (tuple, list)) else getattr(value, "shape", None)
+        if not isinstance(key, str):
+            raise CheckpointError(f"the weights have a key {key!r} that is not a string: they are not a state dict")
+        if shape is None or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape):
+            raise CheckpointError(f"tensor {key!r} has a malformed shape {value!r}")
+        table[key] = tuple(shape)
+    return table
+
+
+def _need_shape(shapes: dict[str, tuple[int, ...]], key: str, ndim: int, what: str) -> tuple[int, ...]:
+    if len(shapes[key]) != ndim or 0 in shapes[key]:
+        raise CheckpointError(f"tensor {key!r} has shape {list(shapes[key])}, but a ViT's is {what}")
+    return shapes[key]
+
+
+def _shown_kwargs(shapes: dict[str, tuple[int, ...]]) -> dict[str, Any]:
+    """The architecture kwargs an encoder's tensors show (``SHAPE_KWARGS``), as full values."""
+    missing = [k for k in REQUIRED_ENCODER_KEYS if k not in shapes]
+    if missing:
+        raise CheckpointError(f"the weights lack the encoder keys {missing}")
+    dim = _need_shape(shapes, "cls_token", 3, "[1, 1, width]")[-1]
+    proj = _need_shape(shapes, "patch_embed.proj.weight", 4, "[width, channels, patch, patch]")
+    tokens = _need_shape(shapes, "pos_embed", 3, "[1, 1 + grid * grid, width]")[1]
+    hidden = _need_shape(shapes, "blocks.0.mlp.fc1.weight", 2, "[hidden, width]")[0]
+    grid = math.isqrt(max(tokens - 1, 0))
+    if grid == 0 or grid * grid != tokens - 1 or proj[-1] != proj[-2]:
+        raise CheckpointError(f"pos_embed {list(shapes['pos_embed'])} is not [CLS] + a square grid of square patches")
+    blocks = [int(m[1]) for k in shapes if (m := re.match(r"blocks\.(\d+)\.", k))]
+    return {
+        "img_size": grid * proj[-1],
+        "patch_size": proj[-1],
+        "in_chans": proj[1],
+        "embed_dim": dim,
+        "depth": 1 + max(blocks),
+        "mlp_ratio": hidden / dim,
+        "qkv_bias": "blocks.0.attn.qkv.bias" in shapes,
+    }
+
+
+def _architecture_defaults(architecture: Any, source: str) -> dict[str, Any]:
+    """The kwargs a plain timm ViT name stands for; CheckpointError for any other name."""
+    match = _PLAIN_VIT_RE.fullmatch(architecture) if isinstance(architecture, str) else None
+    if match is None or not timm.is_model(architecture):
+        raise CheckpointError(
+            f"{source} records the architecture {architecture!r}: a weights file may name a plain timm ViT only "
+            f"(vit_SIZE_patchP_IMG with SIZE one of {', '.join(VIT_SIZES)}, e.g. vit_small_patch16_224); fix or "
+            "remove its 'architecture'"
+        )
+    width, heads, depth = VIT_SIZES[match[1]]
+    patch, img = int(match[2]), int(match[3])
+    return {"img_size": img, "patch_size": patch, "in_chans": 3, "embed_dim": width, "depth": depth,
+            "mlp_ratio": 4.0, "qkv_bias": True, "num_heads": heads}  # fmt: skip
+
+
+def _same(key: str, recorded: Any, shown: Any) -> bool:
+    if key == "img_size" and isinstance(recorded, (list, tuple)):
+        return list(recorded) == [shown, shown]
+    if key == "mlp_ratio":
+        return abs(float(recorded) - shown) < 1e-6
+    return recorded == shown
+
+
+def weights_architecture(
+    shapes: Mapping[str, Any],
+    architecture: Any = None,
+    recorded: Mapping[str, Any] | None = None,
+    *,
+    source: str = "the weights",
+) -> tuple[str, dict[str, Any]]:
+    """The timm architecture and kwargs an encoder's weights are built with, read from their tensor shapes.
+
+    A file may record its architecture (a plain timm ViT, ``vit_SIZE_patchP_IMG``: all compute the same
+    way, only their sizes differ) and kwargs (``RECORDED_KWARGS``). What the tensors show must agree
+    with the record; only the head count, which no shape shows, is taken from it.
+
+    Args:
+        shapes: encoder tensors keyed by timm names, or their shapes (sequences of ints).
+        architecture: the recorded architecture (``args.model``, file metadata), or None: chosen by width.
+        recorded: the recorded kwargs (safetensors ``model_kwargs``, a Hub ``model_args``, a ``model_config``).
+        source: the file, for messages.
+
+    Returns:
+        (architecture, kwargs where they differ from its defaults).
+
+    Raises:
+        CheckpointError: malformed shapes, an architecture that is not a plain ViT, or a record the
+            tensors contradict (named).
+    """
+    table = _shape_table(shapes)
+    shown = _shown_kwargs(table)
+    if architecture is None:
+        size = _VIT_SIZES.get(shown["embed_dim"])
+        if size is None:
+            raise CheckpointError(
+                f"{source}: no standard ViT has width {shown['embed_dim']} (known widths {sorted(_VIT_SIZES)}), "
+                "and the file records no architecture"
+            )
+        architecture = f"vit_{size[0]}_patch{shown['patch_size']}_224"
+        if not timm.is_model(architecture):
+            architecture = f"vit_{size[0]}_patch16_224"
+    defaults = _architecture_defaults(architecture, source)
+    recorded = dict(recorded or {})
+    for key, allowed in _AS_BUILT.items():  # timm's save_config_for_hf repeats them: fine when they agree
+        value = recorded.pop(key, allowed[0])
+        if value not in allowed:
+            raise CheckpointError(
+                f"{source} records {key}={value!r}, but its encoder computes with {key}={allowed[0]!r}: the record "
+                "contradicts the weights; fix or remove it"
+            )
+    refused = sorted(str(k) for k in set(recorded) - set(RECORDED_KWARGS))
+    if refused:
+        raise CheckpointError(
+            f"{source} records the model kwargs {refused}, which a weights file may not set: its tensors cannot "
+            f"confirm them (allowed: {', '.join(RECORDED_KWARGS)}); remove them from the file's model_kwargs"
+        )
+    problem = model_kwargs_problem(recorded)
+    if problem:
+        raise CheckpointError(f"{source} {problem}")
+    for key, value in recorded.items():
+        if key in shown and not _same(key, value, shown[key]):
+            raise CheckpointError(
+                f"{source} records {key}={value!r}, but its tensors show {key}={shown[key]!r}: the record "
+                "contradicts the weights; fix or remove it"
+            )
+    kwargs = {k: v for k, v in shown.items() if not _same(k, defaults[k], v)}
+    heads = recorded.get("num_heads", defaults["num_heads"])
+    if shown["embed_dim"] % heads:
+        raise CheckpointError(
+            f"{source}: {heads} heads do not divide its width {shown['embed_dim']}; record its num_heads"
+        )
+    if heads != defaults["num_heads"]:
+        kwargs["num_heads"] = heads
+    return architecture, kwargs
+
+
 def infer_architecture(state_dict: Mapping[str, Any], architecture: str | None = None) -> tuple[str, dict[str, Any]]:
-    """timm architecture and kwargs that fit a ViT encoder's tensors.
+    """timm architecture and kwargs that fit a ViT encoder's tensors (:func:`weights_architecture` with no record).
 
     Args:
         state_dict: encoder tensors keyed by timm names, or their shapes (sequences of ints).
         architecture: the architecture if known (``args.model``, file metadata); else chosen by width.
-
-    Returns:
-        (architecture, kwargs such as ``img_size``/``depth`` where they differ from its defaults).
     """
-    shapes = {k: tuple(v) if isinstance(v, (tuple, list)) else tuple(v.shape) for k, v in state_dict.items()}
-    missing = [k for k in REQUIRED_ENCODER_KEYS if k not in shapes]
-    if missing:
-        raise CheckpointError(f"the weights lack the encoder keys {missing}")
-    dim, patch = shapes["cls_token"][-1], shapes["patch_embed.proj.weight"][-1]
-    depth = 1 + max(int(k.split(".")[1]) for k in shapes if k.startswith("blocks."))
-    grid = math.isqrt(shapes["pos_embed"][1] - 1)
-    if grid * grid != shapes["pos_embed"][1] - 1:
-        raise CheckpointError(f"pos_embed {shapes['pos_embed']} is not [CLS] + a square grid")
-    size = _VIT_SIZES.get(dim)
-    if architecture is None:
-        if size is None:
-            raise CheckpointError(f"no standard ViT has width {dim}; known widths {sorted(_VIT_SIZES)}")
-        architecture = f"vit_{size[0]}_patch{patch}_224"
-        if not timm.is_model(architecture):
-            architecture = f"vit_{size[0]}_patch16_224"
-    kwargs: dict[str, Any] = {}
-    if f"patch{patch}_" not in architecture:
-        kwargs["patch_size"] = patch
-    if grid * patch != 224:
-        kwargs["img_size"] = grid * patch
-    if size is not None and depth != size[2]:
-        kwargs["depth"] = depth
-    mlp_ratio = shapes["blocks.0.mlp.fc1.weight"][0] / dim
-    if mlp_ratio != 4:
-        kwargs["mlp_ratio"] = mlp_ratio
-    return architecture, kwargs
+    return weights_architecture(state_dict, architecture)
 
 
 def check_fits(

@@ -25,7 +25,7 @@ from timm.models.vision_transformer import VisionTransformer
 from . import convert, hub
 from .errors import CheckpointError
 from .pos_embed import sincos_2d
-from .registry import DEFAULT_PREPROCESSING, model_info
+from .registry import DEFAULT_PREPROCESSING, ManifestError, model_info, validate_preprocessing
 
 _CHECKPOINT_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
 
@@ -112,7 +112,6 @@ def load_weights_(model: VisionTransformer, tensors: Mapping[str, torch.Tensor],
     """
     from timm.models.vision_transformer import checkpoint_filter_fn
 
-    convert.check_finite(tensors, source)
     state = checkpoint_filter_fn(dict(tensors), model)
     fresh_head = {f"head.{k}" for k, _ in model.head.named_parameters()} if model.num_classes else set()
     try:
@@ -125,6 +124,8 @@ def load_weights_(model: VisionTransformer, tensors: Mapping[str, torch.Tensor],
             f"{source} does not fit the model: missing keys {sorted(missing)[:6]}, "
             f"unexpected keys {sorted(result.unexpected_keys)[:6]}"
         )
+    # After the cast to the model's dtype: float64 values beyond float32's range become Inf only here.
+    convert.check_finite(model.state_dict(), f"{source} (as {model.pos_embed.dtype})")
 
 
 def _with_weights(
@@ -139,18 +140,26 @@ def _with_weights(
     return model
 
 
-def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str | None = None) -> dict[str, Any]:
+def entry_for_weights(
+    shapes: Mapping[str, Any],
+    *,
+    name: str,
+    architecture: Any = None,
+    recorded: Mapping[str, Any] | None = None,
+    source: str | None = None,
+) -> dict[str, Any]:
     """A pseudo manifest entry for weights that have none (a local file), read from tensor shapes.
 
     Args:
         shapes: tensors, or their shapes, keyed by timm names.
         name: what to call the model (its ``pretrained_cfg`` tag).
         architecture: the timm architecture when the file names it.
+        recorded: kwargs the file records; the tensors must agree (``convert.weights_architecture``).
+        source: the file, for messages (default: ``name``).
     """
-    arch, kwargs = convert.infer_architecture(shapes, architecture)
-    img_size = kwargs.get("img_size", 224)
-    proj = shapes["patch_embed.proj.weight"]  # (D, 3, patch, patch); present, infer_architecture checked
-    patch = int((proj if isinstance(proj, (list, tuple)) else proj.shape)[-1])
+    arch, kwargs = convert.weights_architecture(shapes, architecture, recorded, source=source or name)
+    img_size = kwargs.get("img_size", int(arch.rsplit("_", 1)[1]))
+    patch = int(convert.shape_of(shapes["patch_embed.proj.weight"])[-1])
     return {
         "name": name,
         "architecture": arch,
@@ -164,7 +173,7 @@ def entry_for_weights(shapes: Mapping[str, Any], *, name: str, architecture: str
 
 
 def _metadata_kwargs(meta: Mapping[str, str], path: Path) -> dict[str, Any]:
-    """The architecture kwargs a safetensors header may carry (``model_kwargs``, written by training/export.py)."""
+    """The kwargs a safetensors header records (``model_kwargs``, written by training/export.py), unchecked."""
     if "model_kwargs" not in meta:
         return {}
     try:
@@ -173,23 +182,22 @@ def _metadata_kwargs(meta: Mapping[str, str], path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: its 'model_kwargs' metadata is not JSON ({err})") from None
     if not isinstance(kwargs, dict):
         raise CheckpointError(f"{path}: its 'model_kwargs' metadata must be a JSON object, got {kwargs!r}")
-    return convert.check_model_kwargs(kwargs, str(path))
+    return kwargs
 
 
 def _release_entry(path: Path, checkpoint: dict[str, Any], state_dict: dict[str, torch.Tensor]) -> dict[str, Any]:
     """The pseudo entry of a ``.pth``: ``args.model`` fixes the architecture, its depth included."""
-    arch = convert.architecture_from_args(checkpoint.get("args"))
-    entry = entry_for_weights(state_dict, name=path.stem, architecture=arch)
     model_config = checkpoint.get("model_config")
-    if arch is not None and not isinstance(model_config, Mapping):
+    if not isinstance(model_config, Mapping):
+        model_config = None
+    arch = convert.architecture_from_args(checkpoint.get("args")) or convert.architecture_from_args(model_config)
+    # The head count shows in no tensor shape, and a non-standard width defeats the shape reading:
+    # a checkpoint of training/pretrain.py records both in its model_config.
+    recorded = {k: model_config[k] for k in convert.RECORDED_KWARGS if k in model_config} if model_config else None
+    entry = entry_for_weights(state_dict, name=path.stem, architecture=arch, recorded=recorded, source=str(path))
+    if arch is not None and model_config is None:
         # A file cut short must not load as a smaller model than the one it says it is.
         entry["model_kwargs"].pop("depth", None)
-    # The head count shows in no tensor shape, and a non-standard width defeats the shape
-    # reading: a checkpoint of training/pretrain.py records both in its model_config.
-    if isinstance(model_config, Mapping):
-        for key in ("embed_dim", "depth", "num_heads"):
-            if isinstance(model_config.get(key), int):
-                entry["model_kwargs"][key] = model_config[key]
     return entry
 
 
@@ -197,9 +205,11 @@ def _load_local(path: Path, pretrained: bool, timm_kwargs: dict[str, Any]) -> Vi
     path = convert.require_file(path)
     if path.suffix == ".safetensors":
         shapes, meta = convert.safetensors_shapes(path)
-        entry = entry_for_weights(shapes, name=path.stem, architecture=meta.get("architecture"))
         # training/export.py records the kwargs that shapes cannot tell (e.g. the number of heads).
-        entry["model_kwargs"].update(_metadata_kwargs(meta, path))
+        recorded = _metadata_kwargs(meta, path)
+        entry = entry_for_weights(
+            shapes, name=path.stem, architecture=meta.get("architecture"), recorded=recorded, source=str(path)
+        )
         if not pretrained:
             return create_encoder(entry, **timm_kwargs)
         return _with_weights(entry, convert.read_safetensors(path), str(path), timm_kwargs, file=path)
@@ -222,17 +232,18 @@ def _load_hf_repo(spec: str, pretrained: bool, timm_kwargs: dict[str, Any]) -> V
     model_args = config.get("model_args", {})
     if not isinstance(model_args, dict) or not isinstance(hub_cfg, dict):
         raise CheckpointError(f"{spec}: config.json's model_args and pretrained_cfg must be JSON objects")
-    entry = {
-        "name": spec,
-        "architecture": config.get("architecture") or hub_cfg.get("architecture"),
-        "model_kwargs": convert.check_model_kwargs(model_args, f"{spec}'s config.json"),
-        "input_size": list(hub_cfg.get("input_size", (3, 224, 224))),
-        **{k: hub_cfg.get(k, v) for k, v in DEFAULT_PREPROCESSING.items()},
-        "license": hub_cfg.get("license"),
-        "source": {},
-    }
-    if not entry["architecture"]:
+    architecture = config.get("architecture") or hub_cfg.get("architecture")
+    if not architecture:
         raise ValueError(f"{spec}: config.json names no architecture")
+    shapes, _ = convert.safetensors_shapes(weights)
+    source = f"{spec}'s config.json"
+    entry = entry_for_weights(shapes, name=spec, architecture=architecture, recorded=model_args, source=source)
+    entry.update({k: hub_cfg.get(k, v) for k, v in DEFAULT_PREPROCESSING.items()})
+    entry.update(input_size=hub_cfg.get("input_size", entry["input_size"]), license=hub_cfg.get("license"))
+    try:
+        validate_preprocessing(spec, entry)
+    except ManifestError as err:
+        raise CheckpointError(f"{source}'s pretrained_cfg: {err}") from None
     if not pretrained:
         return create_encoder(entry, **timm_kwargs)
     return _with_weights(entry, convert.read_safetensors(weights), f"{spec} weights", timm_kwargs, file=weights)

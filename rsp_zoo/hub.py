@@ -334,10 +334,10 @@ def import_release(name: str, file: str | Path) -> Path:
         raise CheckpointError(
             f"{file} is a {named} checkpoint (args.model), but {entry['name']} is a {entry['architecture']}"
         )
-    convert.check_finite(encoder, str(file))
     convert.check_fits(encoder, entry["architecture"], entry["model_kwargs"], str(file))
     # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype.
     encoder = {k: v.float() if v.is_floating_point() else v for k, v in encoder.items()}
+    convert.check_finite(encoder, f"{file} (as torch.float32)")  # after the cast: 1e300 in float64 is Inf here
     args = checkpoint.get("args")
     provenance = {
         "imported_from": str(file.resolve()),

@@ -203,21 +203,7 @@ def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> N
     problem = model_kwargs_problem(entry["model_kwargs"])
     if problem:
         raise ManifestError(f"manifest entry {name!r} {problem}")
-    if entry["interpolation"] not in INTERPOLATIONS or entry["crop_mode"] not in CROP_MODES:
-        raise ManifestError(
-            f"manifest entry {name!r}: interpolation must be one of {', '.join(INTERPOLATIONS)} and crop_mode one "
-            f"of {', '.join(CROP_MODES)}; got {entry['interpolation']!r} and {entry['crop_mode']!r}"
-        )
-    if not 0 < entry["crop_pct"] <= 1:
-        raise ManifestError(f"manifest entry {name!r}: crop_pct must be in (0, 1], got {entry['crop_pct']!r}")
-    if len(entry["input_size"]) != 3 or not all(isinstance(v, int) and v > 0 for v in entry["input_size"]):
-        raise ManifestError(f"manifest entry {name!r}: input_size must be [C, H, W] of positive ints")
-    for field in ("mean", "std"):
-        values = entry[field]
-        if len(values) != entry["input_size"][0] or not all(isinstance(v, (int, float)) for v in values):
-            raise ManifestError(f"manifest entry {name!r}: {field} must hold one number per channel")
-    if any(v <= 0 for v in entry["std"]):
-        raise ManifestError(f"manifest entry {name!r}: std must be positive")
+    validate_preprocessing(name, entry)
     if entry["patch_size"] <= 0 or any(v % entry["patch_size"] for v in entry["input_size"][1:]):
         raise ManifestError(f"manifest entry {name!r}: input size must be a multiple of patch_size")
     sha = entry["sha256"]
@@ -249,17 +235,41 @@ def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> N
     _validate_golden(name, entry["golden"])
 
 
+def validate_preprocessing(name: str, entry: Mapping[str, Any]) -> None:
+    """Raise ManifestError naming the first bad preprocessing field of an entry (or of a Hub pretrained_cfg)."""
+    where = f"manifest entry {name!r}"
+    if entry["interpolation"] not in INTERPOLATIONS or entry["crop_mode"] not in CROP_MODES:
+        raise ManifestError(
+            f"{where}: interpolation must be one of {', '.join(INTERPOLATIONS)} and crop_mode one "
+            f"of {', '.join(CROP_MODES)}; got {entry['interpolation']!r} and {entry['crop_mode']!r}"
+        )
+    if not _number(entry["crop_pct"]) or not 0 < entry["crop_pct"] <= 1:
+        raise ManifestError(f"{where}: crop_pct must be in (0, 1], got {entry['crop_pct']!r}")
+    size = entry["input_size"]
+    if not isinstance(size, (list, tuple)) or len(size) != 3 or not all(_positive_int(v) for v in size):
+        raise ManifestError(f"{where}: input_size must be [C, H, W] of positive ints")
+    for field in ("mean", "std"):
+        values = entry[field]
+        if not isinstance(values, (list, tuple)) or len(values) != size[0] or not all(_number(v) for v in values):
+            raise ManifestError(f"{where}: {field} must hold one number per channel")
+    if any(v <= 0 or v == float("inf") for v in entry["std"]):
+        raise ManifestError(f"{where}: std must be positive and finite")
+
+
 def _validate_golden(name: str, golden: dict[str, Any] | None) -> None:
     if golden is None:
         return
     missing = [k for k in GOLDEN_KEYS if k not in golden]
     if missing or set(golden) - set(GOLDEN_KEYS):
         raise ManifestError(f"manifest entry {name!r}: golden needs exactly the fields {list(GOLDEN_KEYS)}")
-    numbers = [golden[k] for k in ("cls_mean", "cls_std", "cls_norm", "atol")] + list(golden["cls_head"])
+    head = golden["cls_head"] if isinstance(golden["cls_head"], list) else [None]
+    numbers = [*(golden[k] for k in ("cls_mean", "cls_std", "cls_norm", "atol")), *head]
     if not isinstance(golden["image"], str) or not all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers
     ):
         raise ManifestError(f"manifest entry {name!r}: golden.image is a string, the other golden fields numbers")
+    if not all(abs(v) < float("inf") for v in numbers) or not golden["atol"] > 0:  # NaN fails both comparisons
+        raise ManifestError(f"manifest entry {name!r}: golden numbers must be finite, and its atol positive")
 
 
 def validate_manifest(manifest: dict[str, Any], *, user: bool = False) -> None:

@@ -8,6 +8,7 @@ preprocessing all move these numbers; :func:`golden_stats` computes the record.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,12 +52,34 @@ def golden_stats(model: torch.nn.Module) -> dict[str, Any]:
     }
 
 
+def _nonfinite(stats: dict[str, Any]) -> list[str]:
+    """The statistics of a record (computed or golden) that are NaN or Inf."""
+    bad = [key for key in ("cls_mean", "cls_std", "cls_norm") if not math.isfinite(stats[key])]
+    return bad + (["cls_head"] if not all(math.isfinite(v) for v in stats["cls_head"]) else [])
+
+
+def output_problems(stats: dict[str, Any]) -> list[str]:
+    """What is wrong with computed [CLS] statistics on their own: NaN or Inf (empty: nothing)."""
+    bad = _nonfinite(stats)
+    return [f"the model's [CLS] embedding is not finite ({', '.join(bad)}: {stats})"] if bad else []
+
+
 def compare_golden(stats: dict[str, Any], golden: dict[str, Any]) -> list[str]:
-    """Differences between computed stats and a golden record beyond its ``atol`` (empty: they agree)."""
+    """Differences between computed stats and a golden record beyond its ``atol`` (empty: they agree).
+
+    Non-finite statistics, or a golden record with a non-finite value or a tolerance that is not a
+    positive finite number, never agree.
+    """
     if stats["image"] != golden["image"]:
         return [f"golden record is for image {golden['image']!r}, this version computes {stats['image']!r}"]
     atol = float(golden["atol"])
-    problems = []
+    problems = output_problems(stats)
+    if not (math.isfinite(atol) and atol > 0):
+        problems.append(f"the golden record's atol {golden['atol']!r} is not a positive finite number")
+    if _nonfinite(golden):
+        problems.append(f"the golden record holds non-finite values ({', '.join(_nonfinite(golden))})")
+    if problems:
+        return problems
     for key in ("cls_mean", "cls_std", "cls_norm"):
         if abs(stats[key] - golden[key]) > atol:
             problems.append(f"{key} {stats[key]:.6f} != {golden[key]:.6f}")
@@ -129,7 +152,9 @@ def verify(name: str) -> VerifyReport:
         report.checks.append(("load", False, str(err)))
         return report
     if entry["golden"] is None:
-        report.checks.append(("golden", True, f"none recorded in the manifest (hash check only); computed {stats}"))
+        problems = output_problems(stats)
+        detail = "; ".join(problems) or f"none recorded in the manifest (hash check only); computed {stats}"
+        report.checks.append(("golden", not problems, detail))
     else:
         problems = compare_golden(stats, entry["golden"])
         detail = "; ".join(problems) if problems else f"[CLS] statistics match within {entry['golden']['atol']}"
