@@ -66,7 +66,7 @@ def _vit_param_count(architecture: str, model_kwargs: dict[str, Any]) -> int | N
     """
     import re
 
-    from .registry import VIT_SIZES
+    from .architectures import VIT_SIZES
 
     match = re.fullmatch(rf"vit_({'|'.join(VIT_SIZES)})_patch(\d+)_(\d+)", architecture)
     if match is None or not set(model_kwargs) <= _VIT_COUNTED_KWARGS:
@@ -90,7 +90,7 @@ def _param_count(entry: dict[str, Any]) -> int | None:
     None when they cannot be counted. timm sees checked architecture kwargs only: anything else (a
     ``checkpoint_path``, say) would make it read a file.
     """
-    from .registry import ARCHITECTURE_RE, model_kwargs_problem
+    from .architectures import ARCHITECTURE_RE, model_kwargs_problem
 
     architecture, kwargs = entry["architecture"], entry["model_kwargs"]
     if not ARCHITECTURE_RE.fullmatch(architecture) or model_kwargs_problem(kwargs) is not None:

@@ -27,8 +27,8 @@ from typing import Any
 import timm
 import torch
 
+from .architectures import VIT_SIZES, model_kwargs_problem
 from .errors import CheckpointError
-from .registry import VIT_SIZES, model_kwargs_problem
 
 # Pre-training-only parts of the RSP model (paper Sec. 3): the decoder, its [MASK] token, posterior
 # and prior (``mae_decoder_``: the separate MAE decoder of that ablation, in training/pretrain.py checkpoints).
@@ -81,7 +81,7 @@ def require_file(path: str | Path, what: str = "weights file") -> Path:
 
 
 def check_model_kwargs(kwargs: Mapping[str, Any], source: str) -> dict[str, Any]:
-    """``kwargs`` if each is an architecture kwarg with a valid value (``registry.ARCHITECTURE_KWARGS``); else
+    """``kwargs`` if each is an architecture kwarg with a valid value (``architectures.ARCHITECTURE_KWARGS``); else
     CheckpointError."""
     problem = model_kwargs_problem(kwargs)
     if problem:

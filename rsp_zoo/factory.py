@@ -3,7 +3,7 @@
 ``create_encoder`` is the one builder (``training/`` uses it too). The weights come from ``hub.py``
 (verified) or from a file the caller names, and are loaded here, strictly, from that file: timm
 is asked for the architecture only (``pretrained=False``), and a file may set architecture kwargs
-only (``registry.ARCHITECTURE_KWARGS``), so it cannot point timm at other weights. The entry's
+only (``architectures.ARCHITECTURE_KWARGS``), so it cannot point timm at other weights. The entry's
 preprocessing travels with the model as ``model.pretrained_cfg`` (timm's way), so
 ``timm.data.resolve_model_data_config(model)`` + ``timm.data.create_transform(**cfg)`` and
 :func:`rsp_zoo.preprocess` agree. The cfg describes our weights only: ``file`` is the verified
@@ -97,7 +97,7 @@ def create_encoder(entry: dict[str, Any], **timm_kwargs: Any) -> VisionTransform
 
     Args:
         entry: a manifest entry, or any dict with ``architecture``, ``model_kwargs`` (architecture
-            kwargs only, see ``registry.ARCHITECTURE_KWARGS``) and the preprocessing fields.
+            kwargs only, see ``architectures.ARCHITECTURE_KWARGS``) and the preprocessing fields.
         **timm_kwargs: further ``timm.create_model`` kwargs from the caller (e.g. ``drop_path_rate``).
     """
     model = _build(entry, timm_kwargs)

@@ -24,11 +24,13 @@ import json
 import os
 import re
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from .architectures import ARCHITECTURE_RE, is_number, is_positive_int, model_kwargs_problem
 
 MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
 HOME_ENV = "RSP_ZOO_HOME"
@@ -37,60 +39,6 @@ USER_MANIFEST = "user_manifest.json"  # in cache_dir(): the user's own models (a
 _SHA256_CHARS = set("0123456789abcdef")
 # A model name or alias: it names a cache folder, so no "/", "\\", "..", NUL or leading dot.
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}")
-# A timm architecture name: no "hf-hub:" / "local-dir:" prefix, no ".tag" (those make timm fetch or pick weights).
-ARCHITECTURE_RE = re.compile(r"[a-z][a-z0-9_]*")
-
-# timm's plain ViT sizes by name: (width, heads, depth), as in vit_<size>_patch16_224.
-VIT_SIZES: dict[str, tuple[int, int, int]] = {
-    "tiny": (192, 3, 12),
-    "small": (384, 6, 12),
-    "base": (768, 12, 12),
-    "large": (1024, 16, 24),
-}
-
-
-def _positive_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value > 0
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value  # not NaN
-
-
-def _flag(value: Any) -> bool:
-    return isinstance(value, bool)
-
-
-def _image_size(value: Any) -> bool:
-    pair = isinstance(value, (list, tuple)) and len(value) == 2 and all(_positive_int(v) for v in value)
-    return _positive_int(value) or pair
-
-
-# The timm VisionTransformer kwargs an entry or a weights file may set, each with its check and the words
-# for it: they shape the network and nothing else. Anything naming a weights source (pretrained_cfg,
-# pretrained_cfg_overlay, checkpoint_path, ...) would let the entry choose other weights, or run a pickle.
-ARCHITECTURE_KWARGS: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "img_size": (_image_size, "a positive int or [H, W]"),
-    "patch_size": (_positive_int, "a positive int"),
-    "in_chans": (_positive_int, "a positive int"),
-    "embed_dim": (_positive_int, "a positive int"),
-    "depth": (_positive_int, "a positive int"),
-    "num_heads": (_positive_int, "a positive int"),
-    "mlp_ratio": (lambda v: _number(v) and v > 0, "a positive number"),
-    "qkv_bias": (_flag, "true or false"),
-    "qk_norm": (_flag, "true or false"),
-    "init_values": (lambda v: v is None or _number(v), "a number or null"),
-    "class_token": (_flag, "true or false"),
-    "reg_tokens": (lambda v: v == 0 or _positive_int(v), "an int >= 0"),
-    "no_embed_class": (_flag, "true or false"),
-    "pos_embed": (lambda v: v in ("learn", "none", ""), "'learn', 'none' or ''"),
-    "pre_norm": (_flag, "true or false"),
-    "final_norm": (_flag, "true or false"),
-    "fc_norm": (lambda v: v is None or _flag(v), "true, false or null"),
-    "global_pool": (lambda v: v in ("", "avg", "avgmax", "max", "token", "map"), "'token', 'avg', 'max', ..."),
-    "dynamic_img_size": (_flag, "true or false"),
-    "dynamic_img_pad": (_flag, "true or false"),
-}
 # What preprocessing fields may say (timm.data's choices).
 INTERPOLATIONS = ("bicubic", "bilinear", "nearest", "lanczos", "box", "hamming")
 CROP_MODES = ("center", "squash", "border")
@@ -148,21 +96,6 @@ DEFAULT_PREPROCESSING: dict[str, Any] = {
 
 class ManifestError(ValueError):
     """The manifest (or one entry of it) does not follow the schema."""
-
-
-def model_kwargs_problem(kwargs: Mapping[str, Any]) -> str | None:
-    """What is wrong with a set of timm kwargs (not architecture kwargs, or a bad value); None when nothing is."""
-    refused = sorted(str(k) for k in set(kwargs) - set(ARCHITECTURE_KWARGS))
-    if refused:
-        return (
-            f"sets the model kwargs {refused}, which are not architecture kwargs "
-            f"(allowed: {', '.join(sorted(ARCHITECTURE_KWARGS))})"
-        )
-    for key, value in kwargs.items():
-        check, words = ARCHITECTURE_KWARGS[key]
-        if not check(value):
-            return f"sets the model kwarg {key!r} to {value!r}; it must be {words}"
-    return None
 
 
 def check_name(name: Any, what: str = "model name") -> str:
@@ -243,14 +176,14 @@ def validate_preprocessing(name: str, entry: Mapping[str, Any]) -> None:
             f"{where}: interpolation must be one of {', '.join(INTERPOLATIONS)} and crop_mode one "
             f"of {', '.join(CROP_MODES)}; got {entry['interpolation']!r} and {entry['crop_mode']!r}"
         )
-    if not _number(entry["crop_pct"]) or not 0 < entry["crop_pct"] <= 1:
+    if not is_number(entry["crop_pct"]) or not 0 < entry["crop_pct"] <= 1:
         raise ManifestError(f"{where}: crop_pct must be in (0, 1], got {entry['crop_pct']!r}")
     size = entry["input_size"]
-    if not isinstance(size, (list, tuple)) or len(size) != 3 or not all(_positive_int(v) for v in size):
+    if not isinstance(size, (list, tuple)) or len(size) != 3 or not all(is_positive_int(v) for v in size):
         raise ManifestError(f"{where}: input_size must be [C, H, W] of positive ints")
     for field in ("mean", "std"):
         values = entry[field]
-        if not isinstance(values, (list, tuple)) or len(values) != size[0] or not all(_number(v) for v in values):
+        if not isinstance(values, (list, tuple)) or len(values) != size[0] or not all(is_number(v) for v in values):
             raise ManifestError(f"{where}: {field} must hold one number per channel")
     if any(v <= 0 or v == float("inf") for v in entry["std"]):
         raise ManifestError(f"{where}: std must be positive and finite")

@@ -104,3 +104,17 @@ def test_a_user_entry_with_good_kwargs_still_loads(tmp_path):
     _user_manifest(mine=tiny_entry(model_kwargs={"img_size": 32, "depth": 2, "num_heads": 3, "qkv_bias": True}))
     assert rsp_zoo.load("mine", pretrained=False).blocks[0].attn.num_heads == 3
     assert cli._param_count(rsp_zoo.model_info("mine")) > 0  # noqa: SLF001
+
+
+def test_embed_with_a_broken_user_manifest_is_one_line_and_the_package_model_still_embeds(tmp_path, capsys):
+    import numpy as np
+    from PIL import Image
+
+    _user_manifest(mine=tiny_entry(interpolation="evil"))
+    image = tmp_path / "i.png"
+    Image.fromarray(np.zeros((40, 40, 3), np.uint8)).save(image)
+    assert cli.main(["embed", "mine", str(image), "--out", str(tmp_path / "a.npy")]) == 1
+    err = capsys.readouterr().err
+    assert "interpolation" in err and "Traceback" not in err and not (tmp_path / "a.npy").exists()
+    assert cli.main(["embed", "vit_t16_metaworld", str(image), "--out", str(tmp_path / "b.npy")]) == 0
+    assert np.isfinite(np.load(tmp_path / "b.npy")).all()
