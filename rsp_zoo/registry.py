@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from .architectures import ARCHITECTURE_RE, is_number, is_positive_int, model_kwargs_problem
+from .errors import CachePathError
 
 MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
 HOME_ENV = "RSP_ZOO_HOME"
@@ -256,8 +257,6 @@ def inside_cache(path: str | os.PathLike[str]) -> Path:
     The zoo writes and deletes under ``cache_dir()`` only: a cache folder or file that is a link out of
     it (to another folder of the user's) is refused, never written or deleted through.
     """
-    from .errors import CachePathError
-
     path, root = Path(path), os.path.realpath(cache_dir())
     real = os.path.realpath(path)
     if real == root or real.startswith(root.rstrip(os.sep) + os.sep):
