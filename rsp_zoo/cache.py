@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from .errors import ChecksumError
 from .fileio import atomic_write, locked, sha256_file
-from .registry import cache_dir
+from .registry import cache_dir, check_name, inside_cache
 
 if TYPE_CHECKING:  # torch and safetensors are imported where weights are read or written
     import torch
@@ -60,8 +60,8 @@ def _remove(path: Path, root: Path) -> None:
 
 
 def zoo_folder(entry: dict[str, Any]) -> Path:
-    """The cache folder of a registry model's files."""
-    return cache_dir() / "weights" / entry["name"]
+    """The model's cache folder; CachePathError when it (or ``weights/``) is a link out of the cache."""
+    return inside_cache(cache_dir() / "weights" / check_name(entry["name"]))
 
 
 def import_record(path: Path) -> dict[str, Any] | None:

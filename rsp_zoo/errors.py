@@ -25,3 +25,7 @@ class DatasetError(RspZooError, ValueError):
 
 class ImageTooLargeError(RspZooError, ValueError):
     """An image claims more pixels than Pillow decodes (its guard against decompression bombs)."""
+
+
+class CachePathError(RspZooError, OSError):
+    """A path of the zoo cache is a link that leads out of it: the zoo writes and deletes nothing through it."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -144,11 +145,21 @@ _QuietTqdm = _quiet_tqdm_class()
 # hf-hub:ORG/REPO names: a registry model's hosted copy, or a timm-layout repo outside the registry.
 
 
+# One part of a Hub repo id, as the Hub allows it: letters, digits, '-', '_', '.'; not first or last; no '--' or '..'.
+_REPO_PART_RE = re.compile(r"(?!.*(--|\.\.))[A-Za-z0-9](?:[A-Za-z0-9._-]{0,94}[A-Za-z0-9])?")
+
+
+def is_repo_id(text: str) -> bool:
+    """Whether ``text`` is a Hub repo id ``ORG/REPO`` (each part as the Hub allows it: no '..', no leading '.')."""
+    parts = text.split("/")
+    return len(parts) == 2 and all(_REPO_PART_RE.fullmatch(part) for part in parts)
+
+
 def parse_hf_name(spec: str) -> tuple[str, str | None]:
     """``hf-hub:ORG/REPO[@REVISION]`` -> (repo id, revision or None)."""
     body = spec[len(HF_PREFIX) :] if spec.startswith(HF_PREFIX) else spec
     repo_id, _, revision = body.partition("@")
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+    if not is_repo_id(repo_id):
         raise ValueError(f"{spec!r} is not a Hub model name: expected 'hf-hub:ORG/REPO' or 'hf-hub:ORG/REPO@REVISION'")
     return repo_id, revision or None
 

@@ -22,16 +22,27 @@ import copy
 import difflib
 import json
 import os
+import re
+import warnings
+from collections.abc import Mapping
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from .architectures import ARCHITECTURE_RE, is_number, is_positive_int, model_kwargs_problem
+from .errors import CachePathError
 
 MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
 HOME_ENV = "RSP_ZOO_HOME"
 USER_MANIFEST = "user_manifest.json"  # in cache_dir(): the user's own models (add_user_model)
 
 _SHA256_CHARS = set("0123456789abcdef")
+# A model name or alias: it names a cache folder, so no "/", "\\", "..", NUL or leading dot.
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}")
+# What preprocessing fields may say (timm.data's choices).
+INTERPOLATIONS = ("bicubic", "bilinear", "nearest", "lanczos", "box", "hamming")
+CROP_MODES = ("center", "squash", "border")
 
 # field -> (allowed types, required). Checked by validate_entry; kept beside the loader so the
 # schema and the code that reads it cannot drift apart.
@@ -88,8 +99,19 @@ class ManifestError(ValueError):
     """The manifest (or one entry of it) does not follow the schema."""
 
 
+def check_name(name: Any, what: str = "model name") -> str:
+    """``name`` if it may name a model (``NAME_RE``, no ".."); else ManifestError saying what a name may hold."""
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name) or ".." in name:
+        raise ManifestError(
+            f"{what} {name!r} is not allowed: use letters, digits, '_', '-', '+' and '.' (not first, no '..'), "
+            "at most 128 characters"
+        )
+    return name
+
+
 def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> None:
     """Raise ManifestError naming the first problem with one manifest entry (``user``: of the user manifest)."""
+    check_name(name)
     if not isinstance(entry, dict):
         raise ManifestError(f"manifest entry {name!r} must be an object, got {type(entry).__name__}")
     for field, (types, required) in ENTRY_SCHEMA.items():
@@ -102,17 +124,20 @@ def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> N
             raise ManifestError(f"manifest entry {name!r}: {field!r} must be {allowed}, got {entry[field]!r}")
     if not all(isinstance(a, str) and a for a in entry.get("aliases", [])):
         raise ManifestError(f"manifest entry {name!r}: aliases must be non-empty strings")
+    for alias in entry.get("aliases", []):
+        check_name(alias, f"manifest entry {name!r}: alias")
     unknown = set(entry) - set(ENTRY_SCHEMA)
     if unknown:
         raise ManifestError(f"manifest entry {name!r} has unknown fields {sorted(unknown)}")
-    if len(entry["input_size"]) != 3 or not all(isinstance(v, int) and v > 0 for v in entry["input_size"]):
-        raise ManifestError(f"manifest entry {name!r}: input_size must be [C, H, W] of positive ints")
-    for field in ("mean", "std"):
-        values = entry[field]
-        if len(values) != entry["input_size"][0] or not all(isinstance(v, (int, float)) for v in values):
-            raise ManifestError(f"manifest entry {name!r}: {field} must hold one number per channel")
-    if any(v <= 0 for v in entry["std"]):
-        raise ManifestError(f"manifest entry {name!r}: std must be positive")
+    if not ARCHITECTURE_RE.fullmatch(entry["architecture"]):
+        raise ManifestError(
+            f"manifest entry {name!r}: architecture {entry['architecture']!r} is not a timm model name "
+            "(lower-case letters, digits and '_', e.g. vit_small_patch16_224)"
+        )
+    problem = model_kwargs_problem(entry["model_kwargs"])
+    if problem:
+        raise ManifestError(f"manifest entry {name!r} {problem}")
+    validate_preprocessing(name, entry)
     if entry["patch_size"] <= 0 or any(v % entry["patch_size"] for v in entry["input_size"][1:]):
         raise ManifestError(f"manifest entry {name!r}: input size must be a multiple of patch_size")
     sha = entry["sha256"]
@@ -144,17 +169,41 @@ def validate_entry(name: str, entry: dict[str, Any], *, user: bool = False) -> N
     _validate_golden(name, entry["golden"])
 
 
+def validate_preprocessing(name: str, entry: Mapping[str, Any]) -> None:
+    """Raise ManifestError naming the first bad preprocessing field of an entry (or of a Hub pretrained_cfg)."""
+    where = f"manifest entry {name!r}"
+    if entry["interpolation"] not in INTERPOLATIONS or entry["crop_mode"] not in CROP_MODES:
+        raise ManifestError(
+            f"{where}: interpolation must be one of {', '.join(INTERPOLATIONS)} and crop_mode one "
+            f"of {', '.join(CROP_MODES)}; got {entry['interpolation']!r} and {entry['crop_mode']!r}"
+        )
+    if not is_number(entry["crop_pct"]) or not 0 < entry["crop_pct"] <= 1:
+        raise ManifestError(f"{where}: crop_pct must be in (0, 1], got {entry['crop_pct']!r}")
+    size = entry["input_size"]
+    if not isinstance(size, (list, tuple)) or len(size) != 3 or not all(is_positive_int(v) for v in size):
+        raise ManifestError(f"{where}: input_size must be [C, H, W] of positive ints")
+    for field in ("mean", "std"):
+        values = entry[field]
+        if not isinstance(values, (list, tuple)) or len(values) != size[0] or not all(is_number(v) for v in values):
+            raise ManifestError(f"{where}: {field} must hold one number per channel")
+    if any(v <= 0 or v == float("inf") for v in entry["std"]):
+        raise ManifestError(f"{where}: std must be positive and finite")
+
+
 def _validate_golden(name: str, golden: dict[str, Any] | None) -> None:
     if golden is None:
         return
     missing = [k for k in GOLDEN_KEYS if k not in golden]
     if missing or set(golden) - set(GOLDEN_KEYS):
         raise ManifestError(f"manifest entry {name!r}: golden needs exactly the fields {list(GOLDEN_KEYS)}")
-    numbers = [golden[k] for k in ("cls_mean", "cls_std", "cls_norm", "atol")] + list(golden["cls_head"])
+    head = golden["cls_head"] if isinstance(golden["cls_head"], list) else [None]
+    numbers = [*(golden[k] for k in ("cls_mean", "cls_std", "cls_norm", "atol")), *head]
     if not isinstance(golden["image"], str) or not all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers
     ):
         raise ManifestError(f"manifest entry {name!r}: golden.image is a string, the other golden fields numbers")
+    if not all(abs(v) < float("inf") for v in numbers) or not golden["atol"] > 0:  # NaN fails both comparisons
+        raise ManifestError(f"manifest entry {name!r}: golden numbers must be finite, and its atol positive")
 
 
 def validate_manifest(manifest: dict[str, Any], *, user: bool = False) -> None:
@@ -202,6 +251,24 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rsp_zoo"
 
 
+def inside_cache(path: str | os.PathLike[str]) -> Path:
+    """``path`` if it really lies in the cache, links followed; else CachePathError naming the link to remove.
+
+    The zoo writes and deletes under ``cache_dir()`` only: a cache folder or file that is a link out of
+    it (to another folder of the user's) is refused, never written or deleted through.
+    """
+    path, root = Path(path), os.path.realpath(cache_dir())
+    real = os.path.realpath(path)
+    if real == root or real.startswith(root.rstrip(os.sep) + os.sep):
+        return path
+    link = next((p for p in [path, *path.parents] if p.is_symlink()), path)
+    target = f"a link to {os.readlink(link)}" if link.is_symlink() else "outside it"
+    raise CachePathError(
+        f"{link} in the zoo cache ({cache_dir()}) is {target}, which leads out of the cache: nothing is written "
+        f"or deleted through it. Remove the link (or set ${HOME_ENV} to the folder you meant)"
+    )
+
+
 def user_manifest_path() -> Path:
     """The user's own models: ``cache_dir()/user_manifest.json`` (same schema; read after the package manifest)."""
     return cache_dir() / USER_MANIFEST
@@ -221,12 +288,14 @@ def _load_manifest(path: str, *, user: bool = False) -> dict[str, Any]:
 @lru_cache(maxsize=8)
 def _load_manifest_cached(path: str, mtime_ns: int, size: int, user: bool) -> dict[str, Any]:
     try:
-        manifest = json.loads(Path(path).read_text())
-    except FileNotFoundError as err:
-        raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
-    except json.JSONDecodeError as err:
-        raise ManifestError(f"manifest {path} is not valid JSON: {err}") from err
-    try:
+        try:
+            manifest = json.loads(Path(path).read_text())
+        except FileNotFoundError as err:
+            raise ManifestError(f"manifest {path} does not exist (check ${MANIFEST_ENV})") from err
+        except (OSError, UnicodeDecodeError) as err:
+            raise ManifestError(f"manifest {path} cannot be read ({err})") from None
+        except json.JSONDecodeError as err:
+            raise ManifestError(f"manifest {path} is not valid JSON: {err}") from None
         validate_manifest(manifest, user=user)
     except ManifestError as err:
         if user:
@@ -244,7 +313,26 @@ def _package_models() -> dict[str, Any]:
     return _load_manifest(str(manifest_path()))["models"]
 
 
+def user_manifest_problem() -> str | None:
+    """Why the user manifest cannot be used (one line), or None when it reads (or there is none)."""
+    try:
+        _load_manifest(str(user_manifest_path()), user=True)
+    except ManifestError as err:
+        return " ".join(str(err).split())
+    return None
+
+
+_WARNED: set[str] = set()  # user-manifest problems already reported by this process
+
+
 def _user_models() -> dict[str, Any]:
+    # A broken user manifest hides none of the package's models: its own models are left out, with a warning.
+    problem = user_manifest_problem()
+    if problem is not None:
+        if problem not in _WARNED:
+            _WARNED.add(problem)
+            warnings.warn(f"{problem} (its models are left out until then)", UserWarning, stacklevel=2)
+        return {}
     return _load_manifest(str(user_manifest_path()), user=True)["models"]
 
 
@@ -273,9 +361,7 @@ def add_user_model(entry: dict[str, Any]) -> Path:
     from .fileio import atomic_write
 
     entry = copy.deepcopy(entry)
-    name = entry.pop("name", None)
-    if not isinstance(name, str) or not name:
-        raise ManifestError("a user model entry needs a 'name' (a non-empty string)")
+    name = check_name(entry.pop("name", None), "a user model's name")
     path = user_manifest_path()
     current = copy.deepcopy(_load_manifest(str(path), user=True))
     current["models"][name] = entry
@@ -299,7 +385,11 @@ def resolve_name(name: str) -> str:
     candidates = list(models) + [a for e in models.values() for a in e.get("aliases", [])]
     close = difflib.get_close_matches(name, candidates, n=3, cutoff=0.5)
     hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    raise ValueError(f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`).")
+    problem = user_manifest_problem()
+    unread = f" The user's own models are not known: {problem}." if problem else ""
+    raise ValueError(
+        f"unknown model {name!r}.{hint} Known models: {', '.join(sorted(models))} (see `rsp-zoo list`).{unread}"
+    )
 
 
 def model_info(name: str) -> dict[str, Any]:

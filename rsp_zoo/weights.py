@@ -32,7 +32,7 @@ from .cache import (
 from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
 from .fileio import atomic_write, locked, sha256_file
 from .hf_hub import OFFLINE_ENV, downloads_off, hf_cache_dir, hf_cached, hf_download
-from .registry import HOME_ENV, cache_dir, model_info
+from .registry import HOME_ENV, cache_dir, inside_cache, model_info
 from .release_download import TransferError, download_url, fetch_file
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
@@ -207,7 +207,7 @@ class _Release(_Source):
                 f"{name} is not cached and downloads are off ({OFFLINE_ENV} or HF_HUB_OFFLINE is set): unset it, "
                 f"or {_manual_route(entry)}."
             )
-        folder = cache_dir() / "downloads"
+        folder = inside_cache(cache_dir() / "downloads")
         folder.mkdir(parents=True, exist_ok=True)
         with locked(folder / f"{name}.lock"):
             done = _local_copy(entry, delete_bad=True)
@@ -397,8 +397,7 @@ def import_release(name: str, file: str | Path) -> Path:
             f"{file} is a {named} checkpoint (args.model), but {entry['name']} is a {entry['architecture']}"
         )
     convert.check_fits(encoder, entry["architecture"], entry["model_kwargs"], str(file))
-    # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype
-    # (and the finiteness check, when the file is written, sees the values the model will hold).
+    # float32, as the model that loads it: equal weights give an equal file whatever the release's dtype.
     encoder = {k: v.float() if v.is_floating_point() else v for k, v in encoder.items()}
     args = checkpoint.get("args")
     provenance = {
@@ -408,4 +407,5 @@ def import_release(name: str, file: str | Path) -> Path:
         "args_model": getattr(args, "model", None),
     }
     metadata = {"format": "pt", "architecture": entry["architecture"]}
-    return _store(entry, encoder, metadata, provenance, source=str(file))[0]
+    # Checked finite as it is written, after the cast: 1e300 in float64 is Inf here.
+    return _store(entry, encoder, metadata, provenance, source=f"{file} (as torch.float32)")[0]
