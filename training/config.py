@@ -20,14 +20,17 @@ from dataclasses import Field, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from .zoo import DEFAULT_PREPROCESSING, TRAINING_PRECISIONS
+from .zoo import DEFAULT_PREPROCESSING, TRAINING_PRECISIONS, VIT_SIZES
 
-# Architecture name -> (timm architecture whose keys the encoder has, encoder kwargs).
+# Architecture name (the authors' --model) -> (timm architecture whose keys the encoder has, encoder
+# kwargs), for the sizes the authors' code defines; the widths, heads and depths are the zoo's one table.
 # The decoder defaults (512 wide, 8 blocks, 16 heads) are the paper's for all of them.
 ARCHS: dict[str, tuple[str, dict[str, int]]] = {
-    "rsp_vit_tiny_patch16": ("vit_tiny_patch16_224", {"embed_dim": 192, "depth": 12, "num_heads": 3}),
-    "rsp_vit_small_patch16": ("vit_small_patch16_224", {"embed_dim": 384, "depth": 12, "num_heads": 6}),
-    "rsp_vit_base_patch16": ("vit_base_patch16_224", {"embed_dim": 768, "depth": 12, "num_heads": 12}),
+    f"rsp_vit_{size}_patch16": (
+        f"vit_{size}_patch16_224",
+        {"embed_dim": VIT_SIZES[size][0], "depth": VIT_SIZES[size][2], "num_heads": VIT_SIZES[size][1]},
+    )
+    for size in ("tiny", "small", "base")
 }
 # Filled in by the architecture (``ARCHS``) unless given.
 ARCH_FIELDS = frozenset(k for _, kwargs in ARCHS.values() for k in kwargs)

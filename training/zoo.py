@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import rsp_zoo
+from rsp_zoo.architectures import VIT_SIZES
 from rsp_zoo.convert import encoder_state_dict
 from rsp_zoo.errors import CheckpointError, RspZooError
 from rsp_zoo.factory import create_encoder
@@ -42,6 +43,7 @@ __all__ = [
     "PACKAGE_DIR",
     "TRAINING_PRECISIONS",
     "VIDEO_SUFFIXES",
+    "VIT_SIZES",
     "CheckpointError",
     "RspZooError",
     "add_user_model",
