@@ -186,6 +186,10 @@ class _HubDownload(_Source):
         return f"`rsp-zoo download {entry['name']}` on a machine with network access"
 
 
+def _manual_route(entry: dict[str, Any]) -> str:
+    return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
+
+
 class _Release(_Source):
     """The authors' release file from ``source.release_url`` (no Hub copy), imported into the zoo cache.
 
@@ -284,14 +288,6 @@ def how_to_get(entry: dict[str, Any]) -> str:
 def download(name: str, *, progress: bool = True) -> Path:
     """Fetch (if needed) and verify a model's weights; returns the local file. See :func:`resolve_weights`."""
     return resolve_weights(model_info(name), progress=progress)
-
-
-# ----------------------------------------------------------------------------------------------
-# The authors' release files.
-
-
-def _manual_route(entry: dict[str, Any]) -> str:
-    return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
 
 
 # ----------------------------------------------------------------------------------------------
