@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from . import weights
+from .cache import import_record
 from .errors import RspZooError
 from .registry import model_info
 
@@ -110,7 +111,7 @@ def _hash_check(entry: dict[str, Any], path: Path, actual: str) -> tuple[bool, s
     """(passed, what was compared with what): the manifest's sha256, the import record's, or only the file name."""
     if entry["sha256"]:
         return actual == entry["sha256"], f"{actual} (manifest: {entry['sha256']})"
-    record = weights.import_record(path)
+    record = import_record(path)
     if record is None:
         detail = f"{actual}; no import record: only the file's own hash (its name) was checked, not where it came from"
         return actual == path.stem, detail
