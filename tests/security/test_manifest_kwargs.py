@@ -55,8 +55,8 @@ def test_a_user_entry_naming_a_checkpoint_runs_nothing_and_hides_nothing(archite
 def test_param_count_never_hands_unchecked_kwargs_to_timm(tmp_path):
     payload, marker = _payload_file(tmp_path)
     entry = tiny_entry(architecture="deit_tiny_patch16_224", model_kwargs={"checkpoint_path": str(payload)})
-    assert cli._param_count(entry) is None  # noqa: SLF001
-    assert cli._param_count(tiny_entry(architecture="hf-hub:org/repo")) is None  # noqa: SLF001
+    assert cli._param_count(entry) is None
+    assert cli._param_count(tiny_entry(architecture="hf-hub:org/repo")) is None
     assert not marker.exists()
 
 
@@ -103,7 +103,7 @@ def test_a_broken_user_manifest_leaves_the_package_models_usable(tmp_path, capsy
 def test_a_user_entry_with_good_kwargs_still_loads(tmp_path):
     _user_manifest(mine=tiny_entry(model_kwargs={"img_size": 32, "depth": 2, "num_heads": 3, "qkv_bias": True}))
     assert rsp_zoo.load("mine", pretrained=False).blocks[0].attn.num_heads == 3
-    assert cli._param_count(rsp_zoo.model_info("mine")) > 0  # noqa: SLF001
+    assert cli._param_count(rsp_zoo.model_info("mine")) > 0
 
 
 def test_embed_with_a_broken_user_manifest_is_one_line_and_the_package_model_still_embeds(tmp_path, capsys):

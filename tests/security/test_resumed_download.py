@@ -91,10 +91,10 @@ def test_a_resume_with_another_total_size_starts_again(drive):
 def test_the_confirm_form_is_followed_to_googles_download_hosts_only(action):
     page = f'<form action="{action}"><input name="confirm" value="t"><input name="id" value="x"></form>'
     with pytest.raises(release_download.TransferError, match="not one of Google's download hosts"):
-        release_download._confirm_url(page, "https://drive.google.com/uc?id=x")  # noqa: SLF001
+        release_download._confirm_url(page, "https://drive.google.com/uc?id=x")
 
 
 def test_googles_own_download_host_is_followed():
     page = '<form action="https://drive.usercontent.google.com/download"><input name="confirm" value="t"></form>'
-    url = release_download._confirm_url(page, "https://drive.google.com/uc?id=x")  # noqa: SLF001
+    url = release_download._confirm_url(page, "https://drive.google.com/uc?id=x")
     assert url == "https://drive.usercontent.google.com/download?confirm=t"
