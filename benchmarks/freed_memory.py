@@ -29,13 +29,12 @@ from pathlib import Path
 import torch
 
 import rsp_zoo
-from rsp_zoo.engine import Encoder
 from rsp_zoo.memory import reuse_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference_paths import ENGINE_PATHS  # noqa: E402 (a sibling script, found through the path set above)
+from inference_paths import ENGINE_PATHS, build_path  # noqa: E402 (a sibling script, found through the path set above)
 
-TORCH_PATHS = [name for name, (backend, _) in ENGINE_PATHS.items() if backend == "torch"]
+TORCH_PATHS = [name for name, (backend, _, _) in ENGINE_PATHS.items() if backend == "torch"]
 
 
 def measure(path: str, batch: int, reuse: bool, args: argparse.Namespace) -> dict[str, object]:
@@ -43,7 +42,7 @@ def measure(path: str, batch: int, reuse: bool, args: argparse.Namespace) -> dic
     if reuse:
         assert reuse_freed_memory(), "this C library has no mallopt (not glibc)"
     model = rsp_zoo.load(args.model, pretrained=False, img_size=args.img_size)
-    encoder = Encoder(model, *ENGINE_PATHS[path])
+    encoder = build_path(path, model)
     images = torch.randn(batch, 3, args.img_size, args.img_size)
     encoder(images)  # warm-up: first-call set-up is not timed
     times, faults = [], []

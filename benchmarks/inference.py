@@ -1,15 +1,20 @@
 """Encoder inference speed and accuracy on this CPU, per path, against eager fp32 in the same run.
 
-Paths (benchmarks/inference_paths.py): eager fp32, bf16 autocast, bf16 weights (the model cast
-to bfloat16), bf16 weights + torch.compile (inductor, freezing), ONNX Runtime fp32 and int8
-(dynamic quantisation). For each path and batch size: images/s, the ratio to eager fp32, ms per
-batch (at batch 1: the latency per frame) and the setup time (export, quantisation, compile).
-Accuracy per path: the lowest [CLS] cosine to eager fp32 over real frames and the change of J&F
-on generated label-propagation videos. Beside them, the physical limit: this machine's measured
-matmul FLOP/s over the model's FLOPs per image.
+Paths (benchmarks/inference_paths.py): eager fp32 (and with channels-last, or the explicit
+softmax instead of SDPA), fp32 torch.compile (inductor, freezing), ONNX Runtime fp32 (the
+engine's settings, basic graph rewrites only, no thread spinning), OpenVINO fp32, ONNX Runtime
+int8 (dynamic, and static QDQ calibrated on real frames), bf16 autocast / weights / compiled
+(only on CPUs with bf16 units unless --bf16), and the engine's calibrated choice
+(``rsp_zoo.calibrate``, measured afresh). For each path and batch size: images/s (the median of
+rounds in which every path runs once, interleaved), the ratio to eager fp32, ms per batch (at
+batch 1: the latency per frame), the setup time (export, quantisation, compile, calibration)
+and the matmul limit: this machine's measured matmul FLOP/s (fp32, or bf16 for the bf16 paths)
+over the model's FLOPs per image. Accuracy per path: the lowest [CLS] cosine to eager fp32 over
+real frames and the change of J&F on generated label-propagation videos.
 
-    python benchmarks/inference.py            # ViT-S/16 at 224, batch 1 and 32 (about 15 minutes)
+    python benchmarks/inference.py            # ViT-S/16 at 224, batch 1 and 32 (about 30 minutes on 2 cores)
     python benchmarks/inference.py --quick    # fewer iterations, batch 1 and 8 (a smoke run)
+    python benchmarks/inference.py --paths "eager fp32" "openvino fp32" "engine auto (calibrated)"
     python benchmarks/inference.py --json out/bench_inference.json
 
 Speed does not depend on the weights: the architecture is built with random weights, so the
@@ -21,9 +26,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -38,8 +43,9 @@ import rsp_zoo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference_paths import (  # noqa: E402 (a sibling script, found through the path set above)
-    COMPILED,
-    ENGINE_PATHS,
+    AUTO_PATH,
+    BF16_PATHS,
+    COMPILED_PATHS,
     PATH_NAMES,
     build_path,
     jf_mean,
@@ -47,6 +53,8 @@ from inference_paths import (  # noqa: E402 (a sibling script, found through the
     min_cls_cosine,
     real_frames,
 )
+
+from rsp_zoo import runtime  # noqa: E402
 
 
 def matmul_flops_per_s(dtype: torch.dtype, size: int, seconds: float) -> float:
@@ -88,74 +96,77 @@ def flops_per_image(model: torch.nn.Module, size: int) -> float:
     return float(counter.get_total_flops())
 
 
-def time_path(
-    run: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, iters: int, warmup: int, max_seconds: float
-) -> float:
-    """Images per second of ``run`` on batch ``x``: the median of up to ``iters`` timed calls.
-
-    Timing stops early (after at least one call) once ``max_seconds`` have been spent, so a slow
-    path (bf16 emulated on a CPU without bf16 units) does not hold the run for minutes.
-    """
-    for _ in range(warmup):
-        run(x)
-    times: list[float] = []
-    while len(times) < iters and (not times or sum(times) < max_seconds):
-        start = time.perf_counter()
-        run(x)
-        times.append(time.perf_counter() - start)
-    return x.shape[0] / float(np.median(times))
-
-
 def cpu_name() -> str:
-    """The CPU's model name and the class that decides the inference path (bf16 units or not)."""
-    from rsp_zoo import runtime
-
-    model = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+    """The CPU's model name and the class that decides the unmeasured inference path (bf16 units or not)."""
     kind = "AMX/AVX512-BF16" if runtime.cpu_has_native_bf16() else "no bf16 units (AVX2)"
-    return f"{model}, {os.cpu_count()} cores, {kind}"
+    return f"{runtime.cpu_model()}, {os.cpu_count()} cores, {kind}"
 
 
 def measure_speed(
-    model: torch.nn.Module, names: list[str], batch_sizes: list[int], size: int, timing: dict[str, float]
+    names: list[str], batch_sizes: list[int], size: int, timing: dict[str, float], build: Callable[[str], Callable]
 ) -> list[dict]:
-    """images/s, ms per batch, setup seconds (export, quantisation, compile: the first call) per path and batch."""
+    """images/s, ms per batch, setup seconds (export, quantisation, compile: the first call) per path and batch.
+
+    Every path of a batch is built first; then each round times one call of every path in turn, so
+    a burst of load on a shared CPU hits all paths alike. A path leaves the rounds once it has
+    used ``max_seconds`` (after at least one timed call): emulated bf16 must not hold the run.
+    """
     results = []
     for batch in batch_sizes:
         x = torch.randn(batch, 3, size, size)
-        base = None
+        built, setup, times = {}, {}, {}
         for name in names:
             start = time.perf_counter()
             try:
-                run = build_path(name, model)
+                run = build(name)
                 run(x)
-            except Exception as err:  # inductor needs a C++ compiler, ORT may be missing: "unavailable"
+                for _ in range(int(timing["warmup"])):
+                    run(x)
+            except Exception as err:  # inductor needs a C++ compiler, a runtime may be missing: "unavailable"
                 results.append({"path": name, "batch": batch, "note": f"unavailable ({type(err).__name__}: {err})"})
                 continue
-            setup = time.perf_counter() - start
-            rate = time_path(run, x, int(timing["iters"]), int(timing["warmup"]), timing["max_seconds"])
-            base = rate if base is None else base
-            row = {"path": name, "batch": batch, "images_per_s": rate, "ratio": rate / base}
-            results.append({**row, "ms_per_batch": 1e3 * batch / rate, "setup_s": setup})
-            print(f"  {name:30s} batch {batch:3d}: {rate:7.1f} img/s, {rate / base:5.2f}x", flush=True)
+            built[name], setup[name], times[name] = run, time.perf_counter() - start, []
+            print(f"  built {name:34s} batch {batch:3d} in {setup[name]:.1f} s", flush=True)
+        for _ in range(int(timing["iters"])):
+            for name, run in built.items():
+                if times[name] and sum(times[name]) > timing["max_seconds"]:
+                    continue
+                start = time.perf_counter()
+                run(x)
+                times[name].append(time.perf_counter() - start)
+        base = batch / float(np.median(times["eager fp32"]))
+        for name in built:
+            rate = batch / float(np.median(times[name]))
+            row = {"path": name, "batch": batch, "images_per_s": rate, "ratio": rate / base, "calls": len(times[name])}
+            row.update(ms_per_batch=1e3 * batch / rate, setup_s=setup[name])
+            if name == AUTO_PATH:
+                row["chosen"] = built[name].label
+            results.append(row)
+            print(f"  {name:34s} batch {batch:3d}: {rate:7.2f} img/s, {rate / base:5.2f}x", flush=True)
     return results
 
 
-def measure_accuracy(model: torch.nn.Module, names: list[str], frames: int, sequences: int) -> dict[str, dict]:
+def add_limits(results: list[dict], ceiling: dict[str, float | None], flops: float) -> None:
+    """Each row's matmul limit in images/s: fp32 matmul FLOP/s (bf16 for the bf16 paths) over FLOPs per image."""
+    for row in results:
+        bf16 = row["path"] in BF16_PATHS or "bf16" in row.get("chosen", "")
+        kind = "bf16 torch" if bf16 else "fp32 torch"
+        row["limit_kind"], row["limit_images_per_s"] = kind, ceiling[kind] / flops  # type: ignore[operator]
+
+
+def measure_accuracy(
+    model: torch.nn.Module, names: list[str], frames: int, sequences: int, build: Callable[..., Callable]
+) -> dict[str, dict]:
     """Per path: lowest [CLS] cosine to eager fp32 on real frames; J&F (points) and its change on generated videos."""
     size = tuple(model.pretrained_cfg["input_size"][1:])
     patch = model.patch_embed.patch_size[0]
     x = real_frames(frames, size, model)  # type: ignore[arg-type]
-    reference = build_path("eager fp32", model)
+    reference = build("eager fp32", model)
     out: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="rsp_bench_seq_") as root:
         data = make_sequences(Path(root), sequences, num_frames=8)
         for name in names:
-            run = build_path(name, model)
+            run = build(name, model)
             entry = out[name] = {"min_cosine": min_cls_cosine(reference, run, x)}
             entry["jf"] = jf_mean(run, patch, Path(data), short_side=224)
             print(f"  {name:30s} [CLS] cosine {entry['min_cosine']:.5f}, J&F {entry['jf']:.2f}", flush=True)
@@ -164,14 +175,6 @@ def measure_accuracy(model: torch.nn.Module, names: list[str], frames: int, sequ
         if "jf" in entry:
             entry["jf_change"] = entry["jf"] - base
     return out
-
-
-def default_path() -> str:
-    """The path rsp_zoo.engine picks on this CPU, by its benchmark name."""
-    from rsp_zoo.engine import fastest_engine
-
-    picked = fastest_engine(torch.device("cpu"))
-    return next(name for name, engine in ENGINE_PATHS.items() if engine == picked)
 
 
 def main() -> None:
@@ -183,6 +186,8 @@ def main() -> None:
     parser.add_argument("--max-seconds", type=float, default=None, help="timing budget per path (default 30; quick 8)")
     parser.add_argument("--quick", action="store_true", help="a short smoke run")
     parser.add_argument("--skip-compile", action="store_true", help="leave out torch.compile (its compile is slow)")
+    parser.add_argument("--bf16", action="store_true", help="time the bf16 paths on a CPU without bf16 units too")
+    parser.add_argument("--paths", nargs="+", choices=PATH_NAMES, default=None, help="only these paths (+ eager)")
     parser.add_argument(
         "--accuracy-models",
         nargs="*",
@@ -201,7 +206,11 @@ def main() -> None:
         "warmup": 1 if args.quick else 3,
         "max_seconds": args.max_seconds or (8.0 if args.quick else 30.0),
     }
-    names = [n for n in PATH_NAMES if not (args.skip_compile and n == COMPILED)]
+    names = [n for n in (args.paths or PATH_NAMES) if not (args.skip_compile and n in COMPILED_PATHS)]
+    if not (args.bf16 or args.paths or runtime.cpu_has_native_bf16()):  # emulated bf16: minutes, never picked
+        names = [n for n in names if n not in BF16_PATHS]
+    names = ["eager fp32", *(n for n in names if n != "eager fp32")]
+    cache = Path(tempfile.mkdtemp(prefix="rsp_bench_calibration_"))  # the calibrated path measures afresh
     accuracy_models = args.accuracy_models
     if accuracy_models is None:
         accuracy_models = ["vit_t16_metaworld"] if args.quick else [args.model, "vit_t16_metaworld"]
@@ -219,11 +228,12 @@ def main() -> None:
     cpu = cpu_name()
     threads = torch.get_num_threads()
     print(f"{args.model} (random init) at {args.img_size}: {flops / 1e9:.2f} GFLOP/image; threads {threads}")
-    print(f"CPU: {cpu}; load average {os.getloadavg()[0]:.2f}; default path here: {default_path()}")
+    print(f"CPU: {cpu}; load average {os.getloadavg()[0]:.2f}; paths: {', '.join(names)}")
     for kind, rate in ceiling.items():
         if rate is not None:
             print(f"matmul {kind}: {rate / 1e9:.0f} GFLOP/s -> ceiling {rate / flops:.1f} images/s")
-    results = measure_speed(model, names, batch_sizes, args.img_size, timing)
+    results = measure_speed(names, batch_sizes, args.img_size, timing, lambda name: build_path(name, model, cache))
+    add_limits(results, ceiling, flops)
     accuracy = {}
     for name in accuracy_models:
         print(f"accuracy of {name}:", flush=True)
@@ -231,7 +241,7 @@ def main() -> None:
         acc_model = rsp_zoo.load(name, pretrained=name != args.model)
         frames, sequences = (8, 2) if args.quick else (32, 4)
         accuracy[f"{name} ({'random init' if name == args.model else 'weights'})"] = measure_accuracy(
-            acc_model, names, frames, sequences
+            acc_model, names, frames, sequences, functools.partial(build_path, cache_dir=cache)
         )
     load = os.getloadavg()
     print_tables(results, accuracy, cpu)
@@ -241,7 +251,7 @@ def main() -> None:
             "model": args.model,
             "img_size": args.img_size,
             "cpu": cpu,
-            "default_path": default_path(),
+            "default_path": AUTO_PATH,
             "load_average": load,
             "flops_per_image": flops,
             "matmul_flops_per_s": ceiling,
@@ -255,20 +265,23 @@ def main() -> None:
 
 def print_tables(results: list[dict], accuracy: dict[str, dict], cpu: str) -> None:
     print(f"\nspeed on {cpu}")
-    print(f"{'path':30s} {'batch':>5s} {'img/s':>8s} {'x fp32':>7s} {'ms/batch':>9s} {'setup s':>8s}")
+    header = f"{'path':34s} {'batch':>5s} {'img/s':>8s} {'x fp32':>7s} {'ms/batch':>9s} {'setup s':>8s}"
+    print(f"{header} {'limit img/s':>12s} {'of limit':>8s}  chosen")
     for row in results:
         if "note" in row:
-            print(f"{row['path']:30s} {row['batch']:5d}  {row['note']}")
+            print(f"{row['path']:34s} {row['batch']:5d}  {row['note']}")
             continue
+        limit = row["limit_images_per_s"]
         print(
-            f"{row['path']:30s} {row['batch']:5d} {row['images_per_s']:8.1f} {row['ratio']:7.2f} "
-            f"{row['ms_per_batch']:9.1f} {row['setup_s']:8.1f}"
+            f"{row['path']:34s} {row['batch']:5d} {row['images_per_s']:8.2f} {row['ratio']:7.2f} "
+            f"{row['ms_per_batch']:9.1f} {row['setup_s']:8.1f} {limit:12.2f} {row['images_per_s'] / limit:8.0%}"
+            f"  {row.get('chosen', '')}"
         )
     for model, paths in accuracy.items():
         print(f"\naccuracy against eager fp32, {model}")
-        print(f"{'path':30s} {'min [CLS] cos':>13s} {'J&F':>7s} {'change':>7s}")
+        print(f"{'path':34s} {'min [CLS] cos':>13s} {'J&F':>7s} {'change':>7s}")
         for name, entry in paths.items():
-            print(f"{name:30s} {entry['min_cosine']:13.5f} {entry['jf']:7.2f} {entry['jf_change']:+7.2f}")
+            print(f"{name:34s} {entry['min_cosine']:13.6f} {entry['jf']:7.2f} {entry['jf_change']:+7.2f}")
 
 
 if __name__ == "__main__":

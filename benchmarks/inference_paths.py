@@ -20,16 +20,41 @@ from rsp_zoo.engine import Encoder
 from rsp_zoo.features import extract_features
 
 Path_ = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-# name -> (backend, precision) of the paths rsp_zoo.engine runs; the others are built here.
-ENGINE_PATHS = {
-    "eager fp32": ("torch", "fp32"),
-    "bf16 weights": ("torch", "bf16"),
-    "onnxruntime fp32": ("onnxruntime", "fp32"),
-    "onnxruntime int8": ("onnxruntime", "int8"),
+# name -> (backend, precision, Encoder keywords) of the paths rsp_zoo.engine runs; the others are built here.
+ENGINE_PATHS: dict[str, tuple[str, str, dict]] = {
+    "eager fp32": ("torch", "fp32", {}),
+    "bf16 weights": ("torch", "bf16", {}),
+    "onnxruntime fp32": ("onnxruntime", "fp32", {}),  # the engine's settings: all rewrites, spinning threads
+    "onnxruntime fp32, basic rewrites": ("onnxruntime", "fp32", {"ort_settings": {"level": "basic"}}),
+    "onnxruntime fp32, no spinning": ("onnxruntime", "fp32", {"ort_settings": {"spinning": False}}),
+    "openvino fp32": ("openvino", "fp32", {}),
+    "onnxruntime int8": ("onnxruntime", "int8", {}),
+    "onnxruntime int8 static QDQ": ("onnxruntime", "int8", {"int8_method": "static"}),
 }
+AUTO_PATH = "engine auto (calibrated)"
 AUTOCAST = "bf16 autocast"
 COMPILED = "bf16 weights + torch.compile"
-PATH_NAMES = ("eager fp32", AUTOCAST, "bf16 weights", COMPILED, "onnxruntime fp32", "onnxruntime int8")
+COMPILED_FP32 = "fp32 torch.compile"
+CHANNELS_LAST = "eager fp32 channels-last"
+EXPLICIT_ATTENTION = "eager fp32 explicit attention"
+PATH_NAMES = (
+    "eager fp32",
+    CHANNELS_LAST,
+    EXPLICIT_ATTENTION,
+    COMPILED_FP32,
+    "onnxruntime fp32",
+    "onnxruntime fp32, basic rewrites",
+    "onnxruntime fp32, no spinning",
+    "openvino fp32",
+    "onnxruntime int8",
+    "onnxruntime int8 static QDQ",
+    AUTOCAST,
+    "bf16 weights",
+    COMPILED,
+    AUTO_PATH,
+)
+BF16_PATHS = (AUTOCAST, "bf16 weights", COMPILED)
+COMPILED_PATHS = (COMPILED, COMPILED_FP32)
 
 
 def _split(model: torch.nn.Module, tokens: torch.Tensor, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -39,10 +64,58 @@ def _split(model: torch.nn.Module, tokens: torch.Tensor, images: torch.Tensor) -
     return tokens[:, 0].float(), rest.reshape(tokens.shape[0], *grid, tokens.shape[-1])
 
 
-def build_path(name: str, model: torch.nn.Module) -> Path_:
-    """The path ``name`` (one of ``PATH_NAMES``) for ``model``; graphs and compiled code are built on first call."""
+def _compiled(model: torch.nn.Module, dtype: torch.dtype) -> Path_:
+    """torch.compile (inductor) with freezing: weights folded to constants, prepacked for oneDNN."""
+    import torch._inductor.config as inductor_config
+
+    inductor_config.freezing = True
+    cast = copy.deepcopy(model).to(dtype).eval()
+    compiled = torch.compile(cast.forward_features)
+
+    def run_compiled(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():  # freezing needs no_grad, not inference_mode
+            return _split(cast, compiled(images.to(dtype)), images)
+
+    return run_compiled
+
+
+def _eager_variant(model: torch.nn.Module, name: str) -> Path_:
+    """Eager fp32 with channels-last inputs and weights, or with the explicit softmax instead of SDPA."""
+    variant = copy.deepcopy(model).eval()
+    channels_last = name == CHANNELS_LAST
+    if channels_last:
+        variant = variant.to(memory_format=torch.channels_last)
+    else:
+        for block in variant.blocks:
+            block.attn.fused_attn = False
+
+    def run(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            feats = extract_features(variant, images)
+        return feats.cls, feats.patch_grid
+
+    return run
+
+
+def _auto(model: torch.nn.Module, cache_dir: Path | None) -> Path_:
+    """The engine's own choice, calibrated afresh (a private cache) on the first batch of each bucket."""
+    from rsp_zoo import calibrate
+
+    if cache_dir is not None:
+        calibrate.cache_path = lambda: cache_dir / calibrate.CACHE_FILE  # type: ignore[assignment]
+    return Encoder(model, "auto", "auto")
+
+
+def build_path(name: str, model: torch.nn.Module, cache_dir: Path | None = None) -> Path_:
+    """The path ``name`` (one of ``PATH_NAMES``) for ``model``; graphs and compiled code are built on first call.
+
+    ``cache_dir``: where the calibrated path keeps its cache (default: the zoo's own).
+    """
     if name in ENGINE_PATHS:
-        return Encoder(model, *ENGINE_PATHS[name])
+        backend, precision, options = ENGINE_PATHS[name]
+        return Encoder(model, backend, precision, **options)
     if name == AUTOCAST:
 
         def autocast(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -51,19 +124,12 @@ def build_path(name: str, model: torch.nn.Module) -> Path_:
             return feats.cls.float(), feats.patch_grid.float()
 
         return autocast
-    if name == COMPILED:
-        import torch._inductor.config as inductor_config
-
-        # Freezing folds the weights into constants, so oneDNN gets them prepacked for its bf16 kernels.
-        inductor_config.freezing = True
-        cast = copy.deepcopy(model).to(torch.bfloat16).eval()
-        compiled = torch.compile(cast.forward_features)
-
-        def run_compiled(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            with torch.no_grad():  # freezing needs no_grad, not inference_mode
-                return _split(cast, compiled(images.to(torch.bfloat16)), images)
-
-        return run_compiled
+    if name in COMPILED_PATHS:
+        return _compiled(model, torch.bfloat16 if name == COMPILED else torch.float32)
+    if name in (CHANNELS_LAST, EXPLICIT_ATTENTION):
+        return _eager_variant(model, name)
+    if name == AUTO_PATH:
+        return _auto(model, cache_dir)
     raise ValueError(f"unknown path {name!r}; choose from {', '.join(PATH_NAMES)}")
 
 

@@ -69,6 +69,9 @@ def cmd_embed(args: argparse.Namespace) -> int:
     )
     for check in result.metadata.get("checks", []):
         print(f"  verified {check}")
+    if args.explain:
+        for line in result.metadata["explain"]:
+            print(line)
     for extra in written[1:]:
         print(f"input order in {extra}")
     return 0
@@ -197,8 +200,9 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         "--precision",
         choices=PRECISIONS,
         default="auto",
-        help="auto (default): the fastest verified path for this CPU: bf16 weights where the hardware has bf16 "
-        f"matrix units, else int8 ONNX Runtime for jobs of {ONNX_MIN_IMAGES}+ images; see docs/inference.md",
+        help=f"auto (default): for jobs of {ONNX_MIN_IMAGES}+ images on a CPU, the engine measured fastest here "
+        "with [CLS] cosine >= 0.9999 to eager fp32 (cached per machine); else bf16 weights where the hardware has "
+        "bf16 matrix units, or eager fp32; see docs/inference.md",
     )
     p.add_argument(
         "--fp32", dest="precision", action="store_const", const="fp32", help="force float32 (same as --precision fp32)"
@@ -208,6 +212,9 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         choices=BACKENDS,
         default="auto",
         help="auto (default): follows --precision (int8 runs in onnxruntime, bf16 in torch)",
+    )
+    p.add_argument(
+        "--explain", action="store_true", help="print which engine ran and why (the calibration's measurements)"
     )
     p.add_argument("--frame-step", type=positive_int, default=1, help="keep every n-th video frame (default 1)")
     p.add_argument("--max-frames", type=positive_int, default=None, help="at most this many frames per video")

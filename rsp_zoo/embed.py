@@ -6,10 +6,10 @@ the trip to disk: in a ``.safetensors`` file's metadata, or beside ``NAME.npy`` 
 ``NAME.json``.
 
 The fastest verified path is the default (:mod:`rsp_zoo.engine`; docs/inference.md has the
-measurements): bf16 weights in PyTorch where the hardware has bf16 matrix units (CUDA with bf16,
-x86 CPUs with AMX or AVX512-BF16); elsewhere, for jobs of ``ONNX_MIN_IMAGES`` or more, an int8
-ONNX Runtime graph exported, quantised and checked against fp32 on the fly. The result records
-which path ran (``backend``, ``precision``) and the checks of its graphs.
+measurements): on a CPU, for jobs of ``ONNX_MIN_IMAGES`` or more, the engine measured fastest on
+the job's first batch with the accuracy gate held (:mod:`rsp_zoo.calibrate`, cached per machine);
+for smaller jobs and on GPUs, bf16 weights where the hardware has bf16 matrix units, else eager
+fp32. The result records which path ran (``backend``, ``precision``), why, and the checks of its graphs.
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from .engine import Encoder, check_engine
+from .engine import AUTO, Encoder, check_engine
 from .fileio import IMAGE_SUFFIXES, atomic_write, read_image
 from .video import VIDEO_SUFFIXES
 
 OUTPUTS = ("cls", "patch", "grid")
-ONNX_MIN_IMAGES = 64  # below this, the few seconds of export, quantisation and check cost more than they save
+ONNX_MIN_IMAGES = 64  # below this, the seconds of calibration (exports, checks, timing) cost more than they save
 
 
 @dataclass(frozen=True)
@@ -151,23 +151,33 @@ def iter_input_frames(
 def resolve_engine(backend: str, precision: str, device: torch.device, num_images: int | None) -> tuple[str, str]:
     """The ``(backend, precision)`` a job runs with: :func:`rsp_zoo.engine.check_engine`, sized for the job.
 
-    With both ``"auto"`` the engine is the fastest verified one for the device
-    (:func:`rsp_zoo.engine.fastest_engine`: bf16 weights in PyTorch on CPUs with bf16 units, int8
-    ONNX Runtime elsewhere), except that a job of fewer than ``ONNX_MIN_IMAGES`` (or of unknown
-    size) stays in eager fp32 PyTorch: exporting, quantising and verifying the graph takes a few
-    seconds, more than such a job saves.
+    With both ``"auto"`` on a CPU and a job of ``ONNX_MIN_IMAGES`` or more, ``("auto", "auto")``:
+    the :class:`~rsp_zoo.engine.Encoder` calibrates on the job's first batch
+    (:func:`rsp_zoo.calibrate.choose_engine`). A smaller job (or one of unknown size), and any job
+    on a GPU, runs :func:`rsp_zoo.engine.fastest_engine`'s unmeasured choice (bf16 weights where
+    the hardware has bf16 units, else eager fp32): calibrating takes seconds, more than it saves.
 
     Args:
-        backend: ``"auto"``, ``"torch"`` or ``"onnxruntime"``.
+        backend: ``"auto"``, ``"torch"``, ``"onnxruntime"`` or ``"openvino"``.
         precision: ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``.
         device: where the model is.
         num_images: how many images the job has (None: unknown).
     """
     resolved = check_engine(backend, precision, device)
-    few = num_images is None or num_images < ONNX_MIN_IMAGES
-    if backend == "auto" and precision == "auto" and resolved[0] == "onnxruntime" and few:
-        return "torch", "fp32"
+    many = num_images is not None and num_images >= ONNX_MIN_IMAGES
+    if (backend, precision) == AUTO and device.type == "cpu" and many:
+        return AUTO
     return resolved
+
+
+def engine_reason(requested: tuple[str, str], resolved: tuple[str, str], num_images: int | None) -> str:
+    """Why a job that asked for ``requested`` runs ``resolved`` (the calibrated case explains itself)."""
+    if requested != AUTO:
+        return f"{' '.join(resolved)}: asked for (--backend {requested[0]} --precision {requested[1]})"
+    return (
+        f"{' '.join(resolved)}: the unmeasured default (bf16 weights with bf16 matrix units, else eager fp32); "
+        f"calibrating is for CPU jobs of {ONNX_MIN_IMAGES}+ images, this one has {num_images}"
+    )
 
 
 def _batched(items: Iterator[Any], size: int) -> Iterator[list[Any]]:
@@ -227,13 +237,14 @@ def embed(
     files = list(inputs) if all(isinstance(i, InputFile) for i in inputs) else collect_inputs(inputs)  # type: ignore[arg-type]
     device = next(model.parameters()).device
     total = count_frames(files, frame_step=frame_step, max_frames=max_frames)
+    requested = (backend, precision)
     backend, precision = resolve_engine(backend, precision, device, total)
     transform = make_preprocess(model)
 
     frames = iter_input_frames(files, frame_step=frame_step, max_frames=max_frames, allow_partial=allow_partial)
     rows: list[np.ndarray] = []
     records: list[dict[str, Any]] = []
-    run = Encoder(model, backend, precision)
+    run = Encoder(model, backend, precision, each_bucket=False)
     with tqdm(total=total, unit="img", desc=f"embed ({run.label})", disable=not progress) as bar:
         for batch in _batched(frames, batch_size):
             cls, grid = run(transform([frame for _, frame in batch]))
@@ -241,6 +252,11 @@ def embed(
             rows.append(out.cpu().numpy())
             records.extend(record for record, _ in batch)
             bar.update(len(batch))
+    if (backend, precision) == AUTO:  # the first batch's bucket is the job's: its engine ran nearly every image
+        first = next(iter(run.choices.values()))
+        (backend, precision), explain = first.engine, [line for c in run.choices.values() for line in c.explain()]
+    else:
+        explain = [engine_reason(requested, (backend, precision), total)]
     return Embeddings(
         array=np.concatenate(rows),
         records=records,
@@ -250,6 +266,8 @@ def embed(
         metadata={
             "model": str(model.pretrained_cfg.get("tag") or model.pretrained_cfg.get("architecture")),
             "checks": run.checks,
+            "engine": run.label,
+            "explain": explain,
         },
     )
 

@@ -2,14 +2,18 @@
 
 An engine is a (backend, precision) pair (docs/inference.md has the measurements behind the choice):
 
-- ``("torch", "bf16")``: the model's weights cast to bfloat16, no autocast. Picked on CPUs with
-  bf16 matrix units (AMX, AVX512-BF16) and on CUDA GPUs with bf16.
-- ``("onnxruntime", "int8")``: the graph exported, dynamically quantised to int8 and checked by
-  cosine against eager fp32 (:mod:`rsp_zoo.onnx_quantize`). Picked on other CPUs.
-- ``("torch", "fp32")`` and ``("onnxruntime", "fp32")``: exact, slower; on request.
+- ``("torch", "fp32")``: eager PyTorch, the reference every other path is checked against.
+- ``("torch", "bf16")``: the model's weights cast to bfloat16, no autocast. The unmeasured default
+  on CPUs with bf16 matrix units (AMX, AVX512-BF16) and on CUDA GPUs with bf16.
+- ``("onnxruntime", "fp32")`` and ``("openvino", "fp32")``: the exported fp32 graph (checked
+  against PyTorch) in ONNX Runtime or OpenVINO (``pip install rsp-zoo[openvino]``).
+- ``("onnxruntime", "int8")``: the graph dynamically quantised to int8 and checked by cosine
+  against eager fp32 (:mod:`rsp_zoo.onnx_quantize`); on request.
+- ``("auto", "auto")`` in :class:`Encoder`: per (input size, batch-size bucket), the path
+  :func:`rsp_zoo.calibrate.choose_engine` measured fastest on this CPU with the accuracy gate held.
 
-:class:`Encoder` builds an ONNX graph per input size the first time it sees that size, so one
-encoder serves frames of any size (a label-propagation video, a robot camera).
+:class:`Encoder` builds a graph per input size the first time it sees that size, so one encoder
+serves frames of any size (a label-propagation video, a robot camera).
 """
 
 from __future__ import annotations
@@ -19,29 +23,38 @@ import importlib.util
 import shutil
 import tempfile
 import weakref
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
 from . import runtime
 from .errors import RspZooError
 
-BACKENDS = ("auto", "torch", "onnxruntime")
+BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 PRECISIONS = ("auto", "fp32", "bf16", "int8")
-BACKEND_PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8")}
+BACKEND_PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8"), "openvino": ("fp32",)}
+AUTO = ("auto", "auto")
+# An OpenVINO graph may differ from PyTorch by no more than the exported ONNX graph may.
+OPENVINO_TOLERANCE = 1e-4
+
+
+def backend_installed(backend: str) -> bool:
+    """Whether ``backend``'s runtime can be imported (torch always can)."""
+    return backend == "torch" or importlib.util.find_spec(backend) is not None
 
 
 def fastest_engine(device: torch.device) -> tuple[str, str]:
-    """The fastest verified (backend, precision) for ``device``, decided by the detected hardware.
+    """The (backend, precision) to use on ``device`` without measuring, decided by the detected hardware.
 
-    bf16 weights in PyTorch where :func:`rsp_zoo.runtime.inference_precision` finds bf16 units;
-    on a CPU without them, int8 ONNX Runtime when it is installed, else eager fp32.
+    bf16 weights in PyTorch where :func:`rsp_zoo.runtime.inference_precision` finds bf16 units,
+    else eager fp32: without a measurement nothing else is known to be faster on every batch size
+    (int8 ONNX Runtime lost to eager at batch 32 on an AVX512 CPU without VNNI). A measured choice
+    is :func:`rsp_zoo.calibrate.choose_engine`'s.
     """
-    precision = runtime.inference_precision("auto", device)
-    if device.type == "cpu" and precision == "fp32" and importlib.util.find_spec("onnxruntime") is not None:
-        return "onnxruntime", "int8"
-    return "torch", precision
+    return "torch", runtime.inference_precision("auto", device)
 
 
 def check_engine(backend: str, precision: str, device: torch.device) -> tuple[str, str]:
@@ -54,8 +67,8 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if backend == "onnxruntime" and device.type != "cpu":
-        raise ValueError(f"the onnxruntime backend runs on the CPU, the model is on {device}; use --backend torch")
+    if backend in ("onnxruntime", "openvino") and device.type != "cpu":
+        raise ValueError(f"the {backend} backend runs on the CPU, the model is on {device}; use --backend torch")
     fast_backend, fast_precision = fastest_engine(device)
     if backend == "auto":
         if precision == "auto":
@@ -66,9 +79,9 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
     if precision == "auto":
         if backend == "torch":
             return backend, runtime.inference_precision("auto", device)
-        return backend, "int8"
+        return backend, "int8" if backend == "onnxruntime" else "fp32"
     if precision not in BACKEND_PRECISIONS[backend]:
-        other = "torch" if backend == "onnxruntime" else "onnxruntime"
+        other = next(b for b, allowed in BACKEND_PRECISIONS.items() if precision in allowed)
         allowed = " or ".join(BACKEND_PRECISIONS[backend])
         raise ValueError(f"the {backend} backend runs {allowed}, not {precision}: use --backend {other}")
     return backend, precision
@@ -79,29 +92,55 @@ class Encoder:
 
     Args:
         model: an encoder from :func:`rsp_zoo.load` (left unchanged: the engine works on a copy).
-        backend, precision: a resolved engine (see :func:`check_engine`).
+        backend, precision: a resolved engine (see :func:`check_engine`), or ``"auto", "auto"``: per
+            input size and batch-size bucket, the engine :func:`rsp_zoo.calibrate.choose_engine`
+            picks on the first batch of that kind (measured, or read from its cache).
+        ort_settings: ONNX Runtime session settings over :data:`ORT_SETTINGS` (benchmarks tune them).
+        each_bucket: ``auto`` only: calibrate every new batch bucket of a size; False reuses the engine
+            of the size's first bucket (a job's short last batch is not worth a calibration).
+        int8_method: ``"dynamic"`` or ``"static"`` quantisation (:func:`rsp_zoo.onnx_quantize.quantize_int8`).
     """
 
-    def __init__(self, model: VisionTransformer, backend: str, precision: str) -> None:
-        if precision not in BACKEND_PRECISIONS.get(backend, ()):
+    def __init__(
+        self,
+        model: VisionTransformer,
+        backend: str,
+        precision: str,
+        *,
+        ort_settings: dict[str, object] | None = None,
+        each_bucket: bool = True,
+        int8_method: str = "dynamic",
+    ) -> None:
+        if (backend, precision) != AUTO and precision not in BACKEND_PRECISIONS.get(backend, ()):
             raise ValueError(f"unknown engine {backend} {precision}: resolve it with check_engine first")
         self.backend, self.precision = backend, precision
         self.patch_size = int(model.patch_embed.patch_size[0])
         self.checks: list[str] = []  # one line per verified graph
+        self.choices: dict[tuple[tuple[int, int], int], object] = {}  # auto: (size, bucket) -> calibrate.Choice
+        self.ort_settings = {**ORT_SETTINGS, **(ort_settings or {})}
+        self.each_bucket = each_bucket
+        self.int8_method = int8_method
         self._sessions: dict[tuple[int, int], object] = {}
+        self._delegates: dict[tuple[tuple[int, int], int], Encoder] = {}
         if backend == "torch":
             self._model = copy.deepcopy(model).to(torch.bfloat16) if precision == "bf16" else model
         else:
             self._model = model
+        if backend in ("onnxruntime", "openvino"):
             self._folder = Path(tempfile.mkdtemp(prefix="rsp_zoo_engine_"))
             weakref.finalize(self, shutil.rmtree, self._folder, ignore_errors=True)
 
     @property
     def label(self) -> str:
-        """What runs, e.g. ``"torch bf16"`` or ``"onnxruntime int8"``."""
-        return f"{self.backend} {self.precision}"
+        """What runs, e.g. ``"torch bf16"``; for ``auto``, each choice so far (``"auto: 224x224 b1 openvino fp32"``)."""
+        if (self.backend, self.precision) != AUTO:
+            return f"{self.backend} {self.precision}"
+        picked = [f"{s[0]}x{s[1]} b{bucket} {' '.join(c.engine)}" for (s, bucket), c in self.choices.items()]  # type: ignore[attr-defined]
+        return "auto" + (": " + ", ".join(picked) if picked else "")
 
     def __call__(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if (self.backend, self.precision) == AUTO:
+            return self._delegate(images)(images)
         from .features import extract_features
 
         grid = (images.shape[-2] // self.patch_size, images.shape[-1] // self.patch_size)
@@ -109,16 +148,32 @@ class Encoder:
             with torch.inference_mode():
                 feats = extract_features(self._model, images)
             return feats.cls.float(), feats.patch_grid.float()
-        session = self._session(tuple(images.shape[-2:]))  # type: ignore[arg-type]
-        cls, tokens = session.run(["cls", "patch_tokens"], {"images": images.float().cpu().numpy()})
+        run = self._session(tuple(images.shape[-2:]))  # type: ignore[arg-type]
+        cls, tokens = run(images.float().cpu().numpy())
         return torch.from_numpy(cls), torch.from_numpy(tokens).reshape(tokens.shape[0], *grid, tokens.shape[-1])
 
-    def _session(self, size: tuple[int, int]):  # noqa: ANN202 (an onnxruntime.InferenceSession)
-        """The verified graph for ``size``: exported (and quantised) on first use."""
-        if size in self._sessions:
-            return self._sessions[size]
-        import onnxruntime as ort
+    def _delegate(self, images: torch.Tensor) -> Encoder:
+        """The engine measured fastest for this batch's size and bucket (calibrated on this batch)."""
+        from . import calibrate
 
+        key = (tuple(int(v) for v in images.shape[-2:]), calibrate.batch_bucket(int(images.shape[0])))
+        device = next(self._model.parameters()).device
+        same_size = [k for k in self._delegates if k[0] == key[0]]
+        if key not in self._delegates and same_size and not self.each_bucket:
+            return self._delegates[same_size[0]]
+        if key not in self._delegates and device.type != "cpu":  # the calibrated runtimes run on the CPU
+            self._delegates[key] = Encoder(self._model, *fastest_engine(device))  # type: ignore[index]
+        if key not in self._delegates:
+            choice, built = calibrate.choose_engine(self._model, images)
+            self.choices[key] = choice  # type: ignore[index]
+            self._delegates[key] = built  # type: ignore[index]
+            self.checks.extend(built.checks)
+        return self._delegates[key]  # type: ignore[index]
+
+    def _session(self, size: tuple[int, int]) -> Callable[[np.ndarray], list[np.ndarray]]:
+        """The verified graph for ``size`` as a function of the images: exported (and quantised) on first use."""
+        if size in self._sessions:
+            return self._sessions[size]  # type: ignore[return-value]
         from .onnx_export import export_onnx
 
         name = f"encoder_{size[0]}x{size[1]}"
@@ -130,15 +185,63 @@ class Encoder:
         if self.precision == "int8":
             from .onnx_quantize import quantize_int8
 
-            quant = quantize_int8(self._model, path, self._folder / f"{name}.int8.onnx", img_size=size)
+            target = self._folder / f"{name}.int8.onnx"
+            quant = quantize_int8(self._model, path, target, img_size=size, method=self.int8_method)
             self.checks.append(f"{size[0]}x{size[1]} {quant.summary()}")
             if not quant.ok:
                 raise RspZooError(
                     f"the int8 graph strays from fp32 ({quant.summary()}); use --precision fp32 on this CPU"
                 )
             path = quant.path
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()  # one thread setting for both backends
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        self._sessions[size] = session
-        return session
+        run = self._openvino(path, size) if self.backend == "openvino" else self._onnxruntime(path)
+        self._sessions[size] = run
+        return run
+
+    def _onnxruntime(self, path: Path) -> Callable[[np.ndarray], list[np.ndarray]]:
+        session = onnxruntime_session(path, **self.ort_settings)  # type: ignore[arg-type]
+        return lambda x: session.run(["cls", "patch_tokens"], {"images": x})
+
+    def _openvino(self, path: Path, size: tuple[int, int]) -> Callable[[np.ndarray], list[np.ndarray]]:
+        """The fp32 graph compiled by OpenVINO, held to fp32 (no bf16 / int8 rewrites) and checked against PyTorch."""
+        import openvino as ov
+
+        from .onnx_export import ExportableEncoder, fixed_size_copy
+
+        config = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": torch.get_num_threads()}
+        compiled = ov.Core().compile_model(str(path), "CPU", config)
+
+        def run(x: np.ndarray) -> list[np.ndarray]:
+            out = compiled(x)
+            return [np.asarray(out[name]) for name in ("cls", "patch_tokens")]
+
+        x = torch.randn(2, 3, *size, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            expected = ExportableEncoder(fixed_size_copy(self._model, size))(x)
+        diff = max(float(np.abs(g - e.numpy()).max()) for g, e in zip(run(x.numpy()), expected, strict=True))
+        if not diff <= OPENVINO_TOLERANCE:
+            raise RspZooError(f"the OpenVINO graph differs from PyTorch by {diff:.1e}; use --backend torch")
+        self.checks.append(f"{size[0]}x{size[1]} openvino fp32: max abs diff {diff:.1e} (limit 1e-4)")
+        return run
+
+
+# ONNX Runtime session settings of the engine: all graph rewrites, one thread setting for both backends.
+ORT_SETTINGS: dict[str, object] = {"level": "all", "spinning": True}
+ORT_LEVELS = ("basic", "extended", "all")
+
+
+def onnxruntime_session(path: str | Path, *, level: str = "all", spinning: bool = True) -> object:
+    """An ONNX Runtime CPU session on ``path`` with ``torch.get_num_threads()`` threads.
+
+    ``level`` is the graph optimisation level (``basic``, ``extended``, ``all``); ``spinning`` lets
+    idle worker threads spin between operators (faster on an idle CPU, a cost on a shared one).
+    """
+    import onnxruntime as ort
+
+    if level not in ORT_LEVELS:
+        raise ValueError(f"level must be one of {', '.join(ORT_LEVELS)}, got {level!r}")
+    options = ort.SessionOptions()
+    options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, f"ORT_ENABLE_{level.upper()}")
+    options.intra_op_num_threads = torch.get_num_threads()
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

@@ -22,11 +22,26 @@ INT8_DOT_CPU_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
 
 
 @lru_cache(maxsize=1)
-def _cpu_flags() -> frozenset[str]:
+def _cpuinfo() -> str:
     try:
-        return frozenset(Path("/proc/cpuinfo").read_text().split())
+        return Path("/proc/cpuinfo").read_text()
     except OSError:  # not Linux: no cheap way to tell, stay with the paths that need nothing
-        return frozenset()
+        return ""
+
+
+@lru_cache(maxsize=1)
+def _cpu_flags() -> frozenset[str]:
+    return frozenset(_cpuinfo().split())
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else :func:`platform.processor` or the machine type."""
+    import platform
+
+    for line in _cpuinfo().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
 
 
 def cpu_has_native_bf16() -> bool:

@@ -123,10 +123,11 @@ def test_resolve_engine(bf16_cpu):
     cpu = torch.device("cpu")
     many = embed_module.ONNX_MIN_IMAGES
     auto = "bf16" if bf16_cpu else "fp32"
-    # auto/auto: bf16 weights in PyTorch where the CPU has bf16 units, else int8 ONNX Runtime for big jobs.
-    assert resolve_engine("auto", "auto", cpu, many) == (("torch", "bf16") if bf16_cpu else ("onnxruntime", "int8"))
-    assert resolve_engine("auto", "auto", cpu, many - 1) == ("torch", auto)  # the export would cost more than it saves
+    # auto/auto: a big CPU job is calibrated on its first batch; a small one runs the unmeasured default.
+    assert resolve_engine("auto", "auto", cpu, many) == ("auto", "auto")
+    assert resolve_engine("auto", "auto", cpu, many - 1) == ("torch", auto)  # calibrating would cost more
     assert resolve_engine("auto", "auto", cpu, None) == ("torch", auto)
+    assert resolve_engine("auto", "auto", torch.device("meta"), many) == ("torch", "fp32")  # not a CPU
     assert resolve_engine("auto", "fp32", cpu, many) == ("torch", "fp32")
     assert resolve_engine("auto", "bf16", cpu, many) == ("torch", "bf16")
     assert resolve_engine("auto", "int8", cpu, 1) == ("onnxruntime", "int8")  # asked for: whatever the size

@@ -1,4 +1,4 @@
-"""The inference path per CPU kind, the int8 graph's own check, and `rsp-zoo export --int8`."""
+"""The unmeasured path per CPU kind, each engine against eager fp32, the int8 graph's check, `export --int8`."""
 
 from __future__ import annotations
 
@@ -27,11 +27,17 @@ def tiny():
 @pytest.mark.parametrize("bf16_units", [True, False], ids=["amx-cpu", "avx2-cpu"])
 def test_fastest_engine_follows_the_cpu(monkeypatch, bf16_units):
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
-    assert fastest_engine(CPU) == (("torch", "bf16") if bf16_units else ("onnxruntime", "int8"))
-    assert check_engine("auto", "auto", CPU) == fastest_engine(CPU)
-    # Without onnxruntime installed, an AVX2 CPU stays in exact eager PyTorch.
-    monkeypatch.setattr(engine_module.importlib.util, "find_spec", lambda name: None)
+    # Unmeasured, a CPU without bf16 units stays in eager fp32: int8 lost to it on batches.
     assert fastest_engine(CPU) == (("torch", "bf16") if bf16_units else ("torch", "fp32"))
+    assert check_engine("auto", "auto", CPU) == fastest_engine(CPU)
+    assert check_engine("openvino", "auto", CPU) == ("openvino", "fp32")
+    assert check_engine("onnxruntime", "auto", CPU) == ("onnxruntime", "int8")
+    with pytest.raises(ValueError, match="the openvino backend runs fp32, not int8: use --backend onnxruntime"):
+        check_engine("openvino", "int8", CPU)
+    with pytest.raises(ValueError, match="the openvino backend runs on the CPU"):
+        check_engine("openvino", "fp32", torch.device("meta"))
+    monkeypatch.setattr(engine_module.importlib.util, "find_spec", lambda name: None)
+    assert engine_module.backend_installed("torch") and not engine_module.backend_installed("openvino")
 
 
 @pytest.mark.parametrize("int8_dot", [True, False], ids=["vnni-cpu", "avx2-cpu"])
@@ -54,9 +60,12 @@ def test_encoder_refuses_an_int8_graph_that_fails_its_check(tiny, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    ("backend", "precision"), [("torch", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32")]
+    ("backend", "precision"),
+    [("torch", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"), ("openvino", "fp32")],
 )
 def test_encoder_paths_agree_with_eager_fp32_at_any_size(tiny, backend, precision):
+    if backend == "openvino":
+        pytest.importorskip("openvino", reason="the optional [openvino] extra")
     run = Encoder(tiny, backend, precision)
     for size in ((32, 32), (48, 64)):  # the ONNX paths build one verified graph per size
         x = torch.randn(3, 3, *size)
@@ -67,7 +76,10 @@ def test_encoder_paths_agree_with_eager_fp32_at_any_size(tiny, backend, precisio
         cosine = torch.nn.functional.cosine_similarity(cls, expected.cls)
         assert float(cosine.min()) > (0.999999 if precision == "fp32" else 0.99)
     assert run.label == f"{backend} {precision}"
-    assert len(run.checks) == (0 if backend == "torch" else 2 if precision == "fp32" else 4)
+    # Per size: the fp32 graph's parity, then the int8 graph's cosine or OpenVINO's own parity.
+    assert len(run.checks) == (
+        0 if backend == "torch" else 2 if backend == "onnxruntime" and precision == "fp32" else 4
+    )
 
 
 def test_export_int8_command_writes_and_checks_the_quantised_graph(tmp_path, capsys, monkeypatch):
@@ -93,6 +105,6 @@ def test_probe_encoders_run_the_fastest_path_for_the_cpu(monkeypatch, bf16_units
 
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
     runners = load_encoders("vit_t16_metaworld", baseline=False)
-    assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "onnxruntime int8")
+    assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "torch fp32")
     exact = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))
     assert exact["pretrained"].engine.label == "torch fp32"

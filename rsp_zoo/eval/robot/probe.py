@@ -11,7 +11,6 @@ killed run resumes where it stopped.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -26,6 +25,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ...calibrate import weights_sha256
 from ...engine import Encoder, check_engine
 from ...fileio import atomic_write
 from . import report
@@ -83,15 +83,6 @@ def load_encoders(
         runner_engine = Encoder(encoder, backend, precision)
         runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), runner_engine, weights_sha256(encoder))
     return runners
-
-
-def weights_sha256(model: nn.Module) -> str:
-    """sha256 over the names and bytes of ``model``'s state dict: which weights a result was measured with."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
 
 
 def resize_size(model: nn.Module) -> int:
