@@ -8,8 +8,10 @@
 
 Each benchmark runs in its own process (``benchmarks/<name>.py --json FILE``), so the peak
 memory column is that process's own: peak resident memory on the CPU (``ru_maxrss``), or, for the
-training step, the row's own peak (CUDA allocator peak on a GPU). The individual scripts print
-more detail (ISA, accuracy, FLOP ceilings); see their docstrings.
+training step, the row's own peak (CUDA allocator peak on a GPU). The matmul-limit column is the
+row's FLOPs at this machine's measured square-matmul rate (fp32, or bf16 for bf16 rows): images/s
+for inference, seconds a step for training, with the share of it the row reaches. The individual
+scripts print more detail (ISA, accuracy); see their docstrings.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def inference_rows(data: dict[str, Any], peak: float) -> list[dict[str, Any]]:
         if "note" in r or r["path"] == "eager fp32":
             continue
         base = next(b for b in data["results"] if b["batch"] == r["batch"] and b["path"] == "eager fp32")
-        default = " (default on this CPU)" if r["path"] == data.get("default_path") else ""
+        default = f" (the default: {r['chosen']})" if r["path"] == data.get("default_path") else ""
         latency = f", {r['ms_per_batch']:.1f} ms/frame" if r["batch"] == 1 else ""
         base_latency = f", {base['ms_per_batch']:.1f} ms/frame" if r["batch"] == 1 else ""
         rows.append(
@@ -66,12 +68,22 @@ def inference_rows(data: dict[str, Any], peak: float) -> list[dict[str, Any]]:
                 "measurement": f"{data['model']} {r['path']}{default}, batch {r['batch']}, setup {r['setup_s']:.0f} s "
                 f"[{data.get('cpu', '?')}] ({_accuracy_note(data, r['path'])})",
                 "value": f"{r['images_per_s']:.1f} img/s{latency}",
-                "baseline": f"eager fp32 {base['images_per_s']:.1f} img/s{base_latency}",
+                "baseline": f"eager fp32 {base['images_per_s']:.1f} img/s{base_latency} "
+                f"({base['images_per_s'] / base['limit_images_per_s']:.0%} of its limit)",
                 "ratio": r["ratio"],
                 "peak": peak,
+                "limit": f"{r['limit_images_per_s']:.1f} img/s {r['limit_kind']}, "
+                f"{r['images_per_s'] / r['limit_images_per_s']:.0%} of it",
             }
         )
     return rows
+
+
+def _step_limit(r: dict[str, Any]) -> str:
+    """A training row's matmul limit: the seconds its FLOPs take at the matmul rate, and the share reached."""
+    if not r.get("limit_s"):
+        return "-"
+    return f"{r['limit_s']:.2f} s/step ({r['flops'] / 1e9:.0f} GFLOP), {r['limit_s'] / r['step_s']:.0%} of it"
 
 
 def _pairs_row(measurement: str, r: dict[str, Any], base_label: str, base: dict[str, Any]) -> dict[str, Any]:
@@ -83,6 +95,7 @@ def _pairs_row(measurement: str, r: dict[str, Any], base_label: str, base: dict[
         "baseline": f"{base_label} {base['pairs_per_s']:.3f} pairs/s",
         "ratio": r["pairs_per_s"] / base["pairs_per_s"],
         "peak": r["peak_gib"],
+        "limit": _step_limit(r),
     }
 
 
@@ -149,12 +162,12 @@ ROW_MAKERS = {"inference": inference_rows, "train_step": train_step_rows, "propa
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    print("\n| benchmark | measurement | value | baseline (same run) | ratio | peak memory |")
-    print("|---|---|---|---|---:|---:|")
+    print("\n| benchmark | measurement | value | baseline (same run) | ratio | peak memory | matmul limit |")
+    print("|---|---|---|---|---:|---:|---|")
     for r in rows:
         print(
             f"| {r['benchmark']} | {r['measurement']} | {r['value']} | {r['baseline']} | {r['ratio']:,.2f}x "
-            f"| {r['peak']:.2f} GiB |"
+            f"| {r['peak']:.2f} GiB | {r.get('limit', '-')} |"
         )
 
 

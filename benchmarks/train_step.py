@@ -24,6 +24,11 @@ is the row's own):
     python benchmarks/train_step.py --device cuda
     python benchmarks/train_step.py --steps 20   # a longer loss curve for the bf16 check
     python benchmarks/train_step.py --authors_repo ~/src/RSP   # + the authors' code, fp32 and bf16
+    python benchmarks/train_step.py --profile "ours fp32"      # where one step's time goes (top ops)
+
+Beside each row: the step's FLOPs (counted by torch on the first, untimed step) and the matmul
+limit, the seconds those FLOPs take at this machine's measured square-matmul rate (fp32, or bf16
+for the bf16 rows).
 
 It prints the CPU's ISA (AVX2 / AVX-512 / AVX512-BF16 / AMX): bf16 is only fast where the
 CPU has native bf16 matmul (AMX or AVX512-BF16); on AVX2 alone it is emulated and far slower,
@@ -43,6 +48,9 @@ import time
 from pathlib import Path
 
 import torch
+from torch.autograd.profiler import record_function
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -66,6 +74,8 @@ ROWS = {
     "ours fp32": {"precision": "fp32"},
     # The trainer's bf16 step: on a CPU its attention is the explicit softmax (training.model.fused_attention_pays).
     "ours bf16": {"precision": "bf16"},
+    # fp32 with the explicit softmax instead of SDPA's kernel (the lever the bf16 step uses).
+    "ours fp32 explicit attention": {"precision": "fp32", "explicit_attention": True},
     # The same without one lever each, and the trainer's bf16 step of two rounds before (SDPA, neither lever).
     "ours bf16 no fused": {"precision": "bf16", "fused_adamw": False},
     "ours bf16 no reuse": {"precision": "bf16", "reuse_memory": False},
@@ -119,14 +129,42 @@ def _cpuinfo_lines() -> list[str]:
         return []
 
 
+class FlopCount(TorchDispatchMode):
+    """FLOPs of every op torch counts (matmuls, convolutions, attention), forward and backward.
+
+    torch's FlopCounterMode also tracks modules, which fails on the authors' model (a module called
+    on tensors without a gradient function); this counts the same ops without the tracking.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        count = flop_registry.get(func._overloadpacket)
+        if count is not None:
+            self.total += count(*args, **kwargs, out_val=out)
+        return out
+
+
 def _time_steps(step, args: argparse.Namespace, device: torch.device) -> dict[str, object]:
-    """Run ``step(i) -> loss`` ``args.warmup + args.steps`` times; time the last ``args.steps``."""
+    """Run ``step(i) -> loss`` ``args.warmup + args.steps`` times; time the last ``args.steps``.
+
+    The first warm-up step also counts the step's FLOPs (forward and backward; the counter slows it).
+    """
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    losses, times = [], []
+    losses, times, flops = [], [], None
     for i in range(args.warmup + args.steps):
         start = time.perf_counter()
-        losses.append(step(i))
+        if i == 0 and args.warmup:
+            with FlopCount() as counter:
+                losses.append(step(i))
+            flops = float(counter.total)
+        else:
+            losses.append(step(i))
         if device.type == "cuda":
             torch.cuda.synchronize()
         if i >= args.warmup:
@@ -136,11 +174,37 @@ def _time_steps(step, args: argparse.Namespace, device: torch.device) -> dict[st
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
     mean = sum(times) / len(times)
-    return {"pairs_per_s": args.batch / mean, "step_s": mean, "peak_gib": peak, "losses": losses}
+    return {"pairs_per_s": args.batch / mean, "step_s": mean, "peak_gib": peak, "losses": losses, "flops": flops}
+
+
+def _phased_step(forward, optimizer: torch.optim.Optimizer):  # noqa: ANN001, ANN202
+    """A step ``i -> loss`` of ``forward(i) -> loss``, backward and the optimizer, each a named profiler range."""
+
+    def step(i: int) -> float:
+        with record_function("step: forward"):
+            loss = forward(i)
+        with record_function("step: backward"):
+            loss.backward()
+        with record_function("step: optimizer"):
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+        return float(loss.detach())
+
+    return step
+
+
+def build_row(name: str, args: argparse.Namespace):  # noqa: ANN201 (a step function)
+    """The step of row ``name`` (ours or the authors'), built in this process."""
+    return (build_authors_row if ROWS[name].get("authors") else build_our_row)(name, args)
 
 
 def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
-    """Time ``args.steps`` training steps of one of our rows (after ``args.warmup``), in this process."""
+    """Time ``args.steps`` training steps of row ``name`` (after ``args.warmup``), in this process."""
+    return {"row": name, **_time_steps(build_row(name, args), args, torch.device(args.device))}
+
+
+def build_our_row(name: str, args: argparse.Namespace):  # noqa: ANN201 (a step function)
+    """One of our rows: the trainer's model and optimizer as the row configures them."""
     row = {**OURS, **ROWS[name]}
     device = torch.device(args.device)
     if row["reuse_memory"] and device.type == "cpu":
@@ -152,6 +216,8 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
     model = RSP(cfg).to(device).train()
     if row["fused_attn"] and not row.get("force_sdpa"):  # as the trainer decides
         model.set_fused_attention(fused_attention_pays(device, row["precision"]))
+    if row.get("explicit_attention"):
+        model.set_fused_attention(False)
     opt = adamw(model, 1e-4, 0.05, fused=row["fused_adamw"])
     b, s = args.batch, cfg.img_size
     x_t, x_tk = torch.randn(b, 3, s, s, device=device), torch.randn(b, 3, s, s, device=device)
@@ -162,20 +228,17 @@ def measure_row(name: str, args: argparse.Namespace) -> dict[str, object]:
         mask_noise=torch.rand(b, cfg.num_patches, device=device),
     )
 
-    def step(i: int) -> float:
+    def forward(i: int) -> torch.Tensor:
         with autocast(row["precision"], device):
             out = model(x_t, x_tk, draws)
             if row["prior_every_step"] or i % args.log_every == 0:
                 model.decode_prior(out, draws.prior_index)
-        out.loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        return float(out.loss.detach())
+        return out.loss
 
-    return {"row": name, **_time_steps(step, args, device)}
+    return _phased_step(forward, opt)
 
 
-def measure_authors_row(name: str, args: argparse.Namespace) -> dict[str, object]:
+def build_authors_row(name: str, args: argparse.Namespace):  # noqa: ANN201 (a step function)
     """The authors' ``models_rsp.RSP`` step (forward, backward, AdamW), imported from ``args.authors_repo``."""
     if args.model not in AUTHORS_MODELS:
         raise SystemExit(f"the authors' code has no {args.model}: use one of {sorted(AUTHORS_MODELS)}")
@@ -194,15 +257,46 @@ def measure_authors_row(name: str, args: argparse.Namespace) -> dict[str, object
     s = args.input_size
     x_t, x_tk = torch.randn(args.batch, 3, s, s, device=device), torch.randn(args.batch, 3, s, s, device=device)
 
-    def step(_i: int) -> float:
+    def forward(_i: int) -> torch.Tensor:
         with autocast(precision, device):
             loss, _pred, _parts = model(x_t, x_tk, 0)
-        loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        return float(loss.detach())
+        return loss
 
-    return {"row": name, **_time_steps(step, args, device)}
+    return _phased_step(forward, opt)
+
+
+def profile_row(name: str, args: argparse.Namespace, top: int = 15) -> None:
+    """One step of row ``name`` under the profiler, after ``args.warmup`` steps: time per phase and the top ops."""
+    from torch.profiler import ProfilerActivity, profile
+
+    step = build_row(name, args)
+    for i in range(max(1, args.warmup)):
+        step(i)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        step(args.warmup)
+        wall = time.perf_counter() - start
+    events = prof.key_averages()
+    print(f"{name}: one step {wall:.2f} s under the profiler")
+    for event in events:
+        if event.key.startswith("step: "):
+            seconds = event.cpu_time_total / 1e6
+            print(f"  {event.key[6:]:<10} {seconds:7.2f} s ({seconds / wall:.0%})")
+    print(events.table(sort_by="self_cpu_time_total", row_limit=top))
+
+
+def add_limits(results: list[dict[str, object]], device: str) -> dict[str, float]:
+    """Each row's matmul limit (``limit_s``): its FLOPs at the measured square-matmul rate of its precision."""
+    from inference import matmul_flops_per_s  # a sibling script (this folder is on sys.path)
+
+    if device != "cpu":
+        return {}
+    precisions = {str(ROWS[r["row"]]["precision"]) for r in results}
+    matmul = {p: matmul_flops_per_s(torch.float32 if p == "fp32" else torch.bfloat16, 2048, 2.0) for p in precisions}
+    for r in results:
+        flops = r.get("flops")
+        r["limit_s"] = flops / matmul[str(ROWS[r["row"]]["precision"])] if flops else None
+    return matmul
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
@@ -222,13 +316,18 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         "--authors_repo", default=None, help="a checkout of github.com/huiwon-jang/RSP: adds the authors' rows"
     )
     p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--profile", default=None, choices=list(ROWS), help="profile one step of this row instead")
     p.add_argument("--_one_row", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
         args.steps = 2
+    if args.profile:
+        if ROWS[args.profile].get("authors") and not args.authors_repo:
+            raise SystemExit("profiling the authors' rows needs --authors_repo PATH")
+        profile_row(args.profile, args)
+        return []
     if args._one_row:  # child process: one row, JSON on stdout
-        measure = measure_authors_row if ROWS[args._one_row].get("authors") else measure_row
-        print(json.dumps(measure(args._one_row, args)))
+        print(json.dumps(measure_row(args._one_row, args)))
         return []
 
     isa = cpu_isa()
@@ -252,17 +351,21 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))
         r = results[-1]  # shown at once: a slow later row (emulated bf16) must not hide the finished ones
         print(f"  measured {name}: {r['pairs_per_s']:.3f} pairs/s, peak {r['peak_gib']:.2f} GiB", flush=True)
+    matmul = add_limits(results, args.device)
     base = next((r for r in results if r["row"] == "release"), None)
     authors = next((r for r in results if r["row"] == "authors fp32"), None)
     print(f"\n{args.model}, {args.input_size} px, batch {args.batch} pairs, {args.device}, {args.steps} timed steps")
-    print(f"{'row':<18} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}"
-          + (f" {'x authors fp32':>15}" if authors else ""))  # fmt: skip
+    print("matmul limit: " + ", ".join(f"{k} {v / 1e9:.0f} GFLOP/s" for k, v in matmul.items()))
+    head = f"{'row':<28} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}"
+    print(f"{head} {'GFLOP':>7} {'limit s':>8} {'of limit':>8}" + (f" {'x authors fp32':>15}" if authors else ""))
     for r in results:
         speed = r["pairs_per_s"] / base["pairs_per_s"] if base else float("nan")
         mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
         vs_authors = f" {r['pairs_per_s'] / authors['pairs_per_s']:>14.2f}x" if authors else ""
-        print(f"{r['row']:<18} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
-              f"{mem:>14.2f}x{vs_authors}")  # fmt: skip
+        limit = r.get("limit_s") or float("nan")
+        print(f"{r['row']:<28} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
+              f"{mem:>14.2f}x {(r['flops'] or float('nan')) / 1e9:>7.0f} {limit:>8.2f} {limit / r['step_s']:>8.0%}"
+              f"{vs_authors}")  # fmt: skip
     # Same weights, inputs and draws in every row: the loss curves must agree (bf16 within rounding).
     print("loss per step (same weights, inputs and draws):")
     for r in results:
@@ -273,7 +376,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         worst = max(abs(a - b) / abs(b) for a, b in zip(r["losses"], base["losses"], strict=True))
         print(f"  {r['row']:<18} {values}   max rel. diff vs release {worst:.1e}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"isa": isa, "results": results}, indent=1))
+        Path(args.json).write_text(json.dumps({"isa": isa, "matmul_flops_per_s": matmul, "results": results}, indent=1))
     return results
 
 
