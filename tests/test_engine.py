@@ -108,3 +108,18 @@ def test_probe_encoders_run_the_fastest_path_for_the_cpu(monkeypatch, bf16_units
     assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "torch fp32")
     exact = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))
     assert exact["pretrained"].engine.label == "torch fp32"
+
+
+def test_static_int8_graph_is_qdq_calibrated_on_real_frames_and_checked(tiny, tmp_path):
+    fp32 = export_onnx(tiny, tmp_path / "m.onnx", verify=False)
+    report = quantize_int8(tiny, fp32.path, tmp_path / "m.qdq.onnx", img_size=(32, 32), method="static")
+    ops = {n.op_type for n in onnx.load(str(report.path)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops and "MatMulInteger" not in ops
+    assert report.method == "static" and report.ok, report.summary()
+    run = Encoder(tiny, "onnxruntime", "int8", int8_method="static")
+    x = torch.randn(2, 3, 32, 32)
+    with torch.inference_mode():
+        expected = extract_features(tiny, x).cls
+    assert float(torch.nn.functional.cosine_similarity(run(x)[0], expected).min()) > 0.99
+    with pytest.raises(ValueError, match="method must be one of dynamic, static"):
+        quantize_int8(tiny, fp32.path, tmp_path / "x.onnx", img_size=(32, 32), method="qat")
