@@ -2,15 +2,16 @@
 
 Paths (benchmarks/inference_paths.py): eager fp32 (and with channels-last, or the explicit
 softmax instead of SDPA), fp32 torch.compile (inductor, freezing), ONNX Runtime fp32 (the
-engine's settings, basic graph rewrites only, no thread spinning), OpenVINO fp32, ONNX Runtime
-int8 (dynamic, and static QDQ calibrated on real frames), bf16 autocast / weights / compiled
-(only on CPUs with bf16 units unless --bf16), and the engine's calibrated choice
-(``rsp_zoo.calibrate``, measured afresh). For each path and batch size: images/s (the median of
-rounds in which every path runs once, interleaved), the ratio to eager fp32, ms per batch (at
-batch 1: the latency per frame), the setup time (export, quantisation, compile, calibration)
-and the matmul limit: this machine's measured matmul FLOP/s (fp32, or bf16 for the bf16 paths)
-over the model's FLOPs per image. Accuracy per path: the lowest [CLS] cosine to eager fp32 over
-real frames and the change of J&F on generated label-propagation videos.
+engine's settings: all graph rewrites, idle threads sleep; basic rewrites only; spinning
+threads), OpenVINO fp32, ONNX Runtime int8 (dynamic, and static QDQ calibrated on real
+frames), bf16 autocast / weights / compiled (only on CPUs with bf16 units unless --bf16),
+and the engine's calibrated choice (``rsp_zoo.calibrate``, measured afresh). For each path
+and batch size: images/s (the median of rounds in which every path runs once, interleaved),
+the ratio to eager fp32, ms per batch (at batch 1: the latency per frame), the setup time
+(export, quantisation, compile, calibration) and the matmul limit: this machine's measured
+matmul FLOP/s (fp32, or bf16 for the bf16 paths) over the model's FLOPs per image. Accuracy per
+path: the lowest [CLS] cosine to eager fp32 over real frames and the change of J&F on generated
+label-propagation videos.
 
     python benchmarks/inference.py            # ViT-S/16 at 224, batch 1 and 32 (about 30 minutes on 2 cores)
     python benchmarks/inference.py --quick    # fewer iterations, batch 1 and 8 (a smoke run)

@@ -24,9 +24,9 @@ Path_ = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 ENGINE_PATHS: dict[str, tuple[str, str, dict]] = {
     "eager fp32": ("torch", "fp32", {}),
     "bf16 weights": ("torch", "bf16", {}),
-    "onnxruntime fp32": ("onnxruntime", "fp32", {}),  # the engine's settings: all rewrites, spinning threads
+    "onnxruntime fp32": ("onnxruntime", "fp32", {}),  # the engine's settings: all rewrites, no spinning
     "onnxruntime fp32, basic rewrites": ("onnxruntime", "fp32", {"ort_settings": {"level": "basic"}}),
-    "onnxruntime fp32, no spinning": ("onnxruntime", "fp32", {"ort_settings": {"spinning": False}}),
+    "onnxruntime fp32, spinning": ("onnxruntime", "fp32", {"ort_settings": {"spinning": True}}),
     "openvino fp32": ("openvino", "fp32", {}),
     "onnxruntime int8": ("onnxruntime", "int8", {}),
     "onnxruntime int8 static QDQ": ("onnxruntime", "int8", {"int8_method": "static"}),
@@ -44,7 +44,7 @@ PATH_NAMES = (
     COMPILED_FP32,
     "onnxruntime fp32",
     "onnxruntime fp32, basic rewrites",
-    "onnxruntime fp32, no spinning",
+    "onnxruntime fp32, spinning",
     "openvino fp32",
     "onnxruntime int8",
     "onnxruntime int8 static QDQ",

@@ -224,12 +224,13 @@ class Encoder:
         return run
 
 
-# ONNX Runtime session settings of the engine: all graph rewrites, one thread setting for both backends.
-ORT_SETTINGS: dict[str, object] = {"level": "all", "spinning": True}
+# ONNX Runtime session settings of the engine: all graph rewrites; idle threads sleep instead of
+# spinning, which was faster on a shared CPU (docs/inference.md); one thread count for both backends.
+ORT_SETTINGS: dict[str, object] = {"level": "all", "spinning": False}
 ORT_LEVELS = ("basic", "extended", "all")
 
 
-def onnxruntime_session(path: str | Path, *, level: str = "all", spinning: bool = True) -> object:
+def onnxruntime_session(path: str | Path, *, level: str = "all", spinning: bool = False) -> object:
     """An ONNX Runtime CPU session on ``path`` with ``torch.get_num_threads()`` threads.
 
     ``level`` is the graph optimisation level (``basic``, ``extended``, ``all``); ``spinning`` lets
