@@ -54,17 +54,16 @@ def batch_bucket(batch: int) -> int:
 def candidates() -> list[tuple[str, str]]:
     """The engines worth timing on this CPU, eager fp32 (the reference) first.
 
-    bf16 weights only with bf16 matrix units (emulated bf16 is several times slower than fp32);
-    int8 only with int8 dot-product units (VNNI, AMX-INT8), where it has a chance at the gate:
-    the 7-bit AVX2 graph cannot reach it and would cost seconds of quantisation for nothing.
+    bf16 weights only with bf16 matrix units (emulated bf16 is several times slower than fp32).
+    Dynamic int8 everywhere: the gate decides (the default ViT-Ti holds it even with the 7-bit
+    AVX2 weights, ViT-S/16 does not). Static QDQ int8 is not a candidate: it held the gate on no
+    model measured and its calibration takes minutes (docs/inference.md).
     """
     found = [REFERENCE]
     if runtime.cpu_has_native_bf16():
         found.append(("torch", "bf16"))
     if backend_installed("onnxruntime"):
-        found.append(("onnxruntime", "fp32"))
-        if runtime.cpu_has_int8_dot():
-            found.append(("onnxruntime", "int8"))
+        found += [("onnxruntime", "fp32"), ("onnxruntime", "int8")]
     if backend_installed("openvino"):
         found.append(("openvino", "fp32"))
     return found

@@ -39,17 +39,14 @@ def test_batch_buckets():
         batch_bucket(0)
 
 
-@pytest.mark.parametrize("int8_dot", [True, False], ids=["vnni", "no-vnni"])
 @pytest.mark.parametrize("openvino", [True, False], ids=["openvino", "no-openvino"])
-def test_candidates_follow_the_cpu(monkeypatch, bf16_units, int8_dot, openvino):
-    monkeypatch.setattr(runtime, "cpu_has_int8_dot", lambda: int8_dot)
+def test_candidates_follow_the_cpu(monkeypatch, bf16_units, openvino):
     monkeypatch.setattr(calibrate, "backend_installed", lambda b: b != "openvino" or openvino)
     found = calibrate.candidates()
     assert found[0] == ("torch", "fp32")  # the reference is always measured, first
     assert (("torch", "bf16") in found) is bf16_units  # emulated bf16 is never timed
-    assert (("onnxruntime", "int8") in found) is int8_dot
     assert (("openvino", "fp32") in found) is openvino
-    assert ("onnxruntime", "fp32") in found
+    assert {("onnxruntime", "fp32"), ("onnxruntime", "int8")} <= set(found)  # the gate decides on int8
 
 
 class FakeEngine:
