@@ -115,7 +115,7 @@ class Encoder:
             raise ValueError(f"unknown engine {backend} {precision}: resolve it with check_engine first")
         self.backend, self.precision = backend, precision
         self.patch_size = int(model.patch_embed.patch_size[0])
-        self.checks: list[str] = []  # one line per verified graph
+        self._checks: list[str] = []  # one line per verified graph
         self.choices: dict[tuple[tuple[int, int], int], object] = {}  # auto: (size, bucket) -> calibrate.Choice
         self.ort_settings = {**ORT_SETTINGS, **(ort_settings or {})}
         self.each_bucket = each_bucket
@@ -129,6 +129,11 @@ class Encoder:
         if backend in ("onnxruntime", "openvino"):
             self._folder = Path(tempfile.mkdtemp(prefix="rsp_zoo_engine_"))
             weakref.finalize(self, shutil.rmtree, self._folder, ignore_errors=True)
+
+    @property
+    def checks(self) -> list[str]:
+        """One line per verified graph (for ``auto``: those of every engine chosen so far)."""
+        return self._checks + [line for run in self._delegates.values() for line in run.checks]
 
     @property
     def label(self) -> str:
@@ -167,7 +172,6 @@ class Encoder:
             choice, built = calibrate.choose_engine(self._model, images)
             self.choices[key] = choice  # type: ignore[index]
             self._delegates[key] = built  # type: ignore[index]
-            self.checks.extend(built.checks)
         return self._delegates[key]  # type: ignore[index]
 
     def _session(self, size: tuple[int, int]) -> Callable[[np.ndarray], list[np.ndarray]]:
@@ -181,13 +185,13 @@ class Encoder:
         if not report.ok:  # never hand back numbers that differ from PyTorch's
             raise RspZooError(f"the ONNX graph differs from PyTorch by {report.max_abs_diff:.1e}; use --backend torch")
         path = report.path
-        self.checks.append(f"{size[0]}x{size[1]} fp32 graph: max abs diff {report.max_abs_diff:.1e} (limit 1e-4)")
+        self._checks.append(f"{size[0]}x{size[1]} fp32 graph: max abs diff {report.max_abs_diff:.1e} (limit 1e-4)")
         if self.precision == "int8":
             from .onnx_quantize import quantize_int8
 
             target = self._folder / f"{name}.int8.onnx"
             quant = quantize_int8(self._model, path, target, img_size=size, method=self.int8_method)
-            self.checks.append(f"{size[0]}x{size[1]} {quant.summary()}")
+            self._checks.append(f"{size[0]}x{size[1]} {quant.summary()}")
             if not quant.ok:
                 raise RspZooError(
                     f"the int8 graph strays from fp32 ({quant.summary()}); use --precision fp32 on this CPU"
@@ -220,7 +224,7 @@ class Encoder:
         diff = max(float(np.abs(g - e.numpy()).max()) for g, e in zip(run(x.numpy()), expected, strict=True))
         if not diff <= OPENVINO_TOLERANCE:
             raise RspZooError(f"the OpenVINO graph differs from PyTorch by {diff:.1e}; use --backend torch")
-        self.checks.append(f"{size[0]}x{size[1]} openvino fp32: max abs diff {diff:.1e} (limit 1e-4)")
+        self._checks.append(f"{size[0]}x{size[1]} openvino fp32: max abs diff {diff:.1e} (limit 1e-4)")
         return run
 
 

@@ -124,6 +124,10 @@ def test_auto_encoder_calibrates_once_per_size_and_bucket_and_matches_eager(tiny
     again(x)
     assert again.choices[((32, 32), 32)].source == "cache"
     assert again.choices[((32, 32), 32)].engine == choice.engine
+    # The graph checks of the engine that runs are reported, whether it was measured or read from the cache.
+    exact_graph = choice.engine == ("onnxruntime", "fp32")
+    assert any("fp32 graph: max abs diff" in c for c in run.checks + again.checks) is exact_graph
+    assert len(again.checks) == len(run.checks)
     assert "from the calibration cache" in again.choices[((32, 32), 32)].explain()[0]
     # each_bucket=False: a short last batch reuses the size's engine instead of calibrating.
     again.each_bucket = False
