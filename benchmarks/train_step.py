@@ -50,7 +50,7 @@ from pathlib import Path
 import torch
 from torch.autograd.profiler import record_function
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils.flop_counter import flop_registry
+from torch.utils.flop_counter import flop_registry, sdpa_backward_flop_count, sdpa_flop_count
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -133,7 +133,8 @@ class FlopCount(TorchDispatchMode):
     """FLOPs of every op torch counts (matmuls, convolutions, attention), forward and backward.
 
     torch's FlopCounterMode also tracks modules, which fails on the authors' model (a module called
-    on tensors without a gradient function); this counts the same ops without the tracking.
+    on tensors without a gradient function); this counts the same ops without the tracking, and
+    SDPA's CPU kernels, which torch's table leaves out, with torch's own SDPA formulas.
     """
 
     def __init__(self) -> None:
@@ -143,9 +144,14 @@ class FlopCount(TorchDispatchMode):
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
-        count = flop_registry.get(func._overloadpacket)
+        packet = func._overloadpacket
+        count = flop_registry.get(packet)
         if count is not None:
             self.total += count(*args, **kwargs, out_val=out)
+        elif packet is torch.ops.aten._scaled_dot_product_flash_attention_for_cpu:
+            self.total += sdpa_flop_count(*(t.shape for t in args[:3]))
+        elif packet is torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward:
+            self.total += sdpa_backward_flop_count(*(t.shape for t in args[:4]))
         return out
 
 
