@@ -20,7 +20,7 @@ import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer threads: 1 was fastest on a shared 2-core CPU
+os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer threads: one, as the rollouts share the cores
 
 import torch  # noqa: E402
 

@@ -3,8 +3,8 @@
 CortexBench (eai-vc, ``cortexbench/mujoco_vc``) films MetaWorld from ``top_cap2``: a camera at
 (0, 0.9, 0.6) that tracks the table from across it, facing the robot. MetaWorld v3's scenes lack it, so
 it is added to the scene with ``mujoco.MjSpec`` (cameras do not change the physics). Rendering
-uses Mesa's software renderer; without multisampling, shadows and reflections a frame costs
-~10-20x less, a deviation from CortexBench's (blurrier, shadowed) frames.
+uses Mesa's software renderer, without multisampling, shadows and reflections, which make a software
+frame far dearer: a deviation from CortexBench's (blurrier, shadowed) frames.
 """
 
 from __future__ import annotations
