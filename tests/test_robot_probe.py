@@ -23,7 +23,7 @@ from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa:
 from rsp_zoo.eval.robot.env import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.probe import embed_demos, load_encoders, run_metaworld  # noqa: E402
 from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
-from rsp_zoo.eval.robot.report import format_table, interval95  # noqa: E402
+from rsp_zoo.eval.robot.report import format_table  # noqa: E402
 
 TINY = replace(
     PROTOCOLS["quick"], name="tiny", size=64, demos=2, horizon=40, episodes=2, epochs=4, eval_epochs=(2, 4), seeds=2
@@ -98,18 +98,21 @@ def test_demo_inputs_match_a_hand_computation(tmp_path):
 @pytest.mark.slow
 def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     cache = tmp_path / "demos"
-    kwargs = dict(tasks=["drawer-open"], protocol=TINY, demo_cache=cache, progress=False)
+    kwargs = dict(tasks=["drawer-open"], protocol=TINY, demo_cache=cache, progress=False, controls=False)
     first = run_metaworld("vit_t16_metaworld", tmp_path / "a", **kwargs)
     second = run_metaworld("vit_t16_metaworld", tmp_path / "b", baseline=False, **kwargs)
     assert first["encoders"]["pretrained"] == second["encoders"]["pretrained"]  # same seeds, same numbers
     assert set(first["encoders"]) == {"pretrained", "random-init"}
+    task = first["per_task"]["drawer-open"]
     for tag in first["encoders"]:
-        stats = first["encoders"][tag]["mean"]
-        assert len(stats["per_seed"]) == 2 and all(0.0 <= v <= 1.0 for v in stats["per_seed"])
-        assert stats["mean"] == pytest.approx(np.mean(stats["per_seed"]))
+        stats = task["encoders"][tag]
+        assert stats["seeds"] == 2 and stats["episodes"] == 2 * TINY.episodes
+        assert stats["ci95"][0] <= stats["mean"] <= stats["ci95"][1]
     run = json.loads((tmp_path / "a" / "runs" / "pretrained" / "drawer-open" / "seed0.json").read_text())
-    assert set(run["success_by_epoch"]) == {"2", "4"} and run["eval_frames"] == 2 * 2 * 40
-    for name in ("summary.json", "results.csv", "success.png", "rollouts/pretrained_drawer-open.gif"):
+    # The "best" rule (TINY is quick's): every checkpoint on the test layouts, the best reported.
+    assert set(run["test_success_by_epoch"]) == {"2", "4"} and run["episodes_run"] == 2 * TINY.episodes
+    assert run["test_success"] == run["test_success_by_epoch"][str(run["selected_epoch"])]
+    for name in ("summary.json", "summary.md", "results.csv", "paired.png", "rollouts/pretrained_drawer-open.gif"):
         assert (tmp_path / "a" / name).is_file(), name
     assert "random-init" in format_table(first)
     # A rerun finds every result and trains nothing: the result files are untouched.
@@ -135,7 +138,9 @@ def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path
     # A retrained model keeps its name and path: its old results must not be mixed into the new run.
     weights = tmp_path / "model.safetensors"
     shutil.copyfile(Path(rsp_zoo.__file__).parent / "weights" / "vit_t16_metaworld.safetensors", weights)
-    one_task = dict(tasks=["drawer-open"], protocol=replace(TINY, seeds=1), demo_cache=tmp_path / "demos")
+    one_task = dict(
+        tasks=["drawer-open"], protocol=replace(TINY, seeds=1), demo_cache=tmp_path / "demos", controls=False
+    )
     run_metaworld(str(weights), tmp_path / "run", progress=False, **one_task)
     with safe_open(weights, "pt") as handle:
         metadata = handle.metadata()
@@ -147,9 +152,3 @@ def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path
     assert set(twin["encoders"]) == {"random-init"}
     with pytest.raises(ValueError, match="other weights"):
         run_metaworld(str(weights), tmp_path / "run", progress=False, **one_task)
-
-
-def test_interval95_is_the_t_interval():
-    mean, half = interval95([0.2, 0.4, 0.6])
-    assert mean == pytest.approx(0.4) and half == pytest.approx(4.303 * 0.2 / np.sqrt(3))
-    assert np.isnan(interval95([0.5])[1])

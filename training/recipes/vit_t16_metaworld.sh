@@ -34,5 +34,6 @@ CKPT="$RUN/checkpoint-$(printf %08d "$STEPS").pth"
 # 4. Measure beside random init: frame prediction and label propagation, then the MetaWorld probe.
 "$PY" training/recipes/default_model_report.py "$CKPT" --held_out "$DATA/held_out" \
   --unseen_layouts "$DATA/unseen_layouts" --out "$OUT/vit_t16_metaworld_report"
-"$PY" -m rsp_zoo eval metaworld --model vit_t16_metaworld --protocol quick \
+"$PY" -m rsp_zoo eval metaworld --model vit_t16_metaworld --protocol default --aa \
   --out "$OUT/vit_t16_metaworld_probe" --demo-cache "$OUT/metaworld_demos"
+"$PY" -m rsp_zoo eval metaworld-state --model vit_t16_metaworld --out "$OUT/vit_t16_metaworld_state"

@@ -1,7 +1,7 @@
 """Robot video with true masks: scripted MetaWorld rollouts written as DAVIS 2017 sequences.
 
 Each task gives one sequence ``mw-<task>-s<seed>``: every ``stride``-th step of the scripted expert,
-filmed from ``top_cap2`` at DAVIS's 480p size (480 x 854), with an indexed-PNG annotation per frame
+filmed from ``top_cap2`` (or ``--camera``) at DAVIS's 480p size (480 x 854), with an indexed-PNG annotation per frame
 from MuJoCo's segmentation render of the same camera: id 1 is the gripper (the hand and its
 fingers), then one id per task object (each top-level body that is not the robot, the table or a
 wall), in the DAVIS palette. Only objects visible in the first frame get an id, since
@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from ...fileio import atomic_write
 from ..datasets import write_indexed_png
-from .env import TASKS, RobotEnv, check_tasks, scripted_policy
+from .env import CAMERA, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
 
 DEFAULT_FRAMES = 40
 DEFAULT_HEIGHT = 480
@@ -31,8 +31,9 @@ GRIPPER_ROOT = "hand"
 MIN_PIXELS = 50  # an object smaller than this in the first frame is not labelled
 
 
-def sequence_name(task: str, seed: int) -> str:
-    return f"mw-{task}-s{seed}"
+def sequence_name(task: str, seed: int, camera: str = CAMERA) -> str:
+    """``mw-<task>-s<seed>``, with ``-<camera>`` for a camera other than top_cap2."""
+    return f"mw-{task}-s{seed}" + ("" if camera == CAMERA else f"-{camera}")
 
 
 def _subtree(model: object, root: int) -> set[int]:
@@ -71,17 +72,25 @@ def _write_jpeg(path: Path, frame: np.ndarray) -> None:
 
 
 def export_sequence(
-    root: Path, task: str, *, frames: int, height: int, seed: int, stride: int = STRIDE, progress: bool = True
+    root: Path,
+    task: str,
+    *,
+    frames: int,
+    height: int,
+    seed: int,
+    stride: int = STRIDE,
+    camera: str = CAMERA,
+    progress: bool = True,
 ) -> str:
     """Render one task's sequence into ``root`` (skipped when all its frames and annotations exist)."""
-    name = sequence_name(task, seed)
+    name = sequence_name(task, seed, camera)
     image_dir, label_dir = root / "JPEGImages" / "480p" / name, root / "Annotations" / "480p" / name
     expected = [f"{i:05d}" for i in range(frames)]
     if all((image_dir / f"{s}.jpg").is_file() and (label_dir / f"{s}.png").is_file() for s in expected):
         return name
     width = int(round(height * 854 / 480)) // 2 * 2  # DAVIS 480p frames are 854 x 480
     expert = scripted_policy(task)
-    with RobotEnv(task, size=(height, width)) as env:
+    with RobotEnv(task, size=(height, width), camera=camera) as env:
         obs = env.reset(seed)
         groups = object_groups(env)
         labels: dict[str, int] | None = None
@@ -104,6 +113,7 @@ def export_metaworld_davis(
     frames: int = DEFAULT_FRAMES,
     height: int = DEFAULT_HEIGHT,
     seed: int = 0,
+    camera: str = CAMERA,
     progress: bool = True,
 ) -> Path:
     """Write scripted rollouts of ``tasks`` as a DAVIS 2017 dataset at ``out``; returns ``out``.
@@ -114,16 +124,18 @@ def export_metaworld_davis(
         frames: frames per sequence (every ``STRIDE``-th expert step; at most 500 / STRIDE).
         height: frame height, at least 480 so the DAVIS propagation preset applies unchanged.
         seed: the layout seed.
+        camera: a scene camera, or ``"random"``: a pose around the workspace drawn from ``seed``.
         progress: tqdm progress bars.
     """
     tasks = check_tasks(list(tasks) if tasks else list(TASKS))
+    camera = check_camera(camera)
     if height < 480:
         raise ValueError(f"--height {height} is below DAVIS's 480 px: use 480 or more so the DAVIS preset applies")
     if not 2 <= frames <= 500 // STRIDE:
         raise ValueError(f"--frames {frames} out of range: use 2..{500 // STRIDE} (MetaWorld episodes are 500 steps)")
     root = Path(out)
     names = [
-        export_sequence(root, t, frames=frames, height=height, seed=seed, progress=progress)
+        export_sequence(root, t, frames=frames, height=height, seed=seed, camera=camera, progress=progress)
         for t in tqdm(tasks, desc="sequences", unit="seq", disable=not progress)
     ]
     # Written last: a listed sequence is a complete one.

@@ -23,6 +23,13 @@ TASKS: tuple[str, ...] = ("assembly", "bin-picking", "button-press-topdown", "dr
 CAMERA = "top_cap2"
 CAMERA_POS = (0.0, 0.9, 0.6)
 CAMERA_TARGET = "tablelink"
+# ``camera="random"``: a camera added like top_cap2 and aimed at the table, whose position is drawn anew
+# from each reset's layout seed, around the workspace (azimuth from across the table, radians; elevation;
+# distance to the table body, metres): views the encoder may never have trained on.
+RANDOM_CAMERA = "random"
+RANDOM_AZIMUTH = (-2.0, 2.0)
+RANDOM_ELEVATION = (0.45, 1.2)
+RANDOM_DISTANCE = (0.7, 1.2)
 PROPRIO_DIM = 4  # hand xyz and gripper opening: the first 4 entries of a MetaWorld observation
 ACTION_DIM = 4
 
@@ -42,6 +49,22 @@ def check_tasks(tasks: Sequence[str]) -> list[str]:
     if not tasks:
         raise ValueError(f"no task given: choose from {', '.join(TASKS)} (CortexBench) or {', '.join(known)}")
     return list(tasks)
+
+
+def random_camera_offset(seed: int) -> np.ndarray:
+    """(3,) the random camera's position relative to the table body for layout ``seed`` (azimuth 0: top_cap2's side)."""
+    rng = np.random.default_rng([seed, 20])
+    azimuth, elevation = rng.uniform(*RANDOM_AZIMUTH), rng.uniform(*RANDOM_ELEVATION)
+    distance = rng.uniform(*RANDOM_DISTANCE)
+    flat = distance * np.cos(elevation)
+    return np.array([flat * np.sin(azimuth), flat * np.cos(azimuth), distance * np.sin(elevation)])
+
+
+def check_camera(camera: str) -> str:
+    """``camera`` unless it is empty (scene cameras are checked when an env is built)."""
+    if not camera.strip():
+        raise ValueError(f"empty --camera: name a scene camera (default {CAMERA}) or {RANDOM_CAMERA!r}")
+    return camera.strip()
 
 
 def _size(size: int | tuple[int, int]) -> tuple[int, int]:
@@ -65,7 +88,8 @@ class RobotEnv:
     Args:
         task: a MetaWorld task without the version, e.g. ``"drawer-open"``.
         size: the RGB frame size, ``S`` or ``(height, width)``.
-        camera: a camera of the scene; ``top_cap2`` is added (CortexBench's view).
+        camera: a camera of the scene; ``top_cap2`` is added (CortexBench's view); ``"random"`` adds one
+            whose pose each :meth:`reset` draws from its seed (:func:`random_camera_offset`).
         fast: no multisampling, shadows or reflections (see the module docstring).
     """
 
@@ -77,14 +101,14 @@ class RobotEnv:
         self.camera = camera
         env = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
         spec = mujoco.MjSpec.from_file(env.model_name)
-        if camera == CAMERA:
+        if camera in (CAMERA, RANDOM_CAMERA):
             cam = spec.worldbody.add_camera()
-            cam.name, cam.pos, cam.targetbody = CAMERA, list(CAMERA_POS), CAMERA_TARGET
+            cam.name, cam.pos, cam.targetbody = camera, list(CAMERA_POS), CAMERA_TARGET
             cam.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
         model = spec.compile()
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             cams = [model.camera(i).name for i in range(model.ncam)]
-            raise ValueError(f"camera {camera!r} is not in the {task} scene: choose from {cams}")
+            raise ValueError(f"camera {camera!r} is not in the {task} scene: choose from {cams} or {RANDOM_CAMERA!r}")
         # Same bodies and joints as the env's own model (a camera adds no dof), so its ids stay valid;
         # the env edits its model after loading (mocap weld, body and site positions): carry those over.
         _copy_model_arrays(env.model, model)
@@ -130,6 +154,13 @@ class RobotEnv:
         """Start an episode on the layout drawn from ``seed``; returns the 39-d observation."""
         self.env.seed(int(seed))
         self.obs, _ = self.env.reset()
+        if self.camera == RANDOM_CAMERA:
+            mujoco = require("mujoco")
+            model, data = self.env.model, self.env.data
+            cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, RANDOM_CAMERA)
+            model.cam_pos[cam] = data.body(CAMERA_TARGET).xpos + random_camera_offset(int(seed))
+            mujoco.mj_kinematics(model, data)  # positions are unchanged; the camera's pose is recomputed
+            mujoco.mj_camlight(model, data)
         return self.obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -1,19 +1,22 @@
-"""The MetaWorld behaviour-cloning probe: scripted demos -> frozen [CLS] -> BC policy -> rollouts.
+"""The MetaWorld behaviour-cloning probe: scripted demos -> frozen features -> BC policy -> rollouts.
 
-For each encoder (the model, and its random-init twin as the baseline measured in the same run),
-task and seed: embed the cached demos once, train :class:`~.policy.BCPolicy` with MSE on the
-expert's actions, and at each evaluation epoch roll the policy out on fresh layouts. The episodes
-of a task run side by side, the encoder called once per step on the whole batch. A task's score
-for a seed is the success rate of its best checkpoint (CortexBench reports the best); the mean over
-tasks gets a 95% t-interval over seeds. Every (encoder, task, seed) result is its own file, so a
-killed run resumes where it stopped.
+For each source (the model, its random-init twin, and the controls proprio-only and oracle-state,
+all measured in the same run), task and seed: compute the demos' features once, train
+:class:`~.policy.BCPolicy` with MSE on the expert's actions, and roll the policy out. The design is
+paired with common random numbers: every source of a task gets the same demos, and for seed ``s``
+the same policy-initialisation seed, the same minibatch order and the same validation and test
+layouts (:func:`layouts`), so a difference between two sources is measured on identical episodes.
+The checkpoint rule is the protocol's (:data:`~.protocol.SELECTION_RULES`). An A/A run adds the
+model a second time with other policy seeds (``pretrained-aa``): its difference to the model
+measures the noise. The episodes of a rollout run side by side, the encoder called once per step on
+the whole batch. Every (source, task, seed) result is its own file, so a killed run resumes.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
-import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -26,87 +29,66 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ...engine import Encoder, check_engine
 from ...fileio import atomic_write
 from . import report
-from .demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos
-from .env import TASKS, RobotEnv, check_tasks
+from .demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos, val_layout_seed
+from .env import CAMERA, TASKS, RobotEnv, check_camera, check_tasks
 from .policy import BCPolicy, fuse_history, fuse_window, policy_input
-from .protocol import PROTOCOLS, Protocol
+from .protocol import PROTOCOLS, SMOKE_TASKS, Protocol
+from .sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
+    CONTROLS,
+    ENCODERS,
+    EncoderRunner,
+    FeatureSource,
+    OracleState,
+    ProprioOnly,
+    load_encoders,
+    resize_size,
+    weights_sha256,
+)
 
-ENCODERS = ("pretrained", "random-init")
-EMBED_BATCH = 250
-
-
-@dataclass
-class EncoderRunner:
-    """A frozen encoder with its preprocessing: uint8 frames in, [CLS] out, through ``engine``."""
-
-    model: nn.Module
-    transform: Callable[[Any], torch.Tensor]
-    engine: Encoder
-    weights_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
-
-    @torch.inference_mode()
-    def __call__(self, frames: np.ndarray) -> torch.Tensor:
-        """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
-        return self.engine(self.transform(torch.from_numpy(frames)))[0]
-
-    def embed_all(self, frames: np.ndarray) -> torch.Tensor:
-        """(N, H, W, 3) uint8 frames of any length -> (N, D) float32 [CLS], ``EMBED_BATCH`` frames a call."""
-        return torch.cat([self(frames[i : i + EMBED_BATCH]) for i in range(0, len(frames), EMBED_BATCH)])
+AA_SUFFIX = "-aa"
+AA_TAG = "pretrained-aa"  # the model again: the A/A run that sizes the headline's noise
+AA_CONTROL_TAG = "proprio-only-aa"  # proprio-only again: a cheap A/A of the estimator itself, no rendering
+AA_SEED_OFFSET = 1000  # an A/A copy's policy seeds: s + 1000 (same layouts, other init and minibatch order)
 
 
-def load_encoders(
-    model: str,
-    *,
-    baseline: bool = True,
-    pretrained: bool = True,
-    init_seed: int = 0,
-    engine: tuple[str, str] = ("auto", "auto"),
-) -> dict[str, EncoderRunner]:
-    """The model (``pretrained``) and its random-init twin (``baseline``), the same architecture with seeded weights.
+@dataclass(frozen=True)
+class Entry:
+    """One measured column: a feature source and the offset of its policy seeds."""
 
-    ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.engine.check_engine`; the default
-    is the fastest verified path for this CPU (a rollout encodes one frame per env and step, so
-    the seconds of building it are repaid within the first episodes).
-    """
-    import rsp_zoo
-
-    if not (baseline or pretrained):
-        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
-    runners = {}
-    for tag in [t for t, wanted in zip(ENCODERS, (pretrained, baseline), strict=True) if wanted]:
-        torch.manual_seed(init_seed)  # the random twin is the same network on every run
-        encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
-        backend, precision = check_engine(*engine, next(encoder.parameters()).device)
-        runner_engine = Encoder(encoder, backend, precision)
-        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), runner_engine, weights_sha256(encoder))
-    return runners
+    source: FeatureSource
+    seed_offset: int = 0
 
 
-def weights_sha256(model: nn.Module) -> str:
-    """sha256 over the names and bytes of ``model``'s state dict: which weights a result was measured with."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
+def layouts(protocol: Protocol, seed: int) -> dict[str, list[int]]:
+    """Seed ``seed``'s validation and test layouts: the same for every source (common random numbers)."""
+    return {
+        "val": [val_layout_seed(seed, e) for e in range(protocol.val_episodes)],
+        "test": [eval_layout_seed(seed, e) for e in range(protocol.episodes)],
+    }
 
 
-def resize_size(model: nn.Module) -> int:
-    """The side timm's eval transform resizes to before its centre crop: floor(input / crop_pct)."""
-    import timm
+def demo_features(
+    source: FeatureSource, settings: DemoSettings, root: Path, progress: bool = True
+) -> dict[str, torch.Tensor | float]:
+    """:func:`embed_demos` of a task's demos, cached beside them by the source's weights (an A/A copy and a
+    resumed or parallel run reuse it); the demos are recorded when missing."""
+    path = root / settings.folder_name / f"features-{settings.count}-{source.weights_sha256[:24]}.pt"
+    if path.is_file():
+        return torch.load(path, weights_only=True)
+    demos = load_or_record_demos(settings, root, progress=progress)
+    data: dict[str, torch.Tensor | float] = {**embed_demos(source, demos)}
+    data["demo_success"] = float(np.mean([d.success for d in demos]))
+    atomic_write(path, lambda handle: torch.save(data, handle))
+    return data
 
-    config = timm.data.resolve_model_data_config(model)
-    return math.floor(config["input_size"][-1] / config["crop_pct"])
 
-
-def embed_demos(runner: EncoderRunner, demos: Sequence[Demo]) -> dict[str, torch.Tensor]:
+def embed_demos(source: FeatureSource, demos: Sequence[Demo]) -> dict[str, torch.Tensor]:
     """Policy inputs and targets of all demos: ``x`` (N*T, 3D+4), ``y`` (N*T, 4)."""
     xs, ys = [], []
     for demo in demos:
-        emb = runner.embed_all(demo.frames)
+        emb = source.features(demo.frames if source.needs_frames else None, demo.obs)
         xs.append(policy_input(fuse_history(emb), torch.from_numpy(demo.proprio)))
         ys.append(torch.from_numpy(demo.actions))
     return {"x": torch.cat(xs), "y": torch.cat(ys)}
@@ -114,7 +96,7 @@ def embed_demos(runner: EncoderRunner, demos: Sequence[Demo]) -> dict[str, torch
 
 @torch.inference_mode()
 def rollout(
-    runner: EncoderRunner,
+    source: FeatureSource,
     policy: nn.Module,
     envs: Sequence[RobotEnv],
     layout_seeds: Sequence[int],
@@ -122,31 +104,33 @@ def rollout(
     *,
     record: bool = False,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Run one episode per env side by side: each step renders every env, encodes the batch once and acts.
+    """One episode per layout side by side (on the first envs): each step renders (when the source needs
+    frames), computes the batch's features once and acts.
 
     Returns:
         (success at the last step per episode (B,) bool, the first episode's frames (T, H, W, 3) or None).
     """
     policy.eval()
+    envs = list(envs[: len(layout_seeds)])
     for env, seed in zip(envs, layout_seeds, strict=True):
         env.reset(seed)
-    window: torch.Tensor | None = None  # (B, 3, D): embeddings at t-2, t-1, t
+    window: torch.Tensor | None = None  # (B, 3, D): features at t-2, t-1, t
     success = np.zeros(len(envs), dtype=bool)
     recorded = []
     for _ in range(horizon):
-        frames = np.stack([env.render() for env in envs])
-        if record:
+        frames = np.stack([env.render() for env in envs]) if source.needs_frames else None
+        if record and frames is not None:
             recorded.append(frames[0])
-        emb = runner(frames)
+        emb = source.features(frames, np.stack([env.obs for env in envs]))
         window = emb[:, None].expand(-1, 3, -1) if window is None else torch.cat([window[:, 1:], emb[:, None]], 1)
         proprio = torch.from_numpy(np.stack([env.proprio for env in envs]))
         actions = policy(policy_input(fuse_window(window), proprio)).numpy()
         success = np.array([env.step(a)[1] for env, a in zip(envs, actions, strict=True)])
-    return success, np.stack(recorded) if record else None
+    return success, np.stack(recorded) if recorded else None
 
 
 def evaluate(
-    runner: EncoderRunner,
+    source: FeatureSource,
     policy: nn.Module,
     envs: Sequence[RobotEnv],
     layout_seeds: Sequence[int],
@@ -157,9 +141,9 @@ def evaluate(
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Success of each episode: all envs in one :func:`rollout`, or (``batched=False``) one after another."""
     if batched:
-        return rollout(runner, policy, envs, layout_seeds, horizon, record=record)
+        return rollout(source, policy, envs, layout_seeds, horizon, record=record)
     results = [
-        rollout(runner, policy, [e], [s], horizon, record=record and i == 0)
+        rollout(source, policy, [e], [s], horizon, record=record and i == 0)
         for i, (e, s) in enumerate(zip(envs, layout_seeds, strict=True))
     ]
     return np.concatenate([r[0] for r in results]), results[0][1]
@@ -171,16 +155,22 @@ def train_policy(
     seed: int,
     on_eval: Callable[[nn.Module, int], None],
     on_epoch: Callable[[int], None] | None = None,
-) -> BCPolicy:
-    """CortexBench's BC training (MSE, Adam, ``protocol.epochs``), calling ``on_eval(policy, epoch)`` at eval epochs."""
+) -> tuple[BCPolicy, str]:
+    """CortexBench's BC training (MSE, Adam, ``protocol.epochs``), calling ``on_eval(policy, epoch)`` at eval epochs.
+
+    Returns:
+        (the policy, sha256 of the minibatch order it was trained in: equal across sources of a seed).
+    """
     torch.manual_seed(seed)
     x, y = data["x"], data["y"]
     policy = BCPolicy((x.shape[1] - y.shape[1]) // 3)
     optimiser = torch.optim.Adam(policy.parameters(), lr=protocol.lr)
     generator = torch.Generator().manual_seed(seed)
+    order_digest = hashlib.sha256()
     for epoch in range(1, protocol.epochs + 1):
         policy.train()
         order = torch.randperm(len(x), generator=generator)
+        order_digest.update(order.numpy().tobytes())
         for start in range(0, len(x), protocol.batch_size):
             idx = order[start : start + protocol.batch_size]
             if len(idx) < 2:  # BatchNorm needs two samples to train on
@@ -193,11 +183,54 @@ def train_policy(
             on_eval(policy, epoch)
         if on_epoch is not None:
             on_epoch(epoch)
-    return policy
+    return policy, order_digest.hexdigest()
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def resolve_protocol(protocol: str | Protocol, seeds: int | None = None) -> Protocol:
+    """A named protocol (or the one given) with ``seeds`` replaced; an unknown name raises naming the valid ones."""
+    if isinstance(protocol, str):
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {protocol!r}: choose from {', '.join(PROTOCOLS)}")
+        protocol = PROTOCOLS[protocol]
+    if seeds is not None:
+        if seeds < 1:
+            raise ValueError(f"--seeds must be at least 1, got {seeds}")
+        protocol = replace(protocol, seeds=seeds)
+    return protocol
+
+
+def build_entries(
+    model: str,
+    *,
+    baseline: bool = True,
+    pretrained: bool = True,
+    controls: bool = True,
+    aa: bool = False,
+    only: Sequence[str] | None = None,
+) -> dict[str, Entry]:
+    """The run's columns: the model, its twin, the controls and (``aa``) the model again with other seeds.
+
+    ``only`` keeps just the named columns (processes sharing one run folder can split its columns).
+    """
+    columns = [ENCODERS[0]] * pretrained + [ENCODERS[1]] * baseline + [AA_TAG] * aa + list(CONTROLS) * controls
+    columns += [AA_CONTROL_TAG] * (aa and controls)
+    every = [*ENCODERS, AA_TAG, *CONTROLS, AA_CONTROL_TAG]
+    if only is not None:
+        if not only or set(only) - set(every):
+            raise ValueError(f"--only {','.join(only)}: name columns of {', '.join(every)}")
+        columns = [c for c in columns if c in only]
+    if not any(c in (*ENCODERS, AA_TAG) for c in columns):
+        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
+    wanted = {c.removesuffix(AA_SUFFIX) for c in columns}
+    runners = load_encoders(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
+    sources: dict[str, FeatureSource] = {**runners, "proprio-only": ProprioOnly(), "oracle-state": OracleState()}
+    return {
+        c: Entry(sources[c.removesuffix(AA_SUFFIX)], AA_SEED_OFFSET if c.endswith(AA_SUFFIX) else 0) for c in columns
+    }
 
 
 def run_metaworld(
@@ -205,25 +238,35 @@ def run_metaworld(
     out: str | os.PathLike[str],
     *,
     tasks: Sequence[str] | None = None,
-    protocol: str | Protocol = "quick",
+    protocol: str | Protocol = "default",
     seeds: int | None = None,
     baseline: bool = True,
     pretrained: bool = True,
+    controls: bool = True,
+    aa: bool = False,
+    only: Sequence[str] | None = None,
+    camera: str = CAMERA,
     demo_cache: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Measure ``model`` (and its random-init twin) on MetaWorld behaviour cloning; write the report to ``out``.
+    """Measure ``model`` beside its random-init twin and the controls on MetaWorld behaviour cloning.
 
     Args:
         model: a registry name or a weights file, as :func:`rsp_zoo.load` takes.
-        out: the run folder (results, ``summary.json``, ``results.csv``, ``success.png``, rollouts). An
-            existing folder with the same settings resumes; other settings raise.
-        tasks: MetaWorld tasks (default: CortexBench's five).
-        protocol: ``"quick"``, ``"cortexbench"`` or a :class:`Protocol`.
+        out: the run folder (results, ``summary.json``, ``summary.md``, ``results.csv``, ``paired.png``,
+            rollouts). An existing folder with the same settings resumes; other settings raise.
+        tasks: MetaWorld tasks (default: CortexBench's five; the ``smoke`` protocol: drawer-open).
+        protocol: ``"default"``, ``"cortexbench"``, ``"quick"``, ``"smoke"`` or a :class:`Protocol`.
         seeds: number of training/evaluation seeds (default: the protocol's).
         baseline: also measure the random-init twin (every published table should).
         pretrained: measure the model itself; False measures the twin alone, e.g. while the model
             still trains (the twin depends only on the architecture); a later run resumes the folder.
+        controls: also measure proprio-only (the floor) and oracle-state (the ceiling); they cost no rendering.
+        aa: also measure the model (and, with the controls, proprio-only) a second time with other
+            policy seeds: A/A runs, whose differences measure the noise.
+        only: measure just these columns (of ``pretrained``, ``random-init``, ``pretrained-aa``,
+            ``proprio-only``, ``oracle-state``, ``proprio-only-aa``), e.g. to split a run folder over processes.
+        camera: a scene camera, or ``"random"`` (a new pose per episode; demos and rollouts alike).
         demo_cache: where demos are cached (default: ``out/demos``); share it between runs.
         progress: tqdm progress bars.
 
@@ -233,48 +276,47 @@ def run_metaworld(
         The summary (also written as ``out/summary.json``).
     """
     torch.set_num_threads(int(os.environ.get("RSP_ZOO_THREADS", "1")))  # 1 was fastest on a shared 2-core CPU
-    if isinstance(protocol, str):
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {protocol!r}: choose from {', '.join(PROTOCOLS)}")
-        protocol = PROTOCOLS[protocol]
-    if seeds is not None:
-        if seeds < 1:
-            raise ValueError(f"--seeds must be at least 1, got {seeds}")
-        protocol = replace(protocol, seeds=seeds)
-    tasks = check_tasks(list(tasks) if tasks else list(TASKS))
+    protocol = resolve_protocol(protocol, seeds)
+    camera = check_camera(camera)
+    default_tasks = SMOKE_TASKS if protocol.name == "smoke" else TASKS
+    tasks = check_tasks(list(tasks) if tasks is not None else list(default_tasks))
     out = Path(out)
     started = time.perf_counter()
-    runners = load_encoders(model, baseline=baseline, pretrained=pretrained)
-    first = next(iter(runners.values()))
+    entries = build_entries(model, baseline=baseline, pretrained=pretrained, controls=controls, aa=aa, only=only)
+    first = next(e.source for e in entries.values() if isinstance(e.source, EncoderRunner))
     engine = first.engine.label
     if progress:
         tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
     if protocol.size is None:
         protocol = replace(protocol, size=resize_size(first.model))
-    settings = {"model": str(model), "protocol": asdict(protocol)}
-    for task in tqdm(tasks, desc="tasks", unit="task", disable=not progress):
-        demo_settings = DemoSettings(task, protocol.demo_seed, protocol.size, protocol.horizon, protocol.demos)
-        demos: list[Demo] | None = None
-        envs: list[RobotEnv] = []
-        try:
-            for tag, runner in runners.items():
-                runner_settings = {**settings, "weights_sha256": runner.weights_sha256}
-                pending = [s for s in range(protocol.seeds) if not _done(out, tag, task, s, runner_settings)]
-                if not pending:
-                    continue
-                if demos is None:
-                    demos = load_or_record_demos(demo_settings, demo_cache or out / "demos", progress=progress)
-                    envs = [RobotEnv(task, size=protocol.size) for _ in range(protocol.episodes)]
-                data = embed_demos(runner, demos)
-                for seed in pending:
-                    result = _run_seed(runner, data, envs, task, tag, seed, protocol, out, progress)
-                    result["demo_success"] = float(np.mean([d.success for d in demos]))
-                    record = {**runner_settings, **result}
+    settings = {"model": str(model), "protocol": asdict(protocol), "camera": camera}
+    settings_of = {
+        tag: {**settings, "weights_sha256": e.source.weights_sha256, "seed_offset": e.seed_offset}
+        for tag, e in entries.items()
+    }
+    demo_root = Path(demo_cache or out / "demos")
+    for seed in range(protocol.seeds):  # seed-major: a cut run holds every task of its first seeds
+        for task in tqdm(tasks, desc=f"seed {seed}", unit="task", disable=not progress):
+            todo = [tag for tag in entries if not _done(out, tag, task, seed, settings_of[tag])]
+            if not todo:
+                continue
+            demo_settings = DemoSettings(
+                task, protocol.demo_seed, protocol.size, protocol.horizon, protocol.demos, camera=camera
+            )
+            count = max(protocol.episodes, protocol.val_episodes)
+            envs = [RobotEnv(task, size=protocol.size, camera=camera) for _ in range(count)]
+            try:
+                for tag in todo:
+                    data = demo_features(entries[tag].source, demo_settings, demo_root, progress)
+                    result = _SeedRun(entries[tag], data, envs, task, tag, seed, protocol)(out, progress)
+                    result["demo_success"] = data["demo_success"]
+                    record = {**settings_of[tag], **result}
                     atomic_write(_result_path(out, tag, task, seed), json.dumps(record, indent=2))
-        finally:
-            for env in envs:
-                env.close()
-    summary = report.summarize(out, model=str(model), tasks=tasks, protocol=protocol, encoders=list(runners))
+            finally:
+                for env in envs:
+                    env.close()
+    summary = report.summarize(out, model=str(model), tasks=tasks, protocol=protocol, encoders=list(entries))
+    summary["protocol"]["camera"] = camera
     summary["wall_s_this_invocation"] = round(time.perf_counter() - started, 1)
     summary["engine"] = engine
     report.write_report(out, summary)
@@ -290,8 +332,8 @@ def _done(out: Path, tag: str, task: str, seed: int, settings: dict[str, Any]) -
     found = _read_json(_result_path(out, tag, task, seed))
     if found is None:
         return False
-    if "weights_sha256" not in found:
-        raise ValueError(f"{out} holds results that do not record their weights (older rsp-zoo): use a new --out")
+    if "weights_sha256" not in found or "test_success" not in found:
+        raise ValueError(f"{out} holds results of an older rsp-zoo (no per-episode results): use a new --out")
     if found["weights_sha256"] != settings["weights_sha256"]:
         raise ValueError(
             f"{out} holds {tag} results of other weights than {settings['model']!r} has now "
@@ -302,44 +344,70 @@ def _done(out: Path, tag: str, task: str, seed: int, settings: dict[str, Any]) -
     return True
 
 
-def _run_seed(
-    runner: EncoderRunner,
-    data: dict[str, torch.Tensor],
-    envs: list[RobotEnv],
-    task: str,
-    tag: str,
-    seed: int,
-    protocol: Protocol,
-    out: Path,
-    progress: bool,
-) -> dict[str, Any]:
-    layouts = [eval_layout_seed(seed, e) for e in range(protocol.episodes)]
-    per_epoch: dict[str, float] = {}
-    started = time.perf_counter()
-    frames = 0
+@dataclass
+class _SeedRun:
+    """One (source, task, seed): train, evaluate the checkpoints by the protocol's rule, report the chosen one."""
 
-    def on_eval(policy: nn.Module, epoch: int) -> None:
-        nonlocal frames
-        record = seed == 0 and epoch == protocol.eval_epochs[-1]
-        success, recorded = evaluate(runner, policy, envs, layouts, protocol.horizon, record=record)
-        frames += len(envs) * protocol.horizon
-        per_epoch[str(epoch)] = float(success.mean())
-        if recorded is not None:
-            report.save_rollout(out / "rollouts" / f"{tag}_{task}", recorded, bool(success[0]))
+    entry: Entry
+    data: dict[str, torch.Tensor]
+    envs: list[RobotEnv]
+    task: str
+    tag: str
+    seed: int
+    protocol: Protocol
 
-    with tqdm(total=protocol.epochs, desc=f"{tag} {task} seed {seed}", unit="epoch", disable=not progress) as bar:
-        train_policy(data, protocol, seed, on_eval, on_epoch=lambda _: bar.update())
-    wall = time.perf_counter() - started
-    best = max(per_epoch, key=lambda e: (per_epoch[e], -int(e)))
-    return {
-        "encoder": tag,
-        "engine": runner.engine.label,
-        "engine_checks": runner.engine.checks,
-        "task": task,
-        "seed": seed,
-        "success_by_epoch": per_epoch,
-        "best_epoch": int(best),
-        "success": per_epoch[best],
-        "wall_s": round(wall, 1),
-        "eval_frames": frames,
-    }
+    def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> np.ndarray:
+        started = time.perf_counter()
+        source = self.entry.source
+        success, frames = evaluate(source, policy, self.envs, seeds, self.protocol.horizon, record=record)
+        self.rollout_s += time.perf_counter() - started
+        self.episodes += len(seeds)
+        if frames is not None:
+            report.save_rollout(self.out / "rollouts" / f"{self.tag}_{self.task}", frames, bool(success[0]))
+        return success
+
+    def __call__(self, out: Path, progress: bool) -> dict[str, Any]:
+        self.out, self.rollout_s, self.episodes = out, 0.0, 0
+        protocol, plan = self.protocol, layouts(self.protocol, self.seed)
+        val: dict[str, list[bool]] = {}
+        test: dict[str, list[bool]] = {}
+        states: dict[str, dict[str, torch.Tensor]] = {}
+        best_rule = protocol.selection == "best"
+        record_at = self.seed == 0 and best_rule
+
+        def on_eval(policy: nn.Module, epoch: int) -> None:
+            if best_rule:
+                record = record_at and epoch == protocol.eval_epochs[-1]
+                test[str(epoch)] = self._evaluate(policy, plan["test"], record).tolist()
+                return
+            states[str(epoch)] = copy.deepcopy(policy.state_dict())
+            if plan["val"]:
+                val[str(epoch)] = self._evaluate(policy, plan["val"]).tolist()
+
+        started = time.perf_counter()
+        policy_seed = self.seed + self.entry.seed_offset
+        desc = f"{self.tag} {self.task} seed {self.seed}"
+        with tqdm(total=protocol.epochs, desc=desc, unit="epoch", disable=not progress, leave=False) as bar:
+            policy, order_sha = train_policy(self.data, protocol, policy_seed, on_eval, lambda _: bar.update())
+        scored = test if best_rule else (val or {e: [] for e in states})
+        chosen = max(scored, key=lambda e: (np.mean(scored[e]) if scored[e] else 0.0, -int(e)))
+        if not best_rule:
+            policy.load_state_dict(states[chosen])
+            test[chosen] = self._evaluate(policy, plan["test"], record=self.seed == 0).tolist()
+        return {
+            "encoder": self.tag,
+            "engine": getattr(getattr(self.entry.source, "engine", None), "label", "none"),
+            "task": self.task,
+            "seed": self.seed,
+            "policy_seed": policy_seed,
+            "minibatch_order_sha256": order_sha,
+            "layouts": plan,
+            "val_success_by_epoch": val,
+            "test_success_by_epoch": test,
+            "selected_epoch": int(chosen),
+            "test_success": test[chosen],
+            "success": float(np.mean(test[chosen])),
+            "wall_s": round(time.perf_counter() - started, 1),
+            "rollout_s": round(self.rollout_s, 2),
+            "episodes_run": self.episodes,
+        }

@@ -1,11 +1,13 @@
-"""The probe's report: per-task and mean success with 95% intervals over seeds, as JSON, CSV, a bar chart and GIFs."""
+"""The probe's report: paired differences with 95% intervals, every source's success, the controls and the
+cost, as JSON, Markdown, CSV, a PNG of the differences and rollout GIFs.
+
+All figures are success in percentage points. The estimator is :mod:`.stats`'s two-stage paired bootstrap.
+"""
 
 from __future__ import annotations
 
-import csv
 import io
 import json
-import math
 import os
 import platform
 from collections.abc import Sequence
@@ -17,51 +19,22 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from ...fileio import atomic_write
-from .protocol import DEVIATIONS, Protocol
+from ..results import write_csv
+from . import stats
+from .protocol import DEVIATIONS, SELECTION_RULES, Protocol
 
-# Two-sided 95% Student t quantiles by degrees of freedom (df > 30: the normal 1.96).
-_T95 = (
-    12.706,
-    4.303,
-    3.182,
-    2.776,
-    2.571,
-    2.447,
-    2.365,
-    2.306,
-    2.262,
-    2.228,
-    2.201,
-    2.179,
-    2.160,
-    2.145,
-    2.131,
-    2.120,
-    2.110,
-    2.101,
-    2.093,
-    2.086,
-    2.080,
-    2.074,
-    2.069,
-    2.064,
-    2.060,
-    2.056,
-    2.052,
-    2.048,
-    2.045,
-    2.042,
+HEADLINE = ("pretrained", "random-init")
+# (a, b): "a - b" is reported when both ran. The A/A pairs measure the noise; the last flags tasks without vision.
+AA_PAIRS = (("pretrained", "pretrained-aa"), ("proprio-only", "proprio-only-aa"))
+PAIRS = (HEADLINE, *AA_PAIRS, ("random-init", "proprio-only"))
+VISION_PAIR = "random-init - proprio-only"
+COLUMNS = ("pretrained", "random-init", "proprio-only", "oracle-state")
+COLOURS = ((31, 119, 180), (214, 39, 40), (255, 127, 14), (120, 120, 120))
+ESTIMATOR = (
+    "paired two-stage bootstrap (10,000 replicates): seeds resampled, then episodes within each seed, on the "
+    "per-(seed, episode) difference of two sources that shared layouts, policy seeds and minibatch order; "
+    "percentile 95% interval; the mean over tasks averages the tasks' replicates"
 )
-COLOURS = {"pretrained": (31, 119, 180), "random-init": (190, 190, 190)}
-
-
-def interval95(values: Sequence[float]) -> tuple[float, float]:
-    """(mean, half-width of the 95% t-interval of the mean); the half-width is NaN for one value."""
-    x = np.asarray(values, dtype=float)
-    if len(x) < 2:
-        return float(x.mean()), math.nan
-    t = _T95[len(x) - 2] if len(x) - 1 <= len(_T95) else 1.96
-    return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(len(x)))
 
 
 def cpu_name() -> str:
@@ -77,110 +50,197 @@ def cpu_name() -> str:
     return f"{name} ({os.cpu_count()} cores)"
 
 
-def _stats(values: list[float]) -> dict[str, Any]:
-    if not values:  # nothing finished yet (a partial run's summary)
-        return {"per_seed": [], "mean": None, "ci95": None}
-    mean, half = interval95(values)
-    return {"per_seed": values, "mean": mean, "ci95": None if math.isnan(half) else half}
+def pair_name(a: str, b: str) -> str:
+    return f"{a} - {b}"
+
+
+def load_results(out: Path, encoders: Sequence[str], tasks: Sequence[str], seeds: int) -> dict[str, dict]:
+    """``{encoder: {task: {seed: result}}}`` of the result files present (a partial run gives fewer)."""
+    found: dict[str, dict] = {}
+    for tag in encoders:
+        for task in tasks:
+            for seed in range(seeds):
+                path = out / "runs" / tag / task / f"seed{seed}.json"
+                if path.is_file():
+                    found.setdefault(tag, {}).setdefault(task, {})[seed] = json.loads(path.read_text())
+    return found
+
+
+def _matrix(by_seed: dict[int, dict], seeds: Sequence[int]) -> np.ndarray:
+    """(S, E) test success in percentage points of the given seeds."""
+    return 100.0 * np.array([by_seed[s]["test_success"] for s in seeds], dtype=float)
+
+
+def _task_stats(results: dict[str, dict], task: str) -> dict[str, Any]:
+    encoders = {}
+    for tag, per_task in results.items():
+        if task in per_task:
+            seeds = sorted(per_task[task])
+            x = _matrix(per_task[task], seeds)
+            encoders[tag] = {**stats.bootstrap_mean(x), "seeds": len(seeds), "episodes": int(x.size)}
+    paired = {}
+    for a, b in PAIRS:
+        common = sorted(set(results.get(a, {}).get(task, {})) & set(results.get(b, {}).get(task, {})))
+        if common:
+            xa, xb = _matrix(results[a][task], common), _matrix(results[b][task], common)
+            paired[pair_name(a, b)] = {**stats.paired_difference(xa, xb), "seeds": len(common)}
+    out: dict[str, Any] = {"encoders": encoders, "paired": paired}
+    if VISION_PAIR in paired:
+        out["random_init_level_with_proprio_only"] = stats.contains_zero(paired[VISION_PAIR])
+    return out
+
+
+def _over_tasks(results: dict[str, dict], tasks: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The mean over tasks of each source and pair that has every task (on the seeds shared by all)."""
+    encoders, paired = {}, {}
+    for tag, per_task in results.items():
+        if all(t in per_task for t in tasks):
+            encoders[tag] = stats.mean_over_tasks({t: _matrix(per_task[t], sorted(per_task[t])) for t in tasks})
+    for a, b in PAIRS:
+        diffs = {}
+        for t in tasks:
+            common = sorted(set(results.get(a, {}).get(t, {})) & set(results.get(b, {}).get(t, {})))
+            if common:
+                diffs[t] = _matrix(results[a][t], common) - _matrix(results[b][t], common)
+        if len(diffs) == len(tasks):
+            paired[pair_name(a, b)] = stats.mean_over_tasks(diffs)
+    return encoders, paired
+
+
+def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
+    rows = [r for per_task in results.values() for by_seed in per_task.values() for r in by_seed.values()]
+    by_kind: dict[str, list[float]] = {"frames": [0.0, 0.0], "state": [0.0, 0.0]}
+    for r in rows:
+        kind = "frames" if r["engine"] != "none" else "state"
+        by_kind[kind][0] += r["rollout_s"]
+        by_kind[kind][1] += r["episodes_run"]
+    per_episode = {k: round(s / n, 2) if n else None for k, (s, n) in by_kind.items()}
+    return {
+        "train_and_eval_wall_s": round(sum(r["wall_s"] for r in rows), 1),
+        "episodes_run": int(sum(r["episodes_run"] for r in rows)),
+        "s_per_episode_with_encoder": per_episode["frames"],
+        "s_per_episode_controls": per_episode["state"],
+        "steps_per_episode": protocol.horizon,
+    }
 
 
 def summarize(out: Path, *, model: str, tasks: Sequence[str], protocol: Protocol, encoders: Sequence[str]) -> dict:
     """Collect ``out/runs/<encoder>/<task>/seed<k>.json`` into the summary (missing results are left out)."""
-    table: dict[str, Any] = {}
-    wall = 0.0
-    for tag in encoders:
-        per_task: dict[str, list[float]] = {}
-        by_seed: dict[int, dict[str, float]] = {}
-        for task in tasks:
-            for seed in range(protocol.seeds):
-                path = out / "runs" / tag / task / f"seed{seed}.json"
-                if path.is_file():
-                    result = json.loads(path.read_text())
-                    per_task.setdefault(task, []).append(result["success"])
-                    by_seed.setdefault(seed, {})[task] = result["success"]
-                    wall += result["wall_s"]
-        complete = [s for s, row in by_seed.items() if len(row) == len(tasks)]
-        means = [float(np.mean(list(by_seed[s].values()))) for s in sorted(complete)]
-        table[tag] = {"tasks": {t: _stats(v) for t, v in per_task.items()}, "mean": _stats(means)}
+    results = load_results(out, encoders, tasks, protocol.seeds)
+    per_task = {t: _task_stats(results, t) for t in tasks}
+    enc_mean, paired = _over_tasks(results, tasks)
+    level = [t for t in tasks if per_task[t].get("random_init_level_with_proprio_only")]
+    power = {}
+    if pair_name(*HEADLINE) in paired:
+        power["min_detectable_difference"] = stats.half_width(paired[pair_name(*HEADLINE)])
+    for a, b in AA_PAIRS:
+        if pair_name(a, b) in paired:
+            aa = paired[pair_name(a, b)]
+            power[f"aa_{a}"] = {"half_width": stats.half_width(aa), "contains_zero": stats.contains_zero(aa)}
     return {
         "model": model,
-        "protocol": asdict(protocol),
+        "protocol": {**asdict(protocol), "selection_rule": SELECTION_RULES[protocol.selection]},
         "tasks": list(tasks),
-        "encoders": table,
+        "units": "success, percentage points",
+        "estimator": ESTIMATOR,
+        "paired": paired,
+        "encoders": enc_mean,
+        "per_task": per_task,
+        "tasks_without_vision_signal": level,
+        "power": power,
+        "cost": _cost(results, protocol),
         "machine": {"cpu": cpu_name(), "python": platform.python_version()},
-        "train_and_eval_wall_s": round(wall, 1),
         "deviations_from_cortexbench": list(DEVIATIONS),
     }
 
 
-def _pct(stats: dict[str, Any] | None) -> str:
-    if not stats or not stats["per_seed"]:
+def _cell(stat: dict[str, Any] | None, signed: bool = False) -> str:
+    if not stat:
         return "-"
-    half = stats["ci95"]
-    text = f"{100 * stats['mean']:.1f}"
-    return f"{text} ± {100 * half:.1f}" if half is not None else text
+    lo, hi = stat["ci95"]
+    return f"{stat['mean']:{'+' if signed else ''}.1f} [{lo:.1f}, {hi:.1f}]"
 
 
-def format_table(summary: dict[str, Any]) -> str:
-    """Success rate (%) per task and mean, ± the 95% interval over seeds, one column per encoder."""
-    encoders = list(summary["encoders"])
-    rows = [["task", *encoders]]
-    for task in summary["tasks"]:
-        rows.append([task, *(_pct(summary["encoders"][e]["tasks"].get(task)) for e in encoders)])
-    rows.append(["mean", *(_pct(summary["encoders"][e]["mean"]) for e in encoders)])
+def table_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """Header and rows: the headline difference first, then each source, the A/A difference and the vision mark."""
+    head = pair_name(*HEADLINE)
+    tasks = summary["per_task"].values()
+    columns = [c for c in COLUMNS if c in summary["encoders"] or any(c in t["encoders"] for t in tasks)]
+    present = lambda p: p in summary["paired"] or any(p in t["paired"] for t in tasks)  # noqa: E731
+    aa = [name for name in (pair_name(*p) for p in AA_PAIRS) if present(name)]
+    rows = [["task", f"{head} (paired)", *columns, *(f"A/A: {p}" for p in aa)]]
+    for task, data in [*summary["per_task"].items(), ("mean", None)]:
+        src = data or {"encoders": summary["encoders"], "paired": summary["paired"]}
+        name = f"{task} (no vision signal)" if task in summary["tasks_without_vision_signal"] else task
+        row = [name, _cell(src["paired"].get(head), True), *(_cell(src["encoders"].get(c)) for c in columns)]
+        rows.append(row + [_cell(src["paired"].get(p), True) for p in aa])
+    return rows
+
+
+def render_rows(rows: list[list[str]], *, markdown: bool = False, text_columns: int = 1) -> str:
+    """Header and rows as aligned text, or as a Markdown table (the first ``text_columns`` left-aligned)."""
+    if markdown:
+        align = "|" + " --- |" * text_columns + " ---: |" * (len(rows[0]) - text_columns)
+        lines = ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join([lines[0], align, *lines[1:]]) + "\n"
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows)
 
 
-def write_csv(path: Path, summary: dict[str, Any]) -> None:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["encoder", "task", "seeds", "success_mean", "ci95_half_width", "per_seed"])
-    for tag, data in summary["encoders"].items():
-        for task, stats in [*data["tasks"].items(), ("mean", data["mean"])]:
-            if not stats["per_seed"]:
-                continue
-            ci = "" if stats["ci95"] is None else f"{stats['ci95']:.4f}"
-            seeds = " ".join(f"{v:.3f}" for v in stats["per_seed"])
-            writer.writerow([tag, task, len(stats["per_seed"]), f"{stats['mean']:.4f}", ci, seeds])
-    atomic_write(path, buffer.getvalue())
+def format_table(summary: dict[str, Any]) -> str:
+    """The table as aligned text."""
+    return render_rows(table_rows(summary))
 
 
-def bar_chart(summary: dict[str, Any], size: tuple[int, int] = (900, 420)) -> Image.Image:
-    """Grouped bars (one group per task and the mean, one bar per encoder) with 95% interval whiskers."""
+def format_markdown(summary: dict[str, Any]) -> str:
+    """The table as Markdown, with the rules under it."""
+    notes = [
+        f"Success (%), mean [95% interval]: {summary['estimator']}.",
+        f"Checkpoint: {summary['protocol']['selection_rule']}.",
+        "(no vision signal): random init is level with proprioception only (their paired interval contains 0).",
+    ]
+    return render_rows(table_rows(summary), markdown=True) + "\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+
+
+def write_results_csv(path: Path, summary: dict[str, Any]) -> Path:
+    rows = []
+    for task, data in [*summary["per_task"].items(), ("mean", None)]:
+        src = data or {"encoders": summary["encoders"], "paired": summary["paired"]}
+        for kind in ("encoders", "paired"):
+            for name, st in src[kind].items():
+                rows.append([kind.rstrip("s"), name, task, st["mean"], st["ci95"][0], st["ci95"][1]])
+    return write_csv(path, ["kind", "name", "task", "mean_pp", "ci95_lo", "ci95_hi"], rows)
+
+
+def paired_plot(summary: dict[str, Any], size: tuple[int, int] = (900, 420)) -> Image.Image:
+    """Each task's paired differences (and the mean's) as points with 95% interval whiskers, around a zero line."""
     width, height = size
     image = Image.new("RGB", size, "white")
     draw = ImageDraw.Draw(image)
-    left, right, top, bottom = 50, 20, 40, 70
-    plot_h = height - top - bottom
-    y_of = lambda v: top + plot_h * (1 - v)
-    for tick in range(0, 101, 20):
-        y = y_of(tick / 100)
-        draw.line([(left, y), (width - right, y)], fill=(225, 225, 225))
-        draw.text((8, y - 6), f"{tick}%", fill="black")
-    groups = [*summary["tasks"], "mean"]
-    encoders = list(summary["encoders"])
+    left, right, top, bottom = 60, 20, 40, 70
+    groups = [*summary["per_task"], "mean"]
+    stat_of = lambda g, p: (summary["paired"] if g == "mean" else summary["per_task"][g]["paired"]).get(p)  # noqa: E731
+    pairs = [pair_name(a, b) for a, b in PAIRS if any(stat_of(g, pair_name(a, b)) for g in groups)]
+    bound = max([10.0] + [abs(v) for g in groups for p in pairs if stat_of(g, p) for v in stat_of(g, p)["ci95"]])
+    y_of = lambda v: top + (height - top - bottom) * (bound - v) / (2 * bound)  # noqa: E731
+    for tick in np.linspace(-bound, bound, 5):
+        draw.line([(left, y_of(tick)), (width - right, y_of(tick))], fill=(200, 200, 200) if tick else "black")
+        draw.text((6, y_of(tick) - 6), f"{tick:+.0f}", fill="black")
     group_w = (width - left - right) / len(groups)
-    bar_w = group_w * 0.8 / max(len(encoders), 1)
     for g, name in enumerate(groups):
-        x0 = left + g * group_w + group_w * 0.1
-        for e, tag in enumerate(encoders):
-            data = summary["encoders"][tag]
-            stats = data["mean"] if name == "mean" else data["tasks"].get(name)
-            if not stats or not stats["per_seed"]:
-                continue
-            xa, xb = x0 + e * bar_w, x0 + (e + 1) * bar_w - 2
-            draw.rectangle([xa, y_of(stats["mean"]), xb, y_of(0)], fill=COLOURS.get(tag, (120, 120, 120)))
-            if stats["ci95"] is not None:
-                xm = (xa + xb) / 2
-                lo, hi = max(stats["mean"] - stats["ci95"], 0.0), min(stats["mean"] + stats["ci95"], 1.0)
-                draw.line([(xm, y_of(lo)), (xm, y_of(hi))], fill="black", width=2)
-        draw.text((x0, height - bottom + 8), name[:18], fill="black")
-    draw.text((left, 10), f"MetaWorld BC success, {summary['model']} ({summary['protocol']['name']})", fill="black")
-    for e, tag in enumerate(encoders):
-        x = width - right - 260 + e * 130
-        draw.rectangle([x, 12, x + 12, 24], fill=COLOURS.get(tag, (120, 120, 120)))
-        draw.text((x + 16, 12), tag, fill="black")
+        for p, pair in enumerate(pairs):
+            st = stat_of(name, pair)
+            if st:
+                x = left + group_w * (g + (p + 1) / (len(pairs) + 1))
+                lo, hi = st["ci95"]
+                draw.line([(x, y_of(lo)), (x, y_of(hi))], fill=COLOURS[p], width=2)
+                draw.ellipse([x - 4, y_of(st["mean"]) - 4, x + 4, y_of(st["mean"]) + 4], fill=COLOURS[p])
+        draw.text((left + g * group_w + 4, height - bottom + 8), name[:20], fill="black")
+    title = f"MetaWorld BC, paired difference (success points), {summary['model']} ({summary['protocol']['name']})"
+    draw.text((left, 8), title, fill="black")
+    for p, pair in enumerate(pairs):
+        draw.rectangle([left + p * 250, 24, left + p * 250 + 10, 34], fill=COLOURS[p])
+        draw.text((left + p * 250 + 14, 23), pair, fill="black")
     return image
 
 
@@ -204,7 +264,8 @@ def save_rollout(stem: Path, frames: np.ndarray, success: bool, *, strip_frames:
 
 
 def write_report(out: Path, summary: dict[str, Any]) -> None:
-    """``summary.json``, ``results.csv`` and ``success.png`` in ``out``."""
+    """``summary.json``, ``summary.md``, ``results.csv`` and ``paired.png`` in ``out``."""
     atomic_write(out / "summary.json", json.dumps(summary, indent=2))
-    write_csv(out / "results.csv", summary)
-    atomic_write(out / "success.png", _png_bytes(bar_chart(summary), format="PNG"))
+    atomic_write(out / "summary.md", format_markdown(summary))
+    write_results_csv(out / "results.csv", summary)
+    atomic_write(out / "paired.png", _png_bytes(paired_plot(summary), format="PNG"))

@@ -1,0 +1,128 @@
+"""What the policy sees besides proprioception: a frozen encoder's [CLS], or one of the two controls.
+
+- :class:`EncoderRunner`: uint8 frames -> [CLS] of a frozen model (the pretrained model or its twin).
+- :class:`ProprioOnly`: no features at all (the floor: how much a task needs vision). It never asks
+  for a frame, so rollouts with it render nothing.
+- :class:`OracleState`: the simulator's object poses and goal position in place of the image
+  features (the ceiling), read from MetaWorld's observation, which the simulator fills each step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from ...engine import Encoder, check_engine
+
+ENCODERS = ("pretrained", "random-init")
+CONTROLS = ("proprio-only", "oracle-state")
+EMBED_BATCH = 250
+# MetaWorld's 39-d observation: hand xyz, gripper, object 1 (xyz, quaternion), object 2 (xyz, quaternion),
+# the previous step's 18, goal xyz. The oracle gets both objects' poses and the goal.
+ORACLE_COLUMNS = np.r_[4:18, 36:39]
+
+
+class FeatureSource(Protocol):
+    """Per-step features for the policy: ``features(frames or None, observations)`` -> (B, D) float32."""
+
+    needs_frames: bool
+    weights_sha256: str  # what a resumed result must have been measured with
+
+    def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor: ...
+
+
+@dataclass
+class EncoderRunner:
+    """A frozen encoder with its preprocessing: uint8 frames in, [CLS] out, through ``engine``."""
+
+    model: nn.Module
+    transform: Callable[[Any], torch.Tensor]
+    engine: Encoder
+    weights_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
+    needs_frames: bool = True
+
+    @torch.inference_mode()
+    def __call__(self, frames: np.ndarray) -> torch.Tensor:
+        """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
+        return self.engine(self.transform(torch.from_numpy(frames)))[0]
+
+    def embed_all(self, frames: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 frames of any length -> (N, D) float32 [CLS], ``EMBED_BATCH`` frames a call."""
+        return torch.cat([self(frames[i : i + EMBED_BATCH]) for i in range(0, len(frames), EMBED_BATCH)])
+
+    def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor:
+        if frames is None:
+            raise ValueError("an encoder needs frames: render them")
+        return self.embed_all(frames)
+
+
+class ProprioOnly:
+    """No image features: (B, 0). The policy's input is the proprioception alone."""
+
+    needs_frames = False
+    weights_sha256 = "control:proprio-only"
+
+    def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor:
+        return torch.zeros(len(obs), 0)
+
+
+class OracleState:
+    """The true object poses and goal position from the simulator, (B, 17), in place of the image features."""
+
+    needs_frames = False
+    weights_sha256 = "control:oracle-state:" + ",".join(map(str, ORACLE_COLUMNS))
+
+    def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(obs, dtype=np.float32)[:, ORACLE_COLUMNS].copy())
+
+
+def load_encoders(
+    model: str,
+    *,
+    baseline: bool = True,
+    pretrained: bool = True,
+    init_seed: int = 0,
+    engine: tuple[str, str] = ("auto", "auto"),
+) -> dict[str, EncoderRunner]:
+    """The model (``pretrained``) and its random-init twin (``baseline``), the same architecture with seeded weights.
+
+    ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.engine.check_engine`; the default
+    is the fastest verified path for this CPU (a rollout encodes one frame per env and step, so
+    the seconds of building it are repaid within the first episodes).
+    """
+    import rsp_zoo
+
+    if not (baseline or pretrained):
+        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
+    runners = {}
+    for tag in [t for t, wanted in zip(ENCODERS, (pretrained, baseline), strict=True) if wanted]:
+        torch.manual_seed(init_seed)  # the random twin is the same network on every run
+        encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
+        backend, precision = check_engine(*engine, next(encoder.parameters()).device)
+        runner_engine = Encoder(encoder, backend, precision)
+        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), runner_engine, weights_sha256(encoder))
+    return runners
+
+
+def weights_sha256(model: nn.Module) -> str:
+    """sha256 over the names and bytes of ``model``'s state dict: which weights a result was measured with."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def resize_size(model: nn.Module) -> int:
+    """The side timm's eval transform resizes to before its centre crop: floor(input / crop_pct)."""
+    import timm
+
+    config = timm.data.resolve_model_data_config(model)
+    return math.floor(config["input_size"][-1] / config["crop_pct"])
