@@ -13,5 +13,6 @@ Label propagation (DAVIS 2017, VIP, JHMDB; the paper's Section 4.3, hyperparamet
 - ``synthetic``: small benchmark-layout videos with exact labels, for tests and examples;
 - ``cli``: ``rsp-zoo eval``, one subcommand per benchmark.
 
-``robot``: behaviour cloning on frozen features in MetaWorld (``rsp-zoo eval metaworld``).
+``robot``: behaviour cloning on frozen features in MetaWorld (``rsp-zoo eval metaworld``) and a ridge
+read-out of positions from them (``rsp-zoo eval metaworld-state``).
 """

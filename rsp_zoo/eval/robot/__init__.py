@@ -1,9 +1,12 @@
 """Robot learning as CortexBench measures it: behaviour cloning on a frozen encoder's [CLS] in MetaWorld.
 
-``env`` wraps a MetaWorld v3 task with CortexBench's ``top_cap2`` camera and fast headless rendering,
-``demos`` records and caches scripted-policy demonstrations, ``policy`` is the fused-history MLP,
-``probe`` trains and evaluates it (batched rollouts), ``report`` writes the tables and figures, and
-``davis_export`` writes rendered rollouts with true object masks in the DAVIS 2017 layout.
+``env`` wraps a MetaWorld v3 task with CortexBench's ``top_cap2`` camera (or a random one) and fast
+headless rendering, ``demos`` records and caches scripted-policy demonstrations, ``sources`` are what
+the policy sees (a frozen encoder, or the proprio-only and oracle-state controls), ``policy`` is the
+fused-history MLP, ``probe`` trains and evaluates it (paired, batched rollouts), ``stats`` is the
+paired bootstrap, ``report`` writes the tables and figures, ``state_probe`` reads positions out of the
+features with a ridge, and ``davis_export`` writes rendered rollouts with true object masks in the
+DAVIS 2017 layout.
 
 Nothing here imports metaworld or mujoco at import time: they come with the ``robot`` extra
 (``pip install 'rsp-zoo[robot]'``) and are imported when a function needs them.

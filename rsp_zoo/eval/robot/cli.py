@@ -64,6 +64,7 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument("--demo-cache", default=None, help="demo cache folder (default: OUT/demos)")
     p.add_argument("--aa", action="store_true", help="also run the model again with other policy seeds (A/A: noise)")
     p.add_argument("--no-controls", action="store_true", help="skip proprio-only and oracle-state")
+    p.add_argument("--report-only", action="store_true", help="run nothing: summarise the results in --out")
     p.add_argument(
         "--only",
         type=_tasks,
@@ -102,6 +103,7 @@ def cmd_metaworld(args: argparse.Namespace) -> int:
         camera=args.camera,
         demo_cache=args.demo_cache,
         progress=not args.no_progress,
+        report_only=args.report_only,
     )
     note = f"success (%), mean [95% paired bootstrap interval]; {summary['machine']['cpu']}"
     return _print_result(

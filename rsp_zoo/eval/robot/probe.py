@@ -219,14 +219,16 @@ def build_entries(
     columns = [ENCODERS[0]] * pretrained + [ENCODERS[1]] * baseline + [AA_TAG] * aa + list(CONTROLS) * controls
     columns += [AA_CONTROL_TAG] * (aa and controls)
     every = [*ENCODERS, AA_TAG, *CONTROLS, AA_CONTROL_TAG]
-    if only is not None:
+    if not (pretrained or baseline):
+        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
+    if only is not None:  # a share of a run: the controls alone are fine
         if not only or set(only) - set(every):
             raise ValueError(f"--only {','.join(only)}: name columns of {', '.join(every)}")
         columns = [c for c in columns if c in only]
-    if not any(c in (*ENCODERS, AA_TAG) for c in columns):
-        raise ValueError("nothing to measure: keep the model, its random-init twin, or both")
     wanted = {c.removesuffix(AA_SUFFIX) for c in columns}
-    runners = load_encoders(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
+    runners: dict[str, EncoderRunner] = {}
+    if wanted & set(ENCODERS):
+        runners = load_encoders(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
     sources: dict[str, FeatureSource] = {**runners, "proprio-only": ProprioOnly(), "oracle-state": OracleState()}
     return {
         c: Entry(sources[c.removesuffix(AA_SUFFIX)], AA_SEED_OFFSET if c.endswith(AA_SUFFIX) else 0) for c in columns
@@ -248,6 +250,7 @@ def run_metaworld(
     camera: str = CAMERA,
     demo_cache: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    report_only: bool = False,
 ) -> dict[str, Any]:
     """Measure ``model`` beside its random-init twin and the controls on MetaWorld behaviour cloning.
 
@@ -269,6 +272,7 @@ def run_metaworld(
         camera: a scene camera, or ``"random"`` (a new pose per episode; demos and rollouts alike).
         demo_cache: where demos are cached (default: ``out/demos``); share it between runs.
         progress: tqdm progress bars.
+        report_only: run nothing; summarise the results the folder holds (e.g. after split or cut runs).
 
     Torch runs on one thread (fastest on a shared 2-core CPU); ``RSP_ZOO_THREADS=N`` changes it.
 
@@ -283,7 +287,8 @@ def run_metaworld(
     out = Path(out)
     started = time.perf_counter()
     entries = build_entries(model, baseline=baseline, pretrained=pretrained, controls=controls, aa=aa, only=only)
-    first = next(e.source for e in entries.values() if isinstance(e.source, EncoderRunner))
+    first = next((e.source for e in entries.values() if isinstance(e.source, EncoderRunner)), None)
+    first = first or load_encoders(model, pretrained=False)["random-init"]  # the controls alone: its frame size
     engine = first.engine.label
     if progress:
         tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
@@ -295,7 +300,7 @@ def run_metaworld(
         for tag, e in entries.items()
     }
     demo_root = Path(demo_cache or out / "demos")
-    for seed in range(protocol.seeds):  # seed-major: a cut run holds every task of its first seeds
+    for seed in range(0 if report_only else protocol.seeds):  # seed-major: a cut run has all tasks of its first seeds
         for task in tqdm(tasks, desc=f"seed {seed}", unit="task", disable=not progress):
             todo = [tag for tag in entries if not _done(out, tag, task, seed, settings_of[tag])]
             if not todo:

@@ -238,9 +238,10 @@ def paired_plot(summary: dict[str, Any], size: tuple[int, int] = (900, 420)) -> 
         draw.text((left + g * group_w + 4, height - bottom + 8), name[:20], fill="black")
     title = f"MetaWorld BC, paired difference (success points), {summary['model']} ({summary['protocol']['name']})"
     draw.text((left, 8), title, fill="black")
+    step = (width - left - right) // max(len(pairs), 1)
     for p, pair in enumerate(pairs):
-        draw.rectangle([left + p * 250, 24, left + p * 250 + 10, 34], fill=COLOURS[p])
-        draw.text((left + p * 250 + 14, 23), pair, fill="black")
+        draw.rectangle([left + p * step, 24, left + p * step + 10, 34], fill=COLOURS[p])
+        draw.text((left + p * step + 14, 23), pair, fill="black")
     return image
 
 
