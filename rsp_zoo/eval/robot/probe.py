@@ -274,12 +274,13 @@ def run_metaworld(
         progress: tqdm progress bars.
         report_only: run nothing; summarise the results the folder holds (e.g. after split or cut runs).
 
-    Torch runs on one thread (fastest on a shared 2-core CPU); ``RSP_ZOO_THREADS=N`` changes it.
+    Torch runs on one thread (a rollout's encoder calls are small, and more threads contend with the
+    renderer's); ``RSP_ZOO_THREADS=N`` changes it.
 
     Returns:
         The summary (also written as ``out/summary.json``).
     """
-    torch.set_num_threads(int(os.environ.get("RSP_ZOO_THREADS", "1")))  # 1 was fastest on a shared 2-core CPU
+    torch.set_num_threads(int(os.environ.get("RSP_ZOO_THREADS", "1")))  # one thread: see the docstring
     protocol = resolve_protocol(protocol, seeds)
     camera = check_camera(camera)
     default_tasks = SMOKE_TASKS if protocol.name == "smoke" else TASKS

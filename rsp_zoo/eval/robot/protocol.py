@@ -41,7 +41,7 @@ class Protocol:
 
 
 PROTOCOLS: dict[str, Protocol] = {
-    # The default, for a 2-core CPU (its measured cost: README, Robot learning): frames at the model's resize
+    # The default, sized for a small CPU (its measured cost: README, Robot learning): frames at the model's resize
     # size, half CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training,
     # and the checkpoint chosen on validation layouts apart from the test layouts.
     "default": Protocol(
