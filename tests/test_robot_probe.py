@@ -152,3 +152,15 @@ def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path
     assert set(twin["encoders"]) == {"random-init"}
     with pytest.raises(ValueError, match="other weights"):
         run_metaworld(str(weights), tmp_path / "run", progress=False, **one_task)
+
+
+def test_the_probe_embeds_frames_through_the_gym_wrappers_embedder():
+    from rsp_zoo.gym import FrameEmbedder
+
+    runner = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))["pretrained"]
+    assert isinstance(runner.embedder, FrameEmbedder) and runner.embedder.output == "cls"
+    frames = np.random.default_rng(0).integers(0, 256, (3, 128, 128, 3), dtype=np.uint8)
+    with torch.inference_mode():
+        expected = rsp_zoo.extract_features(runner.model, rsp_zoo.preprocess(runner.model)(frames)).cls
+    torch.testing.assert_close(runner(frames), expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(runner.embed_all(frames), runner(frames))

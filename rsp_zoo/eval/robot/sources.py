@@ -1,6 +1,7 @@
 """What the policy sees besides proprioception: a frozen encoder's [CLS], or one of the two controls.
 
-- :class:`EncoderRunner`: uint8 frames -> [CLS] of a frozen model (the pretrained model or its twin).
+- :class:`EncoderRunner`: uint8 frames -> [CLS] of a frozen model (the pretrained model or its twin),
+  embedded by :class:`rsp_zoo.gym.FrameEmbedder`, the same path as the Gymnasium wrappers.
 - :class:`ProprioOnly`: no features at all (the floor: how much a task needs vision). It never asks
   for a frame, so rollouts with it render nothing.
 - :class:`OracleState`: the simulator's object poses and goal position in place of the image
@@ -10,16 +11,16 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
 from ...calibrate import weights_sha256
-from ...engine import Encoder, check_engine
+from ...engine import Encoder
+from ...gym import FrameEmbedder
 
 ENCODERS = ("pretrained", "random-init")
 CONTROLS = ("proprio-only", "oracle-state")
@@ -40,18 +41,23 @@ class FeatureSource(Protocol):
 
 @dataclass
 class EncoderRunner:
-    """A frozen encoder with its preprocessing: uint8 frames in, [CLS] out, through ``engine``."""
+    """A frozen encoder's [CLS] of uint8 frames, through the wrappers' :class:`~rsp_zoo.gym.FrameEmbedder`."""
 
-    model: nn.Module
-    transform: Callable[[Any], torch.Tensor]
-    engine: Encoder
+    embedder: FrameEmbedder  # output "cls", history 1: the probe stacks its own window (policy.fuse_window)
     weights_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
     needs_frames: bool = True
 
-    @torch.inference_mode()
+    @property
+    def model(self) -> nn.Module:
+        return self.embedder.model
+
+    @property
+    def engine(self) -> Encoder:
+        return self.embedder.encoder
+
     def __call__(self, frames: np.ndarray) -> torch.Tensor:
         """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
-        return self.engine(self.transform(torch.from_numpy(frames)))[0]
+        return torch.from_numpy(self.embedder.embed(frames))
 
     def embed_all(self, frames: np.ndarray) -> torch.Tensor:
         """(N, H, W, 3) uint8 frames of any length -> (N, D) float32 [CLS], ``EMBED_BATCH`` frames a call."""
@@ -105,9 +111,8 @@ def load_encoders(
     for tag in [t for t, wanted in zip(ENCODERS, (pretrained, baseline), strict=True) if wanted]:
         torch.manual_seed(init_seed)  # the random twin is the same network on every run
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
-        backend, precision = check_engine(*engine, next(encoder.parameters()).device)
-        runner_engine = Encoder(encoder, backend, precision)
-        runners[tag] = EncoderRunner(encoder, rsp_zoo.preprocess(encoder), runner_engine, weights_sha256(encoder))
+        embedder = FrameEmbedder(encoder, output="cls", engine=engine)
+        runners[tag] = EncoderRunner(embedder, weights_sha256(encoder))
     return runners
 
 
