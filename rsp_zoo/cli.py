@@ -111,11 +111,11 @@ def _param_count(entry: dict[str, Any]) -> int | None:
 
 def _cache_state(name: str) -> tuple[str | None, str]:
     """(local path or None, state) without touching the network; a corrupt copy reads as 'corrupt'."""
-    from . import hub
+    from . import weights
     from .errors import ChecksumError, RspZooError
 
     try:
-        path = hub.cached_path(name)
+        path = weights.cached_path(name)
     except ChecksumError as err:
         return None, f"corrupt ({err})"
     except RspZooError as err:  # e.g. a cache folder that links out of the cache
@@ -159,9 +159,9 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print a model's manifest entry, its cache path, state and sha256, and its release (pinned, imported)."""
-    from .hub import sha256_file
+    from .cache import release_status
     from .registry import model_info
-    from .release_download import release_status
+    from .weights import sha256_file
 
     entry = model_info(args.name)
     path, state = _cache_state(entry["name"])
@@ -182,10 +182,10 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_download(args: argparse.Namespace) -> int:
     """Fetch and verify a model's weights: the Hub copy, or the authors' release file, imported safely."""
-    from . import hub
+    from . import weights
 
     # stdout is the path alone (scripts read it); the release importer's notes go to stderr.
-    print(hub.download(args.name, progress=not args.no_progress))
+    print(weights.download(args.name, progress=not args.no_progress))
     return 0
 
 
@@ -206,7 +206,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Convert the authors' release checkpoint (or an encoder .safetensors) into the zoo cache."""
-    from .hub import import_release
+    from .weights import import_release
 
     print(import_release(args.name, args.file))
     return 0
@@ -232,7 +232,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def _repo_id(text: str) -> str:
     """argparse type of ``--repo-id``: ``ORG/REPO``, each part as the Hub allows it."""
-    from .hub import is_repo_id
+    from .hf_hub import is_repo_id
 
     if not is_repo_id(text):
         raise argparse.ArgumentTypeError(

@@ -262,7 +262,7 @@ def embed_frames(
     """
     from tqdm.auto import tqdm
 
-    from .preprocess import preprocess as make_preprocess
+    from .preprocessing import preprocess as make_preprocess
 
     _check_batching(output, batch_size)
     requested = (backend, precision)

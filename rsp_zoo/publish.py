@@ -17,11 +17,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import hub
 from .factory import load
 from .fileio import atomic_write
+from .hf_hub import is_repo_id
 from .registry import model_info
 from .version import __version__
+from .weights import resolve_weights, sha256_file
 
 FILES = ("config.json", "model.safetensors", "README.md")
 _PAPER_URL = "https://sites.google.com/view/2024rsp"
@@ -126,7 +127,7 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
     """
     from timm.models._hub import save_config_for_hf
 
-    if repo_id is not None and not hub.is_repo_id(repo_id):
+    if repo_id is not None and not is_repo_id(repo_id):
         raise ValueError(f"repo id {repo_id!r} is not ORG/REPO (letters, digits, '-', '_', '.'; no '..')")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -139,7 +140,7 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
             f"its {', '.join(FILES)}"
         )
     entry = model_info(name)
-    weights = hub.resolve_weights(entry)
+    weights_file = resolve_weights(entry)
     model = load(entry["name"])
     real = out.resolve()  # "." has no name to put beside itself
     real.parent.mkdir(parents=True, exist_ok=True)
@@ -152,8 +153,8 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
         # The top-level num_classes (0) already gives timm the headless model; rsp_zoo.load refuses it in model_args.
         config.get("model_args", {}).pop("num_classes", None)
         atomic_write(scratch / "config.json", json.dumps(config, indent=2) + "\n")
-        atomic_write(scratch / "model.safetensors", lambda handle: _copy(weights, handle))
-        sha = hub.sha256_file(scratch / "model.safetensors", use_memo=False)
+        atomic_write(scratch / "model.safetensors", lambda handle: _copy(weights_file, handle))
+        sha = sha256_file(scratch / "model.safetensors", use_memo=False)
         size = (scratch / "model.safetensors").stat().st_size
         atomic_write(scratch / "README.md", model_card(entry, sha, size, repo_id))
         if present:  # --overwrite: the model's files are replaced one by one, each whole

@@ -9,7 +9,7 @@ from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict, write_
 from _drive_server import DriveFile, FakeDrive
 
 import rsp_zoo
-from rsp_zoo import cli, hub, publish, registry, release_download
+from rsp_zoo import cli, publish, registry, release_download, weights
 from rsp_zoo.errors import CachePathError
 
 
@@ -31,7 +31,7 @@ def outside(tmp_path):
 @pytest.mark.parametrize("linked", ["weights/tiny", "weights"])
 def test_a_cache_folder_linking_out_is_refused_and_nothing_outside_changes(linked, outside, tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
-    link = hub.cache_dir() / linked
+    link = weights.cache_dir() / linked
     link.parent.mkdir(parents=True, exist_ok=True)
     if linked == "weights":
         files = _snapshot(outside)
@@ -40,28 +40,28 @@ def test_a_cache_folder_linking_out_is_refused_and_nothing_outside_changes(linke
             (outside / "tiny" / name).write_bytes(content)
     link.symlink_to(outside, target_is_directory=True)
     before = {p: p.read_bytes() for p in outside.rglob("*") if p.is_file()}
-    weights = tmp_path / "w.safetensors"
-    weights.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
+    weights_file = tmp_path / "w.safetensors"
+    weights_file.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
 
-    assert cli.main(["import", "tiny", str(weights)]) == 1
+    assert cli.main(["import", "tiny", str(weights_file)]) == 1
     with pytest.raises(CachePathError, match="leads out of the cache"):
         rsp_zoo.load("tiny")
     with pytest.raises(CachePathError):
-        hub.store_weights("tiny", tiny_state_dict(seed=2))
+        weights.store_weights("tiny", tiny_state_dict(seed=2))
     assert cli.main(["list"]) == 0 and cli.main(["info", "tiny"]) == 0
     assert {p: p.read_bytes() for p in outside.rglob("*") if p.is_file()} == before
 
 
 def test_the_cli_names_the_link(outside, tmp_path, monkeypatch, capsys):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry())
-    link = hub.cache_dir() / "weights" / "tiny"
+    link = weights.cache_dir() / "weights" / "tiny"
     link.parent.mkdir(parents=True)
     link.symlink_to(outside)
     assert cli.main(["verify", "tiny"]) == 1
     assert "leads out of the cache" in capsys.readouterr().out
-    weights = tmp_path / "w.safetensors"
-    weights.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
-    assert cli.main(["import", "tiny", str(weights)]) == 1
+    weights_file = tmp_path / "w.safetensors"
+    weights_file.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
+    assert cli.main(["import", "tiny", str(weights_file)]) == 1
     err = capsys.readouterr().err
     assert str(link) in err and "Remove the link" in err and len(err.strip().splitlines()) == 1
 
@@ -72,9 +72,9 @@ def test_names_with_path_parts_are_refused_where_manifests_are_read_and_written(
     path = registry.user_manifest_path()
     path.parent.mkdir(parents=True)
     path.write_text(json.dumps({"schema_version": 1, "models": {name: tiny_entry()}}))
-    weights = tmp_path / "w.safetensors"
-    weights.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
-    assert cli.main(["import", name, str(weights)]) == 1
+    weights_file = tmp_path / "w.safetensors"
+    weights_file.write_bytes(safetensors_bytes(tiny_state_dict(seed=1))[0])
+    assert cli.main(["import", name, str(weights_file)]) == 1
     assert "not allowed" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w.safetensors"]  # nothing written beside the cache
     path.unlink()
@@ -103,7 +103,7 @@ def drive_release(tmp_path, monkeypatch):
 def test_a_linked_partial_download_is_never_written_through(linked, drive_release, tmp_path, capsys):
     victim = tmp_path / "victim.bin"
     victim.write_bytes(b"precious")
-    downloads = hub.cache_dir() / "downloads"
+    downloads = weights.cache_dir() / "downloads"
     downloads.mkdir(parents=True)
     (downloads / linked).symlink_to(victim)
     assert cli.main(["download", "tiny", "--no-progress"]) == 1
@@ -115,10 +115,10 @@ def test_a_linked_partial_download_is_never_written_through(linked, drive_releas
 def test_a_downloads_folder_linking_out_is_refused(drive_release, tmp_path):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    hub.cache_dir().mkdir(parents=True)
-    (hub.cache_dir() / "downloads").symlink_to(elsewhere)
+    weights.cache_dir().mkdir(parents=True)
+    (weights.cache_dir() / "downloads").symlink_to(elsewhere)
     with pytest.raises(CachePathError, match="leads out of the cache"):
-        hub.download("tiny", progress=False)
+        weights.download("tiny", progress=False)
     assert list(elsewhere.iterdir()) == [] and drive_release.requests == 0
 
 

@@ -10,7 +10,7 @@ from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 from safetensors.torch import save_file
 
 import rsp_zoo
-from rsp_zoo import cli, hub, verify
+from rsp_zoo import cli, verify, weights
 from rsp_zoo.errors import CheckpointError
 
 
@@ -46,7 +46,7 @@ def test_verify_fails_on_a_non_finite_embedding(golden, tmp_path, monkeypatch, c
         record = {"image": verify.GOLDEN_IMAGE_ID, "cls_mean": 0.0, "cls_std": 1.0, "cls_norm": 1.0}
         record.update(cls_head=[0.0] * verify.GOLDEN_HEAD, atol=verify.GOLDEN_ATOL)
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(golden=record))
-    hub.store_weights("tiny", _overflowing_weights())
+    weights.store_weights("tiny", _overflowing_weights())
     assert cli.main(["verify", "tiny"]) == 1
     out = capsys.readouterr().out
     assert "FAILED" in out and "not finite" in out

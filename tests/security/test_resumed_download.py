@@ -12,7 +12,7 @@ from _drive_server import DriveFile, FakeDrive
 from test_convert import authors_checkpoint
 
 import rsp_zoo
-from rsp_zoo import hub, release_download
+from rsp_zoo import release_download, weights
 from rsp_zoo.errors import WeightsUnavailableError
 
 LINK = "https://drive.google.com/file/d/tinyId/view"
@@ -38,7 +38,7 @@ def drive(tmp_path, monkeypatch):
 def _cut(drive, content: bytes, etag: str = "same") -> DriveFile:
     drive.files["tinyId"] = hosted = DriveFile(content, cuts_left=1, etag=etag)
     with pytest.raises(WeightsUnavailableError, match="cut at"):
-        hub.download("tiny", progress=False)
+        weights.download("tiny", progress=False)
     return hosted
 
 
@@ -66,9 +66,9 @@ def test_the_same_file_resumes(drive):
 @pytest.mark.parametrize("etag", ["W/weak", None])
 def test_no_resume_without_a_strong_validator(etag, drive, monkeypatch):
     hosted = _cut(drive, _release(seed=1), etag="x")
-    assert (hub.cache_dir() / "downloads" / ".tiny.pth.validator").is_file()
+    assert (weights.cache_dir() / "downloads" / ".tiny.pth.validator").is_file()
     # The record of the first response is gone or weak: a later resume has nothing to check against.
-    record = hub.cache_dir() / "downloads" / ".tiny.pth.validator"
+    record = weights.cache_dir() / "downloads" / ".tiny.pth.validator"
     if etag is None:
         record.unlink()
     else:
