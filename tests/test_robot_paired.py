@@ -59,6 +59,13 @@ def test_json_has_the_named_fields(smoke_run):
     assert all(_interval(task["encoders"][tag]) for tag in SOURCES)
     assert printed["protocol"]["name"] == "smoke" and printed["protocol"]["selection"] == "validation"
     assert "validation layouts" in printed["protocol"]["selection_rule"]
+    # Two seeds of 3 episodes: enough to project what the +-5 target on the mean would take.
+    projection = printed["power"]["projection"]
+    assert projection["target_half_width"] == 5.0
+    for design in (projection["at_protocol_episodes"], projection["at_best_episodes"]):
+        assert design["seeds"] >= 1 and design["seconds"] > 0
+    assert projection["at_protocol_episodes"]["episodes"] == SMOKE.episodes
+    assert set(projection["variance_components"]) == {"drawer-open"}
 
 
 @pytest.mark.slow

@@ -62,3 +62,41 @@ def test_the_bootstrap_is_a_pure_function_of_its_input():
     assert stats.bootstrap_mean(x) == stats.bootstrap_mean(x)
     with pytest.raises(ValueError, match="seeds, episodes"):
         stats.replicates(np.zeros(4))
+
+
+def test_variance_components_recover_a_known_seed_and_episode_spread():
+    # d[s, e] = a_s + eps: seeds with sd 20, episodes with sd 30; ANOVA gets both back within sampling error.
+    rng = np.random.default_rng(5)
+    x = rng.normal(0.0, 20.0, size=(400, 1)) + rng.normal(0.0, 30.0, size=(400, 50))
+    between, within = stats.variance_components(x)
+    assert between == pytest.approx(400.0, rel=0.15) and within == pytest.approx(900.0, rel=0.03)
+    # Exact: seed means 0 and 10 (spread 50), episodes +-2 around them (within 8): seeds 50 - 8 / 2.
+    exact = np.array([[-2.0, 2.0], [8.0, 12.0]])
+    between, within = stats.variance_components(exact)
+    assert within == pytest.approx(8.0) and between == pytest.approx(50.0 - 8.0 / 2)
+    assert np.isnan(stats.variance_components(np.zeros((1, 4)))[0])
+
+
+def test_projected_half_width_shrinks_as_one_over_root_seeds_and_matches_the_bootstrap():
+    rng = np.random.default_rng(7)
+    tasks = {t: rng.normal(0.0, 15.0, size=(12, 1)) + rng.normal(0.0, 40.0, size=(12, 16)) for t in "abcde"}
+    h12 = stats.projected_half_width(tasks, 12, 16)
+    assert stats.projected_half_width(tasks, 48, 16) == pytest.approx(h12 / 2)
+    # The normal projection at the measured design agrees with the two-stage bootstrap's interval.
+    assert stats.half_width(stats.mean_over_tasks(tasks)) == pytest.approx(h12, rel=0.15)
+    # Seeds for a target: the smallest count whose projection is at most the target.
+    need = stats.seeds_for_half_width(tasks, 2.0, 16)
+    assert stats.projected_half_width(tasks, need, 16) <= 2.0 < stats.projected_half_width(tasks, need - 1, 16)
+    with pytest.raises(ValueError, match="at least 2 seeds"):
+        stats.seeds_for_half_width({"a": np.zeros((1, 8))}, 5.0, 8)
+
+
+def test_best_episodes_per_seed_balances_seed_and_episode_costs():
+    # Rows 0,20,0,20 and 40,60,40,60: within-seed variance 400/3, seed means 10 and 50 (spread 800), so the
+    # seed component is 800 - (400/3)/4 and E* = sqrt(var_episode * c_seed / (var_seed * c_episode)).
+    tasks = {"a": np.array([[0.0, 20.0, 0.0, 20.0], [40.0, 60.0, 40.0, 60.0]])}
+    between, within = stats.variance_components(tasks["a"])
+    assert within == pytest.approx(400.0 / 3) and between == pytest.approx(800.0 - 100.0 / 3)
+    assert stats.best_episodes_per_seed(tasks, 9.0, 1.0) == pytest.approx(np.sqrt(within * 9.0 / between))
+    # Seeds that do not differ beyond the episodes' noise: more episodes always pay.
+    assert stats.best_episodes_per_seed({"a": np.array([[0.0, 10.0], [0.0, 10.0]])}, 9.0, 1.0) == float("inf")

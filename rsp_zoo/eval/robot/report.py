@@ -29,6 +29,9 @@ AA_PAIRS = (("pretrained", "pretrained-aa"), ("proprio-only", "proprio-only-aa")
 PAIRS = (HEADLINE, *AA_PAIRS, ("random-init", "proprio-only"))
 VISION_PAIR = "random-init - proprio-only"
 COLUMNS = ("pretrained", "random-init", "proprio-only", "oracle-state")
+CONTROLS = ("proprio-only", "oracle-state")
+TARGET_HALF_WIDTH = 5.0  # points on the mean over tasks: the resolution the yardstick aims at (README, Power)
+MAX_EPISODES_PROJECTED = 64
 COLOURS = ((31, 119, 180), (214, 39, 40), (255, 127, 14), (120, 120, 120))
 ESTIMATOR = (
     "paired two-stage bootstrap (10,000 replicates): seeds resampled, then episodes within each seed, on the "
@@ -90,6 +93,16 @@ def _task_stats(results: dict[str, dict], task: str) -> dict[str, Any]:
     return out
 
 
+def _pair_differences(results: dict[str, dict], tasks: Sequence[str], a: str, b: str) -> dict[str, np.ndarray]:
+    """Each task's (S, E) differences ``a - b`` on the seeds both ran (a task neither shares is left out)."""
+    diffs = {}
+    for t in tasks:
+        common = sorted(set(results.get(a, {}).get(t, {})) & set(results.get(b, {}).get(t, {})))
+        if common:
+            diffs[t] = _matrix(results[a][t], common) - _matrix(results[b][t], common)
+    return diffs
+
+
 def _over_tasks(results: dict[str, dict], tasks: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The mean over tasks of each source and pair that has every task (on the seeds shared by all)."""
     encoders, paired = {}, {}
@@ -97,11 +110,7 @@ def _over_tasks(results: dict[str, dict], tasks: Sequence[str]) -> tuple[dict[st
         if all(t in per_task for t in tasks):
             encoders[tag] = stats.mean_over_tasks({t: _matrix(per_task[t], sorted(per_task[t])) for t in tasks})
     for a, b in PAIRS:
-        diffs = {}
-        for t in tasks:
-            common = sorted(set(results.get(a, {}).get(t, {})) & set(results.get(b, {}).get(t, {})))
-            if common:
-                diffs[t] = _matrix(results[a][t], common) - _matrix(results[b][t], common)
+        diffs = _pair_differences(results, tasks, a, b)
         if len(diffs) == len(tasks):
             paired[pair_name(a, b)] = stats.mean_over_tasks(diffs)
     return encoders, paired
@@ -124,6 +133,58 @@ def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
     }
 
 
+def _projection(results: dict[str, dict], tasks: Sequence[str], protocol: Protocol) -> dict[str, Any] | None:
+    """What the ±TARGET_HALF_WIDTH target on the mean over tasks would take, from this run's noise and cost.
+
+    The variance components of each task's headline differences (:func:`stats.variance_components`)
+    project the half-width of more seeds or episodes; the cost of a seed comes from the measured
+    seconds of its results: the headline pair and the two controls, per task (demo recording not included).
+    """
+    diffs = _pair_differences(results, tasks, *HEADLINE)
+    if len(diffs) < len(tasks) or any(v.shape[0] < 2 or v.shape[1] < 2 for v in diffs.values()):
+        return None
+
+    def results_of(tags: Sequence[str]) -> list[dict]:
+        return [r for tag in tags for by_seed in results.get(tag, {}).values() for r in by_seed.values()]
+
+    rows = {"frames": results_of(HEADLINE), "state": results_of(CONTROLS)}
+    if not rows["frames"]:
+        return None
+    val = protocol.val_episodes * len(protocol.eval_epochs) if protocol.selection == "validation" else 0
+    fixed = {k: float(np.mean([r["wall_s"] - r["rollout_s"] for r in rs])) if rs else 0.0 for k, rs in rows.items()}
+    per_ep = {
+        k: float(np.mean([r["rollout_s"] / max(1, r["episodes_run"]) for r in rs])) if rs else 0.0
+        for k, rs in rows.items()
+    }
+    columns = {"frames": len(HEADLINE), "state": len(CONTROLS) if rows["state"] else 0}
+    seed_fixed = len(tasks) * sum(columns[k] * (fixed[k] + val * per_ep[k]) for k in columns)
+    episode = len(tasks) * sum(columns[k] * per_ep[k] for k in columns)
+
+    def design(episodes: int) -> dict[str, Any]:
+        seeds = stats.seeds_for_half_width(diffs, TARGET_HALF_WIDTH, episodes)
+        return {"episodes": episodes, "seeds": seeds, "seconds": round(seeds * (seed_fixed + episodes * episode))}
+
+    best = stats.best_episodes_per_seed(diffs, seed_fixed, episode)
+    best_episodes = (
+        int(min(MAX_EPISODES_PROJECTED, max(1, round(best)))) if np.isfinite(best) else MAX_EPISODES_PROJECTED
+    )
+    return {
+        "target_half_width": TARGET_HALF_WIDTH,
+        "projected_half_width_now": round(
+            stats.projected_half_width(diffs, min(v.shape[0] for v in diffs.values()), protocol.episodes), 2
+        ),
+        "variance_components": {
+            t: dict(zip(("seed", "episode"), map(float, stats.variance_components(v)), strict=True))
+            for t, v in diffs.items()
+        },
+        "seconds_per_seed_fixed": round(seed_fixed, 1),
+        "seconds_per_test_episode": round(episode, 2),
+        "at_protocol_episodes": design(protocol.episodes),
+        "at_best_episodes": design(best_episodes),
+        "seconds_are": "process wall time of one-thread runs (each had a core); demo recording not included",
+    }
+
+
 def summarize(out: Path, *, model: str, tasks: Sequence[str], protocol: Protocol, encoders: Sequence[str]) -> dict:
     """Collect ``out/runs/<encoder>/<task>/seed<k>.json`` into the summary (missing results are left out)."""
     results = load_results(out, encoders, tasks, protocol.seeds)
@@ -137,6 +198,9 @@ def summarize(out: Path, *, model: str, tasks: Sequence[str], protocol: Protocol
         if pair_name(a, b) in paired:
             aa = paired[pair_name(a, b)]
             power[f"aa_{a}"] = {"half_width": stats.half_width(aa), "contains_zero": stats.contains_zero(aa)}
+    projection = _projection(results, tasks, protocol)
+    if projection is not None:
+        power["projection"] = projection
     return {
         "model": model,
         "protocol": {**asdict(protocol), "selection_rule": SELECTION_RULES[protocol.selection]},

@@ -69,3 +69,55 @@ def half_width(stats: Mapping[str, object]) -> float:
 def contains_zero(stats: Mapping[str, object]) -> bool:
     lo, hi = stats["ci95"]  # type: ignore[misc]
     return float(lo) <= 0.0 <= float(hi)
+
+
+# -- power: what a bigger run would resolve -------------------------------------------------------
+# A task's paired differences follow d[s, e] = mu + a_s + eps_se (a_s: the policy seed's effect, eps:
+# the episode's), so the mean of S seeds x E episodes has variance var_seed / S + var_episode / (S E).
+# The one-way ANOVA estimates of the two components project the half-width of other designs.
+
+Z95 = 1.959964  # the normal 97.5% quantile
+
+
+def variance_components(values: np.ndarray) -> tuple[float, float]:
+    """(between-seed, within-seed) variance of an (S, E) array, by one-way ANOVA (moments; clipped at 0).
+
+    With one seed the between-seed part cannot be estimated and is NaN; with one episode, the within part.
+    """
+    x = np.asarray(values, dtype=float)
+    s, e = x.shape
+    within = float(x.var(axis=1, ddof=1).mean()) if e > 1 else float("nan")
+    if s < 2:
+        return float("nan"), within
+    spread = float(x.mean(axis=1).var(ddof=1))  # = var_seed + var_episode / E
+    return max(0.0, spread - (within / e if e > 1 else 0.0)), within
+
+
+def projected_half_width(per_task: Mapping[str, np.ndarray], seeds: int, episodes: int) -> float:
+    """Normal-approximation 95% half-width of the mean over tasks at ``seeds`` x ``episodes`` per task."""
+    variance = 0.0
+    for values in per_task.values():
+        between, within = variance_components(values)
+        variance += between / seeds + within / (seeds * episodes)
+    return Z95 * float(np.sqrt(variance)) / len(per_task)
+
+
+def seeds_for_half_width(per_task: Mapping[str, np.ndarray], target: float, episodes: int) -> int:
+    """The fewest seeds whose projected half-width on the mean over tasks is at most ``target``."""
+    one_seed = projected_half_width(per_task, 1, episodes)  # the half-width shrinks as 1 / sqrt(seeds)
+    if not np.isfinite(one_seed):
+        raise ValueError("every task needs at least 2 seeds and 2 episodes to project the half-width")
+    return max(1, int(np.ceil((one_seed / target) ** 2 - 1e-9)))
+
+
+def best_episodes_per_seed(per_task: Mapping[str, np.ndarray], seed_cost: float, episode_cost: float) -> float:
+    """Test episodes per seed that minimise the cost of a given precision: sqrt(var_ep c_seed / (var_seed c_ep)).
+
+    ``seed_cost`` is what a seed costs apart from its test episodes (demos, training, validation);
+    infinite when the seeds do not differ beyond the episodes' noise.
+    """
+    between = sum(variance_components(v)[0] for v in per_task.values())
+    within = sum(variance_components(v)[1] for v in per_task.values())
+    if between <= 0:
+        return float("inf")
+    return float(np.sqrt(within * seed_cost / (between * episode_cost)))
