@@ -63,6 +63,18 @@ def test_the_probe_tasks_are_held_out_of_training(tmp_path, monkeypatch):
     unseen = {j.task for j in jobs if j.part == "unseen_layouts"}
     assert held_out == set(TASKS) and not train & set(TASKS) and len(train) == 45
     assert unseen == train  # the training tasks again, from other layouts (next test)
+    assert all(j.views == 0 and not j.appearance for j in jobs)  # the shipped model's data by default
+
+
+def test_the_views_flags_reach_every_job(tmp_path, monkeypatch):
+    jobs = []
+    monkeypatch.setattr(metaworld_video, "ProcessPoolExecutor", _Inline)
+    monkeypatch.setattr(metaworld_video, "run_job", lambda job: jobs.append(job) or 0)
+    metaworld_video.main([str(tmp_path), "--episodes", "1", "--workers", "1", "--views", "3", "--appearance"])
+    assert {(j.views, j.appearance) for j in jobs} == {(3, True)}
+    assert {j.part for j in jobs} == {"train", "held_out", "unseen_layouts"}
+    with pytest.raises(SystemExit):
+        metaworld_video.main([str(tmp_path), "--views", "-1"])
 
 
 def test_unseen_layouts_are_not_training_layouts(tmp_path):

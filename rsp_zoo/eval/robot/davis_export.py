@@ -112,7 +112,7 @@ def export_metaworld_davis(
     tasks: Sequence[str] | None = None,
     frames: int = DEFAULT_FRAMES,
     height: int = DEFAULT_HEIGHT,
-    seed: int = 0,
+    seed: int | Sequence[int] = 0,
     camera: str = CAMERA,
     progress: bool = True,
 ) -> Path:
@@ -120,11 +120,11 @@ def export_metaworld_davis(
 
     Args:
         out: the dataset root (created; finished sequences are kept, so a cut export resumes).
-        tasks: MetaWorld tasks (default: CortexBench's five), one sequence each.
+        tasks: MetaWorld tasks (default: CortexBench's five), one sequence each per seed.
         frames: frames per sequence (every ``STRIDE``-th expert step; at most 500 / STRIDE).
         height: frame height, at least 480 so the DAVIS propagation preset applies unchanged.
-        seed: the layout seed.
-        camera: a scene camera, or ``"random"``: a pose around the workspace drawn from ``seed``.
+        seed: the layout seed, or several (with ``"random"``, each also another camera pose).
+        camera: a scene camera, or ``"random"``: a pose around the workspace drawn from the seed.
         progress: tqdm progress bars.
     """
     tasks = check_tasks(list(tasks) if tasks else list(TASKS))
@@ -133,10 +133,14 @@ def export_metaworld_davis(
         raise ValueError(f"--height {height} is below DAVIS's 480 px: use 480 or more so the DAVIS preset applies")
     if not 2 <= frames <= 500 // STRIDE:
         raise ValueError(f"--frames {frames} out of range: use 2..{500 // STRIDE} (MetaWorld episodes are 500 steps)")
+    seeds = [int(s) for s in np.atleast_1d(seed)]
+    if not seeds:
+        raise ValueError("no seed given: pass a layout seed (e.g. 0) or several")
     root = Path(out)
+    runs = [(t, s) for s in seeds for t in tasks]
     names = [
-        export_sequence(root, t, frames=frames, height=height, seed=seed, camera=camera, progress=progress)
-        for t in tqdm(tasks, desc="sequences", unit="seq", disable=not progress)
+        export_sequence(root, t, frames=frames, height=height, seed=s, camera=camera, progress=progress)
+        for t, s in tqdm(runs, desc="sequences", unit="seq", disable=not progress)
     ]
     # Written last: a listed sequence is a complete one.
     atomic_write(root / "ImageSets" / "2017" / "val.txt", "".join(f"{n}\n" for n in names))

@@ -91,9 +91,19 @@ class RobotEnv:
         camera: a camera of the scene; ``top_cap2`` is added (CortexBench's view); ``"random"`` adds one
             whose pose each :meth:`reset` draws from its seed (:func:`random_camera_offset`).
         fast: no multisampling, shadows or reflections (see the module docstring).
+        extra_cameras: names of fixed cameras to add besides ``camera``, posed by :meth:`aim_camera`
+            (several views of one simulation; a renderer reads any scene camera via ``env.camera``).
     """
 
-    def __init__(self, task: str, *, size: int | tuple[int, int], camera: str = CAMERA, fast: bool = True) -> None:
+    def __init__(
+        self,
+        task: str,
+        *,
+        size: int | tuple[int, int],
+        camera: str = CAMERA,
+        fast: bool = True,
+        extra_cameras: Sequence[str] = (),
+    ) -> None:
         mujoco = require("mujoco")
         metaworld = require("metaworld")
         (self.task,) = check_tasks([task])
@@ -105,6 +115,8 @@ class RobotEnv:
             cam = spec.worldbody.add_camera()
             cam.name, cam.pos, cam.targetbody = camera, list(CAMERA_POS), CAMERA_TARGET
             cam.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
+        for name in extra_cameras:
+            spec.worldbody.add_camera().name = name  # fixed in the world frame until aimed
         model = spec.compile()
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             cams = [model.camera(i).name for i in range(model.ncam)]
@@ -162,6 +174,30 @@ class RobotEnv:
             mujoco.mj_kinematics(model, data)  # positions are unchanged; the camera's pose is recomputed
             mujoco.mj_camlight(model, data)
         return self.obs
+
+    def aim_camera(self, name: str, position: Sequence[float], target: Sequence[float]) -> None:
+        """Place the world-fixed camera ``name`` at ``position``, looking at ``target`` with the world's z up.
+
+        The pose holds for the episode: every physics step recomputes camera poses from the model's.
+        """
+        mujoco = require("mujoco")
+        model, data = self.env.model, self.env.data
+        cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cam < 0 or model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or model.cam_bodyid[cam] != 0:
+            raise ValueError(f"{name!r} is not a world-fixed camera of this env: add it with extra_cameras=[{name!r}]")
+        position = np.asarray(position, dtype=np.float64)
+        forward = np.asarray(target, dtype=np.float64) - position
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        if np.linalg.norm(right) < 1e-6:  # looking straight up or down: any horizontal right will do
+            right = np.array([1.0, 0.0, 0.0])
+        right /= np.linalg.norm(right)
+        # MuJoCo cameras look along -z with y up: the columns of the camera frame are (right, up, -forward).
+        frame = np.stack([right, np.cross(-forward, right), -forward], axis=1)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, frame.ravel())
+        model.cam_pos[cam], model.cam_quat[cam] = position, quat
+        mujoco.mj_camlight(model, data)  # the new pose in data.cam_xpos / cam_xmat, before the next step
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Apply a 4-d action (clipped to [-1, 1]); returns (observation, success now)."""

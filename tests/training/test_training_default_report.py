@@ -1,0 +1,52 @@
+"""The default model's report (training/recipes/default_model_report.py) on a tiny checkpoint: held-out views."""
+
+from __future__ import annotations
+
+import pytest
+
+import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL before mujoco loads)
+
+pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
+
+from training.checkpoint import save_checkpoint
+from training.config import model_config
+from training.model import RSP, release_state_dict
+from training.recipes import default_model_report, metaworld_video
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    cfg = model_config(
+        "rsp_vit_tiny_patch16", img_size=64, depth=2, decoder_embed_dim=64, decoder_depth=1, decoder_num_heads=2
+    )
+    model = RSP(cfg)
+    path = tmp_path_factory.mktemp("ckpt") / "checkpoint-00000001.pth"
+    return save_checkpoint(path, {"model": release_state_dict(model), "model_config": cfg.to_dict()})
+
+
+def test_held_out_cameras_are_measured_at_each_short_side(tmp_path, checkpoint):
+    data = tmp_path / "data"
+    job = metaworld_video.Job("reach", "held_out", 1, 64, 8, 2, 0.3, data, views=1, appearance=True)
+    metaworld_video.run_job(job)
+    out = tmp_path / "report"
+    report = default_model_report.main([
+        str(checkpoint), "--held_out", str(data / "held_out"), "--out", str(out),
+        "--pairs_per_video", "1", "--prior_samples", "1", "--sequences_per_clip", "0", "--random_seeds", "0",
+        "--davis_cameras", "random", "--davis_tasks", "reach", "--davis_seeds", "5", "6", "--davis_frames", "3",
+        "--short_sides", "64", "48",
+    ])  # fmt: skip
+    assert sorted(report["prediction"]) == ["reach", "reach/views"]  # top_cap2 and corner; the held-out view
+    assert report["prediction"]["reach/views"]["pairs"] == 1
+    assert sorted(report["label_propagation"]) == ["metaworld_davis_random@48px", "metaworld_davis_random@64px"]
+    for result in report["label_propagation"].values():
+        assert 0 <= result["trained"]["J&F-Mean"] <= 1 and len(result["random_init_runs"]) == 1
+    listed = (out / "metaworld_davis_random" / "ImageSets" / "2017" / "val.txt").read_text().split()
+    assert listed == ["mw-reach-s5-random", "mw-reach-s6-random"]  # one pose per seed
+
+
+def test_training_layouts_are_refused_as_held_out_cameras(tmp_path, checkpoint):
+    seed = str(metaworld_video.layout_seed("train", 3))
+    with pytest.raises(SystemExit):
+        default_model_report.main(
+            [str(checkpoint), "--held_out", str(tmp_path), "--out", str(tmp_path), "--davis_seeds", seed]
+        )
