@@ -10,6 +10,8 @@ is the row's own):
 * ``ours fp32``: as the trainer runs: one batched encoder call, fused SDPA attention, the prior
   decoded only on logging steps (1 in ``--log_every``), fused AdamW (``training.model.adamw``) and,
   on a CPU, glibc keeping freed memory for reuse (``rsp_zoo.memory.reuse_freed_memory``); fp32.
+* ``ours fp32 compiled blocks``: ``ours fp32`` with each encoder and decoder block compiled by
+  inductor (``block.compile()``); the first, untimed step compiles.
 * ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
   softmax attention, since PyTorch's CPU flash-attention backward is slow in bf16.
 * ``ours bf16 no fused`` / ``ours bf16 no reuse``: without one of the two levers each.
@@ -59,7 +61,7 @@ if str(REPO) not in sys.path:
 from rsp_zoo.memory import reuse_freed_memory  # noqa: E402
 from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
-from training.model import RSP, Draws, adamw, fused_attention_pays  # noqa: E402
+from training.model import RSP, CrossSelfBlock, Draws, adamw, fused_attention_pays  # noqa: E402
 
 ROWS = {
     "release": {
@@ -76,6 +78,8 @@ ROWS = {
     "ours bf16": {"precision": "bf16"},
     # fp32 with the explicit softmax instead of SDPA's kernel (the lever the bf16 step uses).
     "ours fp32 explicit attention": {"precision": "fp32", "explicit_attention": True},
+    # fp32 with every encoder and decoder block compiled by inductor (regional compilation): fused elementwise ops.
+    "ours fp32 compiled blocks": {"precision": "fp32", "compile_blocks": True},
     # The same without one lever each, and the trainer's bf16 step of two rounds before (SDPA, neither lever).
     "ours bf16 no fused": {"precision": "bf16", "fused_adamw": False},
     "ours bf16 no reuse": {"precision": "bf16", "reuse_memory": False},
@@ -224,6 +228,9 @@ def build_our_row(name: str, args: argparse.Namespace):  # a step function
         model.set_fused_attention(fused_attention_pays(device, row["precision"]))
     if row.get("explicit_attention"):
         model.set_fused_attention(False)
+    if row.get("compile_blocks"):  # the first (untimed) step compiles
+        for block in [*model.encoder.blocks, *(m for m in model.modules() if isinstance(m, CrossSelfBlock))]:
+            block.compile()
     opt = adamw(model, 1e-4, 0.05, fused=row["fused_adamw"])
     b, s = args.batch, cfg.img_size
     x_t, x_tk = torch.randn(b, 3, s, s, device=device), torch.randn(b, 3, s, s, device=device)
@@ -365,12 +372,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     head = f"{'row':<28} {'pairs/s':>9} {'step s':>8} {'peak GiB':>9} {'x release':>10} {'mem vs release':>15}"
     print(f"{head} {'GFLOP':>7} {'limit s':>8} {'of limit':>8}" + (f" {'x authors fp32':>15}" if authors else ""))
     for r in results:
-        speed = r["pairs_per_s"] / base["pairs_per_s"] if base else float("nan")
-        mem = r["peak_gib"] / base["peak_gib"] if base else float("nan")
+        # Ratios to the release row only when it ran (else "-").
+        speed = f"{r['pairs_per_s'] / base['pairs_per_s']:>9.2f}x" if base else f"{'-':>10}"
+        mem = f"{r['peak_gib'] / base['peak_gib']:>14.2f}x" if base else f"{'-':>15}"
         vs_authors = f" {r['pairs_per_s'] / authors['pairs_per_s']:>14.2f}x" if authors else ""
         limit = r.get("limit_s") or float("nan")
-        print(f"{r['row']:<28} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed:>9.2f}x "
-              f"{mem:>14.2f}x {(r['flops'] or float('nan')) / 1e9:>7.0f} {limit:>8.2f} {limit / r['step_s']:>8.0%}"
+        print(f"{r['row']:<28} {r['pairs_per_s']:>9.3f} {r['step_s']:>8.2f} {r['peak_gib']:>9.2f} {speed} "
+              f"{mem} {(r['flops'] or float('nan')) / 1e9:>7.0f} {limit:>8.2f} {limit / r['step_s']:>8.0%}"
               f"{vs_authors}")  # fmt: skip
     # Same weights, inputs and draws in every row: the loss curves must agree (bf16 within rounding).
     print("loss per step (same weights, inputs and draws):")

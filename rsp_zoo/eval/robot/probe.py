@@ -363,17 +363,18 @@ class _SeedRun:
     protocol: Protocol
 
     def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> np.ndarray:
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         source = self.entry.source
         success, frames = evaluate(source, policy, self.envs, seeds, self.protocol.horizon, record=record)
         self.rollout_s += time.perf_counter() - started
+        self.rollout_cpu_s += time.process_time() - cpu_started
         self.episodes += len(seeds)
         if frames is not None:
             report.save_rollout(self.out / "rollouts" / f"{self.tag}_{self.task}", frames, bool(success[0]))
         return success
 
     def __call__(self, out: Path, progress: bool) -> dict[str, Any]:
-        self.out, self.rollout_s, self.episodes = out, 0.0, 0
+        self.out, self.rollout_s, self.rollout_cpu_s, self.episodes = out, 0.0, 0.0, 0
         protocol, plan = self.protocol, layouts(self.protocol, self.seed)
         val: dict[str, list[bool]] = {}
         test: dict[str, list[bool]] = {}
@@ -390,7 +391,7 @@ class _SeedRun:
             if plan["val"]:
                 val[str(epoch)] = self._evaluate(policy, plan["val"]).tolist()
 
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         policy_seed = self.seed + self.entry.seed_offset
         desc = f"{self.tag} {self.task} seed {self.seed}"
         with tqdm(total=protocol.epochs, desc=desc, unit="epoch", disable=not progress, leave=False) as bar:
@@ -415,5 +416,8 @@ class _SeedRun:
             "success": float(np.mean(test[chosen])),
             "wall_s": round(time.perf_counter() - started, 1),
             "rollout_s": round(self.rollout_s, 2),
+            # CPU seconds of this process (all its threads): the cost on a machine shared with other jobs.
+            "cpu_s": round(time.process_time() - cpu_started, 1),
+            "rollout_cpu_s": round(self.rollout_cpu_s, 2),
             "episodes_run": self.episodes,
         }

@@ -126,6 +126,7 @@ def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
     per_episode = {k: round(s / n, 2) if n else None for k, (s, n) in by_kind.items()}
     return {
         "train_and_eval_wall_s": round(sum(r["wall_s"] for r in rows), 1),
+        "train_and_eval_cpu_s": round(sum(r["cpu_s"] for r in rows), 1) if all("cpu_s" in r for r in rows) else None,
         "episodes_run": int(sum(r["episodes_run"] for r in rows)),
         "s_per_episode_with_encoder": per_episode["frames"],
         "s_per_episode_controls": per_episode["state"],
@@ -151,10 +152,12 @@ def _projection(results: dict[str, dict], tasks: Sequence[str], protocol: Protoc
     if not rows["frames"]:
         return None
     val = protocol.val_episodes * len(protocol.eval_epochs) if protocol.selection == "validation" else 0
-    fixed = {k: float(np.mean([r["wall_s"] - r["rollout_s"] for r in rs])) if rs else 0.0 for k, rs in rows.items()}
+    # CPU seconds where every result has them (older results: wall seconds, inflated on a shared machine).
+    cpu = all("cpu_s" in r for rs in rows.values() for r in rs)
+    total, rollout = ("cpu_s", "rollout_cpu_s") if cpu else ("wall_s", "rollout_s")
+    fixed = {k: float(np.mean([r[total] - r[rollout] for r in rs])) if rs else 0.0 for k, rs in rows.items()}
     per_ep = {
-        k: float(np.mean([r["rollout_s"] / max(1, r["episodes_run"]) for r in rs])) if rs else 0.0
-        for k, rs in rows.items()
+        k: float(np.mean([r[rollout] / max(1, r["episodes_run"]) for r in rs])) if rs else 0.0 for k, rs in rows.items()
     }
     columns = {"frames": len(HEADLINE), "state": len(CONTROLS) if rows["state"] else 0}
     seed_fixed = len(tasks) * sum(columns[k] * (fixed[k] + val * per_ep[k]) for k in columns)
@@ -181,7 +184,8 @@ def _projection(results: dict[str, dict], tasks: Sequence[str], protocol: Protoc
         "seconds_per_test_episode": round(episode, 2),
         "at_protocol_episodes": design(protocol.episodes),
         "at_best_episodes": design(best_episodes),
-        "seconds_are": "process wall time of one-thread runs (each had a core); demo recording not included",
+        "seconds_are": ("CPU seconds" if cpu else "wall seconds")
+        + " of the results (policy training and rollouts); recording and embedding the demos not included",
     }
 
 
