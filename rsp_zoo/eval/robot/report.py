@@ -31,7 +31,7 @@ VISION_PAIR = "random-init - proprio-only"
 COLUMNS = ("pretrained", "random-init", "proprio-only", "oracle-state")
 CONTROLS = ("proprio-only", "oracle-state")
 TARGET_HALF_WIDTH = 5.0  # points on the mean over tasks: the resolution the yardstick aims at (README, Power)
-MAX_EPISODES_PROJECTED = 64
+MAX_EPISODES_PROJECTED = 64  # cap on the projected test episodes per seed (infinite when seeds do not differ)
 COLOURS = ((31, 119, 180), (214, 39, 40), (255, 127, 14), (120, 120, 120))
 ESTIMATOR = (
     "paired two-stage bootstrap (10,000 replicates): seeds resampled, then episodes within each seed, on the "
