@@ -116,8 +116,8 @@ def best_episodes_per_seed(per_task: Mapping[str, np.ndarray], seed_cost: float,
     ``seed_cost`` is what a seed costs apart from its test episodes (demos, training, validation);
     infinite when the seeds do not differ beyond the episodes' noise.
     """
-    between = sum(variance_components(v)[0] for v in per_task.values())
-    within = sum(variance_components(v)[1] for v in per_task.values())
+    components = [variance_components(v) for v in per_task.values()]
+    between, within = sum(c[0] for c in components), sum(c[1] for c in components)
     if between <= 0:
         return float("inf")
     return float(np.sqrt(within * seed_cost / (between * episode_cost)))
