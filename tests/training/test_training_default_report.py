@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL before mujoco loads)
@@ -50,3 +52,22 @@ def test_training_layouts_are_refused_as_held_out_cameras(tmp_path, checkpoint):
         default_model_report.main(
             [str(checkpoint), "--held_out", str(tmp_path), "--out", str(tmp_path), "--davis_seeds", seed]
         )
+
+
+def test_random_inits_measured_while_training_are_kept_and_the_trained_encoder_recomputed(tmp_path, checkpoint):
+    out = tmp_path / "report"
+    flags = [
+        str(checkpoint), "--held_out", str(tmp_path / "data" / "held_out"), "--out", str(out),
+        "--sequences_per_clip", "0", "--random_seeds", "0", "--davis_cameras", "random", "--davis_tasks", "reach",
+        "--davis_seeds", "5", "--davis_frames", "3", "--short_sides", "48",
+    ]  # fmt: skip
+    early = default_model_report.main([*flags, "--baseline_only"])  # no held-out videos yet: no prediction
+    assert "prediction" not in early and (out / "baseline.json").is_file()
+    assert "trained" not in early["label_propagation"]["metaworld_davis_random@48px"]
+    metaworld_video.run_job(metaworld_video.Job("reach", "held_out", 1, 64, 8, 2, 0.3, tmp_path / "data"))
+    final = default_model_report.main(flags)["label_propagation"]["metaworld_davis_random@48px"]
+    assert final["random_init_runs"] == early["label_propagation"]["metaworld_davis_random@48px"]["random_init_runs"]
+    runs = out / "davis_runs_metaworld_davis_random_48px"
+    (random_run,) = runs.glob("random_init_seed0-*")
+    assert json.loads((random_run / "summary.json").read_text())["run"]["computed"] == []  # kept from disk
+    assert json.loads((runs / "trained" / "summary.json").read_text())["run"]["computed"] == ["mw-reach-s5-random"]

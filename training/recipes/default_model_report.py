@@ -24,6 +24,7 @@ third, is ``rsp-zoo eval metaworld``):
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import statistics
 from pathlib import Path
@@ -97,15 +98,21 @@ def prediction_table(
 
 
 def label_propagation(
-    encoder_state: dict[str, torch.Tensor],
+    encoder_state: dict[str, torch.Tensor] | None,
     cfg: ModelConfig,
     data_root: Path,
     out: Path,
     seeds: list[int],
     short_side: int = 192,
 ) -> dict:
-    """DAVIS-protocol J&F of the trained encoder and of random initialisations of the same architecture."""
+    """DAVIS-protocol J&F of the trained encoder and of random initialisations of the same architecture.
+
+    The trained encoder is always recomputed. A random init depends only on the architecture and its
+    seed, so its results folder is named by both and a rerun into the same ``out`` keeps finished
+    videos: the random inits can be measured while the model trains (``--baseline_only`` on an early checkpoint).
+    """
     entry = {**cfg.encoder_entry(), "license": "MIT"}
+    architecture = hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:8]
     size = FrameSize(short_side, "floor64")
     results: dict[str, dict] = {}
 
@@ -115,11 +122,21 @@ def label_propagation(
         if state is not None:
             model.load_state_dict(state, strict=True)
         features = ModelFeatures(model.eval())
-        summary = evaluate("davis", data_root, out / name, features, frame_size=size, overwrite=True, progress=False)
+        summary = evaluate(
+            "davis",
+            data_root,
+            out / name,
+            features,
+            frame_size=size,
+            overwrite=state is not None,
+            progress=False,
+            model_name=name,
+        )
         return summary["global"]
 
-    results["trained"] = score("trained", encoder_state, 0)
-    random_runs = [score(f"random_init_seed{s}", None, s) for s in seeds]
+    if encoder_state is not None:
+        results["trained"] = score("trained", encoder_state, 0)
+    random_runs = [score(f"random_init_seed{s}-{architecture}", None, s) for s in seeds]
     results["random_init"] = {
         key: statistics.fmean(r[key] for r in random_runs) for key in ("J&F-Mean", "J-Mean", "F-Mean")
     }
@@ -153,6 +170,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument(
         "--short_sides", type=int, nargs="+", default=[192], help="label-propagation frame short sides (480: DAVIS's)"
     )
+    p.add_argument(
+        "--baseline_only",
+        action="store_true",
+        help="label propagation of the random inits alone, the checkpoint giving only the architecture (run it "
+        "on an early checkpoint while the model trains; the final report into the same --out keeps them)",
+    )
     args = p.parse_args(argv)
     trained = [s for s in args.davis_seeds if LAYOUT_SEED_BASE <= s < LAYOUT_SEED_BASE + UNSEEN_OFFSET]
     if trained:
@@ -162,12 +185,13 @@ def main(argv: list[str] | None = None) -> dict:
 
     model = load_rsp(args.checkpoint)
     report = {"checkpoint": str(args.checkpoint)}
-    report["prediction"] = prediction_table(model, args.held_out, args.pairs_per_video, args.prior_samples)
-    if args.unseen_layouts:  # one pooled row (and its views'): the training tasks from new layouts
-        report["prediction"] |= prediction_table(
-            model, args.unseen_layouts, args.pairs_per_video, args.prior_samples, pooled="unseen_layouts"
-        )
-    print(json.dumps(report["prediction"], indent=1), flush=True)
+    if not args.baseline_only:
+        report["prediction"] = prediction_table(model, args.held_out, args.pairs_per_video, args.prior_samples)
+        if args.unseen_layouts:  # one pooled row (and its views'): the training tasks from new layouts
+            report["prediction"] |= prediction_table(
+                model, args.unseen_layouts, args.pairs_per_video, args.prior_samples, pooled="unseen_layouts"
+            )
+        print(json.dumps(report["prediction"], indent=1), flush=True)
 
     datasets: dict[str, Path] = {}
     for camera in args.davis_cameras:
@@ -186,7 +210,11 @@ def main(argv: list[str] | None = None) -> dict:
             synthetic.make_davis_dataset(
                 generated, clips, num_frames=12, size=(192, 320), num_objects=2, seed=100 * rep
             )
-    encoder_state = {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    encoder_state = (
+        None
+        if args.baseline_only
+        else {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    )
     report["davis"] = {"tasks": args.davis_tasks, "seeds": args.davis_seeds, "short_sides": args.short_sides}
     report["label_propagation"] = {
         f"{name}@{short}px": label_propagation(
@@ -197,7 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     print(json.dumps(report["label_propagation"], indent=1), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "report.json").write_text(json.dumps(report, indent=1))
+    (args.out / ("baseline.json" if args.baseline_only else "report.json")).write_text(json.dumps(report, indent=1))
     return report
 
 
