@@ -20,8 +20,9 @@ _TRIM_THRESHOLD = 2**30  # keep up to 1 GiB of freed heap instead of handing it 
 def reuse_freed_memory() -> bool:
     """Make glibc keep freed tensor memory for the next allocation instead of handing it back to the kernel.
 
-    By default glibc maps each large block afresh and unmaps it when freed, so a CPU training step
-    touches all its activations' pages anew; with this setting the next step reuses them. It costs
+    By default glibc maps each large block afresh and unmaps it when freed (until its dynamic mmap
+    threshold happens to rise past the block sizes, which varies from process to process), so a CPU
+    training step touches all its activations' pages anew; with this setting the next step reuses them. It costs
     resident memory staying at the peak. Blocks over 32 MiB are still mapped afresh. Returns False
     where the C library has no ``mallopt`` (not glibc).
     """

@@ -15,13 +15,19 @@ from rsp_zoo import memory
 REPO = Path(__file__).resolve().parents[1]
 
 # Page faults of training steps 3-6 of a small RSP (batch 32): a step frees tens of MiB of activations at once.
+# "fresh" pins glibc's mmap threshold at its 128 KiB default, which also switches off its dynamic threshold: every
+# large block is mapped afresh and unmapped when freed. Left alone, glibc sometimes raises the threshold by step 3
+# by itself and sometimes not (steps 3-6 faulted 1,127 to 132,452 pages over fresh processes), so the untouched
+# default is no stable yardstick.
 _FAULTS = """
-import resource, sys, torch
+import ctypes, resource, sys, torch
 from rsp_zoo.memory import reuse_freed_memory
 from training.config import model_config
 from training.model import RSP, Draws
 if sys.argv[1] == "tuned":
     assert reuse_freed_memory()
+else:
+    assert ctypes.CDLL("libc.so.6").mallopt(-3, 128 * 1024) == 1  # M_MMAP_THRESHOLD
 torch.manual_seed(0)
 cfg = model_config("rsp_vit_tiny_patch16", img_size=112, depth=2, decoder_embed_dim=192, decoder_depth=2,
                    decoder_num_heads=3)
@@ -47,10 +53,10 @@ def _faults(mode: str) -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_a_training_step_reuses_the_memory_the_previous_step_freed():
-    # By default glibc hands the freed activations back to the kernel and the next step faults them in again.
-    default, tuned = _faults("default"), _faults("tuned")
-    assert default > 10_000, default
-    assert tuned < default / 10, (tuned, default)
+    # Mapped afresh, the freed activations go back to the kernel and the next step faults them in again.
+    fresh, tuned = _faults("fresh"), _faults("tuned")
+    assert fresh > 10_000, fresh
+    assert tuned < fresh / 10, (tuned, fresh)
 
 
 def test_without_glibc_it_reports_that_nothing_changed(monkeypatch):
