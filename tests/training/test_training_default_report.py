@@ -64,10 +64,11 @@ def test_random_inits_measured_while_training_are_kept_and_the_trained_encoder_r
     early = default_model_report.main([*flags, "--baseline_only"])  # no held-out videos yet: no prediction
     assert "prediction" not in early and (out / "baseline.json").is_file()
     assert "trained" not in early["label_propagation"]["metaworld_davis_random@48px"]
+    runs = out / "davis_runs_metaworld_davis_random_48px"
+    (random_summary,) = runs.glob("random_init_seed0-*/summary.json")
+    scored = random_summary.stat().st_mtime_ns
     metaworld_video.run_job(metaworld_video.Job("reach", "held_out", 1, 64, 8, 2, 0.3, tmp_path / "data"))
     final = default_model_report.main(flags)["label_propagation"]["metaworld_davis_random@48px"]
     assert final["random_init_runs"] == early["label_propagation"]["metaworld_davis_random@48px"]["random_init_runs"]
-    runs = out / "davis_runs_metaworld_davis_random_48px"
-    (random_run,) = runs.glob("random_init_seed0-*")
-    assert json.loads((random_run / "summary.json").read_text())["run"]["computed"] == []  # kept from disk
+    assert random_summary.stat().st_mtime_ns == scored  # kept from disk, not even rescored
     assert json.loads((runs / "trained" / "summary.json").read_text())["run"]["computed"] == ["mw-reach-s5-random"]

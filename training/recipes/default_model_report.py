@@ -36,7 +36,7 @@ from rsp_zoo.eval import synthetic
 from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures
 from rsp_zoo.eval.robot.davis_export import DEFAULT_FRAMES, export_metaworld_davis
 from rsp_zoo.eval.robot.env import CAMERA, TASKS
-from rsp_zoo.eval.run import evaluate
+from rsp_zoo.eval.run import SUMMARY_FILE, evaluate
 from training.checkpoint import load_checkpoint
 from training.config import ModelConfig
 from training.data import FramePairDataset, build_index
@@ -108,15 +108,23 @@ def label_propagation(
     """DAVIS-protocol J&F of the trained encoder and of random initialisations of the same architecture.
 
     The trained encoder is always recomputed. A random init depends only on the architecture and its
-    seed, so its results folder is named by both and a rerun into the same ``out`` keeps finished
-    videos: the random inits can be measured while the model trains (``--baseline_only`` on an early checkpoint).
+    seed, so its results folder is named by both and a rerun into the same ``out`` keeps its finished
+    videos, or its scores once every sequence is scored: the random inits can be measured while the
+    model trains (``--baseline_only`` on an early checkpoint).
     """
     entry = {**cfg.encoder_entry(), "license": "MIT"}
     architecture = hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:8]
     size = FrameSize(short_side, "floor64")
     results: dict[str, dict] = {}
 
+    sequences = set((data_root / "ImageSets" / "2017" / "val.txt").read_text().split())
+
     def score(name: str, state: dict[str, torch.Tensor] | None, seed: int) -> dict:
+        done = out / name / SUMMARY_FILE
+        if state is None and done.is_file():  # a finished random init of these sequences: not even rescored
+            summary = json.loads(done.read_text())
+            if set(summary["per_sequence"]) == sequences:
+                return summary["global"]
         torch.manual_seed(seed)
         model = factory.create_encoder(entry)
         if state is not None:

@@ -6,8 +6,9 @@
 # How long each step took is in the model card. Environment variables vary the recipe; their defaults are
 # the shipped model's (vit_t16_metaworld_views.sh sets them for the random-view variant):
 #   STEPS (9000), EPISODES per training task (8), VIEWS random camera poses per episode (0),
-#   APPEARANCE (0; 1: random lights and table and floor colours), CAMERAS the probe's and the state
-#   read-out's (top_cap2; 'random': poses never trained on), REPORT_FLAGS (default_model_report's; none).
+#   APPEARANCE (0; 1: random lights and table and floor colours), TRAIN_FLAGS (more pretrain.py flags;
+#   none), CAMERAS the probe's (top_cap2; 'random': poses never trained on), PROBE_FLAGS (--aa),
+#   STATE_CAMERAS the state read-out's (CAMERAS), REPORT_FLAGS (default_model_report's; none).
 # A cut run continues where it stopped: rendering keeps finished videos, training resumes (--resume auto),
 # the probe keeps finished results.
 set -euo pipefail
@@ -19,6 +20,9 @@ EPISODES=${EPISODES:-8}
 VIEWS=${VIEWS:-0}
 APPEARANCE=${APPEARANCE:-0}
 CAMERAS=${CAMERAS:-top_cap2}
+STATE_CAMERAS=${STATE_CAMERAS:-$CAMERAS}
+read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
+read -r -a PROBE_FLAGS <<< "${PROBE_FLAGS---aa}"
 read -r -a REPORT_FLAGS <<< "${REPORT_FLAGS:-}"
 RENDER_FLAGS=(--views "$VIEWS")
 if [ "$APPEARANCE" = 1 ]; then RENDER_FLAGS+=(--appearance); fi
@@ -38,17 +42,19 @@ CKPT="$RUN/checkpoint-$(printf %08d "$STEPS").pth"
   --decoder_embed_dim 192 --decoder_depth 4 --decoder_num_heads 6 --batch_size 8 --lr 1e-3 \
   --warmup_steps 200 --clip_grad 1.0 --latent_concat channel \
   --data_path "$DATA/train" --max_steps "$STEPS" --seed 0 --precision auto \
-  --output_dir "$RUN" --device cpu --save_every 500 --vis_every 1000 --resume auto --no_progress
+  --output_dir "$RUN" --device cpu --save_every 500 --vis_every 1000 --resume auto --no_progress "${TRAIN_FLAGS[@]}"
 # 3. Export the encoder into the package (fp16 safetensors) and the package manifest.
 "$PY" -m training.export "$CKPT" --name vit_t16_metaworld \
   --out rsp_zoo/weights/vit_t16_metaworld.safetensors --manifest weights_manifest.json --dtype float16
 # 4. Measure beside random init: frame prediction and label propagation, then the MetaWorld probe.
 "$PY" -m training.recipes.default_model_report "$CKPT" --held_out "$DATA/held_out" \
   --unseen_layouts "$DATA/unseen_layouts" --out "$OUT/vit_t16_metaworld_report" "${REPORT_FLAGS[@]}"
+tag() { [ "$1" = top_cap2 ] || echo "_$1"; }  # top_cap2 keeps the folder names of the shipped model's run
 for CAM in $CAMERAS; do
-  TAG=$([ "$CAM" = top_cap2 ] || echo "_$CAM")  # top_cap2 keeps the folder names of the shipped model's run
-  "$PY" -m rsp_zoo eval metaworld --model vit_t16_metaworld --protocol default --aa --camera "$CAM" \
-    --out "$OUT/vit_t16_metaworld_probe$TAG" --demo-cache "$OUT/metaworld_demos"
+  "$PY" -m rsp_zoo eval metaworld --model vit_t16_metaworld --protocol default "${PROBE_FLAGS[@]}" --camera "$CAM" \
+    --out "$OUT/vit_t16_metaworld_probe$(tag "$CAM")" --demo-cache "$OUT/metaworld_demos"
+done
+for CAM in $STATE_CAMERAS; do
   "$PY" -m rsp_zoo eval metaworld-state --model vit_t16_metaworld --camera "$CAM" \
-    --out "$OUT/vit_t16_metaworld_state$TAG"
+    --out "$OUT/vit_t16_metaworld_state$(tag "$CAM")"
 done
