@@ -8,14 +8,15 @@
 # Like vit_t16_metaworld.sh, it exports into the package (rsp_zoo/weights, weights_manifest.json): keep the
 # result only if it beats random init on the unseen views (issue 21), else restore the files with git.
 set -euo pipefail
-# VIEWS=3: 5 videos an episode instead of 2 (2,075 videos; rendering took 43 min of wall time on 2 processes
-# of a 2-core AVX2 EPYC, beside light jobs). --min_crop_scale 0.2 (the trainer's default, the paper's, is 0.5):
-# crops down to a fifth of the frame, so a 16-px patch also covers the small part of the scene that it covers in
-# a 480-px frame (DAVIS's size), not only the seventh of it that it covers at 112 px. STEPS: 4,000 steps of
-# about 0.93 s (fp32, the same EPYC) are 62 minutes, which leaves the measurements room in one 3-hour session.
-# The probe runs at top_cap2 without --aa (the A/A doubles the model's cost); the state read-out at top_cap2 and
-# from random poses.
-export VIEWS=${VIEWS:-3} APPEARANCE=${APPEARANCE:-1} STEPS=${STEPS:-4000} TRAIN_FLAGS=${TRAIN_FLAGS:-"--min_crop_scale 0.2"}
+# VIEWS=3: 5 videos an episode instead of 2 (2,075 videos; rendering took 43 min on 2 processes of a 2-core
+# AVX2 EPYC, beside the random-init measurements). --min_crop_scale 0.2 (the trainer's default, the paper's, is
+# 0.5): crops down to a fifth of the frame, so a 16-px patch also covers the small part of the scene that it
+# covers in a 480-px frame (DAVIS's size), not only the seventh it covers at 112 px. STEPS: 4,000 steps took
+# 66 min (fp32, 0.99 s a step on that EPYC), which leaves the measurements room in one 3-hour session. The probe
+# runs at top_cap2 without --aa (the A/A doubles the model's cost); the state read-out at top_cap2 and from
+# random poses. Its run did not beat random init on unseen views (the model card's "What did not work", item 5).
+export VIEWS=${VIEWS:-3} APPEARANCE=${APPEARANCE:-1} STEPS=${STEPS:-4000}
+export TRAIN_FLAGS=${TRAIN_FLAGS:-"--min_crop_scale 0.2"}
 export CAMERAS=${CAMERAS:-top_cap2} PROBE_FLAGS=${PROBE_FLAGS-} STATE_CAMERAS=${STATE_CAMERAS:-"top_cap2 random"}
 export REPORT_FLAGS=${REPORT_FLAGS:-"--davis_cameras random --davis_seeds 0 1 --short_sides 480 192"}
 exec bash "$(dirname "$0")/vit_t16_metaworld.sh" "${1:-out/views}"
