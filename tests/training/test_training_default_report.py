@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from PIL import Image
 
 import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL before mujoco loads)
 
@@ -72,3 +73,7 @@ def test_random_inits_measured_while_training_are_kept_and_the_trained_encoder_r
     assert final["random_init_runs"] == early["label_propagation"]["metaworld_davis_random@48px"]["random_init_runs"]
     assert random_summary.stat().st_mtime_ns == scored  # kept from disk, not even rescored
     assert json.loads((runs / "trained" / "summary.json").read_text())["run"]["computed"] == ["mw-reach-s5-random"]
+    first = min((out / "metaworld_davis_random" / "JPEGImages").glob("*/mw-reach-s5-random/*"))
+    Image.open(first).save(first, quality=20)  # other frames under the same name: a new random-init folder
+    default_model_report.main([*flags, "--baseline_only"])
+    assert len(list(runs.glob("random_init_seed0-*"))) == 2

@@ -107,17 +107,19 @@ def label_propagation(
 ) -> dict:
     """DAVIS-protocol J&F of the trained encoder and of random initialisations of the same architecture.
 
-    The trained encoder is always recomputed. A random init depends only on the architecture and its
-    seed, so its results folder is named by both and a rerun into the same ``out`` keeps its finished
-    videos, or its scores once every sequence is scored: the random inits can be measured while the
-    model trains (``--baseline_only`` on an early checkpoint).
+    The trained encoder is always recomputed. A random init depends only on the architecture, its
+    seed and the frames, so its results folder is named by all three and a rerun into the same ``out``
+    keeps its finished videos, or its scores once every sequence is scored: the random inits can be
+    measured while the model trains (``--baseline_only`` on an early checkpoint).
     """
     entry = {**cfg.encoder_entry(), "license": "MIT"}
-    architecture = hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:8]
+    sequences = set((data_root / "ImageSets" / "2017" / "val.txt").read_text().split())
+    key = hashlib.sha256(json.dumps(entry, sort_keys=True).encode())
+    for seq in sorted(sequences):  # other frames under the same names (e.g. another --davis_frames): a new folder
+        frames = sorted((data_root / "JPEGImages").glob(f"*/{seq}/*"))
+        key.update(f"{seq}:{len(frames)}:{frames[0].stat().st_size if frames else 0};".encode())
     size = FrameSize(short_side, "floor64")
     results: dict[str, dict] = {}
-
-    sequences = set((data_root / "ImageSets" / "2017" / "val.txt").read_text().split())
 
     def score(name: str, state: dict[str, torch.Tensor] | None, seed: int) -> dict:
         done = out / name / SUMMARY_FILE
@@ -144,7 +146,7 @@ def label_propagation(
 
     if encoder_state is not None:
         results["trained"] = score("trained", encoder_state, 0)
-    random_runs = [score(f"random_init_seed{s}-{architecture}", None, s) for s in seeds]
+    random_runs = [score(f"random_init_seed{s}-{key.hexdigest()[:12]}", None, s) for s in seeds]
     results["random_init"] = {
         key: statistics.fmean(r[key] for r in random_runs) for key in ("J&F-Mean", "J-Mean", "F-Mean")
     }
