@@ -33,6 +33,7 @@ import torch
 
 from rsp_zoo import factory
 from rsp_zoo.eval import synthetic
+from rsp_zoo.eval.datasets import load_davis
 from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures
 from rsp_zoo.eval.robot.davis_export import DEFAULT_FRAMES, export_metaworld_davis
 from rsp_zoo.eval.robot.env import CAMERA, TASKS
@@ -113,11 +114,12 @@ def label_propagation(
     measured while the model trains (``--baseline_only`` on an early checkpoint).
     """
     entry = {**cfg.encoder_entry(), "license": "MIT"}
-    sequences = set((data_root / "ImageSets" / "2017" / "val.txt").read_text().split())
-    key = hashlib.sha256(json.dumps(entry, sort_keys=True).encode())
-    for seq in sorted(sequences):  # other frames under the same names (e.g. another --davis_frames): a new folder
-        frames = sorted((data_root / "JPEGImages").glob(f"*/{seq}/*"))
-        key.update(f"{seq}:{len(frames)}:{frames[0].stat().st_size if frames else 0};".encode())
+    videos = sorted(load_davis(data_root), key=lambda v: v.name)
+    sequences = {v.name for v in videos}
+    digest = hashlib.sha256(json.dumps(entry, sort_keys=True).encode())
+    for v in videos:  # other frames under the same names (e.g. another --davis_frames): a new folder
+        digest.update(f"{v.name}:{len(v)}:{v.frames[0].stat().st_size if v.frames else 0};".encode())
+    fingerprint = digest.hexdigest()[:12]
     size = FrameSize(short_side, "floor64")
     results: dict[str, dict] = {}
 
@@ -146,7 +148,7 @@ def label_propagation(
 
     if encoder_state is not None:
         results["trained"] = score("trained", encoder_state, 0)
-    random_runs = [score(f"random_init_seed{s}-{key.hexdigest()[:12]}", None, s) for s in seeds]
+    random_runs = [score(f"random_init_seed{s}-{fingerprint}", None, s) for s in seeds]
     results["random_init"] = {
         key: statistics.fmean(r[key] for r in random_runs) for key in ("J&F-Mean", "J-Mean", "F-Mean")
     }
