@@ -55,7 +55,7 @@ from inference_paths import (  # noqa: E402 (a sibling script, found through the
     real_frames,
 )
 
-from rsp_zoo import runtime  # noqa: E402
+from rsp_zoo.runtime import _precision as runtime  # noqa: E402
 
 
 def matmul_flops_per_s(dtype: torch.dtype, size: int, seconds: float) -> float:

@@ -20,8 +20,8 @@ import torch
 from torchvision import transforms
 
 import rsp_zoo
-from rsp_zoo.runtime import autocast
-from rsp_zoo.video import iter_frames, sample_clips
+from rsp_zoo.data._video import iter_frames, sample_clips
+from rsp_zoo.runtime._precision import autocast
 
 
 def torch_resize(prep: rsp_zoo.Preprocess, frames: torch.Tensor) -> torch.Tensor:

@@ -25,8 +25,8 @@ os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer threads: one, as
 import torch  # noqa: E402
 
 import rsp_zoo  # noqa: E402
+from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import eval_layout_seed  # noqa: E402
-from rsp_zoo.eval.robot.env import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.policy import BCPolicy  # noqa: E402
 from rsp_zoo.eval.robot.probe import evaluate, load_encoders  # noqa: E402
 from rsp_zoo.eval.robot.report import cpu_name  # noqa: E402

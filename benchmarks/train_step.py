@@ -59,7 +59,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from rsp_zoo.memory import reuse_freed_memory  # noqa: E402
-from rsp_zoo.runtime import autocast  # noqa: E402
+from rsp_zoo.runtime._precision import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
 from training.model import RSP, CrossSelfBlock, Draws, adamw, fused_attention_pays  # noqa: E402
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rsp_zoo.video import sample_clips
+from rsp_zoo.data._video import sample_clips
 
 
 def sample_clip(stem: str = "bikes") -> Path:

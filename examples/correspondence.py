@@ -19,7 +19,7 @@ from _common import sample_clip
 from PIL import Image, ImageDraw
 
 import rsp_zoo
-from rsp_zoo.video import read_frames
+from rsp_zoo.data._video import read_frames
 
 
 def mutual_matches(feats_a: torch.Tensor, feats_b: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

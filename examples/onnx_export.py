@@ -18,8 +18,8 @@ from _common import sample_clip
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo.onnx_export import export_onnx
-from rsp_zoo.video import read_frames
+from rsp_zoo.data._video import read_frames
+from rsp_zoo.runtime._onnx_export import export_onnx
 
 
 def main() -> None:

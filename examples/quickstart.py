@@ -13,8 +13,8 @@ import torch
 from _common import sample_clip
 
 import rsp_zoo
-from rsp_zoo.fileio import read_image
-from rsp_zoo.video import read_frames
+from rsp_zoo.data._fileio import read_image
+from rsp_zoo.data._video import read_frames
 
 
 def main() -> None:

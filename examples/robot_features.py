@@ -17,8 +17,8 @@ import torch
 from _common import sample_clip
 
 import rsp_zoo
-from rsp_zoo.engine import Encoder, fastest_engine
-from rsp_zoo.video import probe, read_frames
+from rsp_zoo.data._video import probe, read_frames
+from rsp_zoo.runtime._engine import Encoder, fastest_engine
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import torch
 from metaworld.policies import ENV_POLICY_MAP
 
 import rsp_zoo
-from rsp_zoo.gym import EmbedObservation
+from rsp_zoo.envs.gym import EmbedObservation
 
 
 def make_env(task: str, size: int, steps: int, engine: str) -> gym.Env:

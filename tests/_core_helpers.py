@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from safetensors.torch import save
 
-from rsp_zoo import registry
+from rsp_zoo.hub import _registry as registry
 
 # A 2-block ViT-Ti on 32x32 inputs: the real key layout of vit_tiny, small enough for CI.
 TINY_KWARGS = {"img_size": 32, "depth": 2}

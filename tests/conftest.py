@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from rsp_zoo.video import sample_clips
+from rsp_zoo.data._video import sample_clips
 
 _real_connect = socket.socket.connect
 

@@ -11,12 +11,21 @@ import torch
 from _tiny_model import tiny_vit32
 from PIL import Image
 
-from rsp_zoo import calibrate, runtime
-from rsp_zoo import engine as engine_module
-from rsp_zoo.calibrate import Choice, batch_bucket, cache_key, cache_path, cached_choice, choose_engine, store_choice
-from rsp_zoo.cli import main
-from rsp_zoo.embed import embed, load_embeddings
-from rsp_zoo.features import extract_features
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._features import extract_features
+from rsp_zoo.embed._files import embed, load_embeddings
+from rsp_zoo.runtime import _calibrate as calibrate
+from rsp_zoo.runtime import _engine as engine_module
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._calibrate import (
+    Choice,
+    batch_bucket,
+    cache_key,
+    cache_path,
+    cached_choice,
+    choose_engine,
+    store_choice,
+)
 
 EXACT_ONNX = [("torch", "fp32"), ("onnxruntime", "fp32")]
 

@@ -12,8 +12,8 @@ import pytest
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo.cli import build_parser, main
-from rsp_zoo.embed import load_embeddings
+from rsp_zoo.cli._main import build_parser, main
+from rsp_zoo.embed._files import load_embeddings
 
 
 def rsp_zoo_command() -> list[str]:
@@ -142,7 +142,7 @@ def test_verify_reports_a_missing_model_as_a_failed_check(capsys):
 
 _NO_TORCH_PROBE = """
 import sys
-import rsp_zoo.cli
+import rsp_zoo.cli._main
 try:
     status = rsp_zoo.cli.main(sys.argv[1:])
 except SystemExit as stop:  # --help and --version exit through argparse
@@ -193,7 +193,7 @@ def test_param_count_without_timm_matches_timm(architecture, kwargs):
     import timm
     import torch
 
-    from rsp_zoo.cli import _param_count, _vit_param_count
+    from rsp_zoo.cli._main import _param_count, _vit_param_count
 
     with torch.device("meta"):
         model = timm.create_model(architecture, pretrained=False, num_classes=0, **kwargs)
@@ -210,7 +210,7 @@ def test_every_registry_model_param_count_matches_timm():
     import timm
     import torch
 
-    from rsp_zoo.cli import _vit_param_count
+    from rsp_zoo.cli._main import _vit_param_count
 
     for name in rsp_zoo.list_models():
         entry = rsp_zoo.model_info(name)

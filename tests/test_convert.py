@@ -11,9 +11,9 @@ import torch
 from _core_helpers import TINY_KWARGS, tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import convert as release
-from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError, ChecksumError
+from rsp_zoo.hub import _convert as release
+from rsp_zoo.hub import _sources as weights
 
 
 def authors_checkpoint(encoder: dict[str, torch.Tensor], *, args_model: str = "rsp_vit_tiny_patch16") -> dict:

@@ -9,9 +9,9 @@ from _tiny_model import tiny_vit32
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo import embed as embed_module
-from rsp_zoo import runtime
-from rsp_zoo.embed import (
+from rsp_zoo.data._video import read_frames
+from rsp_zoo.embed import _files as embed_module
+from rsp_zoo.embed._files import (
     Embeddings,
     collect_inputs,
     embed,
@@ -19,8 +19,8 @@ from rsp_zoo.embed import (
     resolve_engine,
     save_embeddings,
 )
-from rsp_zoo.runtime import inference_precision as resolve_precision
-from rsp_zoo.video import read_frames
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._precision import inference_precision as resolve_precision
 
 
 @pytest.fixture(scope="module")

@@ -7,14 +7,15 @@ import pytest
 import torch
 from _tiny_model import tiny_vit32
 
-from rsp_zoo import engine as engine_module
-from rsp_zoo import onnx_quantize, runtime
-from rsp_zoo.cli import main
-from rsp_zoo.engine import Encoder, check_engine, fastest_engine
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._features import extract_features
 from rsp_zoo.errors import RspZooError
-from rsp_zoo.features import extract_features
-from rsp_zoo.onnx_export import export_onnx
-from rsp_zoo.onnx_quantize import quantize_int8
+from rsp_zoo.runtime import _engine as engine_module
+from rsp_zoo.runtime import _onnx_quantize as onnx_quantize
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._engine import Encoder, check_engine, fastest_engine
+from rsp_zoo.runtime._onnx_export import export_onnx
+from rsp_zoo.runtime._onnx_quantize import quantize_int8
 
 CPU = torch.device("cpu")
 

@@ -10,11 +10,11 @@ import shutil
 import numpy as np
 import pytest
 
-from rsp_zoo.cli import build_parser, main
+from rsp_zoo.cli._eval import add_eval_parser
+from rsp_zoo.cli._main import build_parser, main
 from rsp_zoo.eval import benchmarks, cli, datasets, synthetic
-from rsp_zoo.eval.benchmarks import BENCHMARKS, Option
-from rsp_zoo.eval.cli import add_eval_parser
 from rsp_zoo.eval.metrics import DAVIS_MEASURES
+from rsp_zoo.eval.suites import BENCHMARKS, Option
 
 
 @pytest.fixture(scope="module")

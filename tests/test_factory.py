@@ -9,9 +9,9 @@ from _core_helpers import TINY_KWARGS, safetensors_bytes, tiny_entry, tiny_state
 from timm.models.vision_transformer import VisionTransformer
 
 import rsp_zoo
-from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError
-from rsp_zoo.pos_embed import sincos_2d
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub._pos_embed import sincos_2d
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rsp_zoo.fileio import atomic_write, pil_to_rgb
+from rsp_zoo.data._fileio import atomic_write, pil_to_rgb
 
 
 def test_bytes_text_and_writer_content(tmp_path):

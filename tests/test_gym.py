@@ -10,7 +10,7 @@ from _tiny_model import tiny_vit32
 from gymnasium import spaces
 
 import rsp_zoo
-from rsp_zoo.gym import EmbedObservation, EmbedVectorObservation
+from rsp_zoo.envs.gym import EmbedObservation, EmbedVectorObservation
 
 FP32 = ("torch", "fp32")  # exact: the features can be compared with extract_features'
 
@@ -137,7 +137,7 @@ def test_vector_form_embeds_the_whole_batch_in_one_encoder_call_per_step(model):
 
 
 def test_the_default_engine_is_the_fastest_verified_path(model):
-    from rsp_zoo.engine import fastest_engine
+    from rsp_zoo.runtime._engine import fastest_engine
 
     env = EmbedObservation(PixelEnv(), model)
     assert (env.embedder.encoder.backend, env.embedder.encoder.precision) == fastest_engine(torch.device("cpu"))

@@ -10,7 +10,7 @@ from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 from timm.models.vision_transformer import VisionTransformer
 
 import rsp_zoo
-from rsp_zoo import weights
+from rsp_zoo.hub import _sources as weights
 
 REPO_DIR = str(Path(__file__).resolve().parents[1])
 

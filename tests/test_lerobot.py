@@ -18,9 +18,9 @@ import pytest
 import torch
 
 import rsp_zoo
-from rsp_zoo.cli import main
-from rsp_zoo.lerobot import is_lerobot_root, read_dataset
-from rsp_zoo.video import read_frames
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._lerobot import is_lerobot_root, read_dataset
+from rsp_zoo.data._video import read_frames
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "lerobot_tiny"
 TOP, WRIST = "observation.images.top", "observation.images.wrist"

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 import rsp_zoo
-from rsp_zoo import onnx_export as export_module
-from rsp_zoo.cli import main
-from rsp_zoo.features import extract_features
-from rsp_zoo.onnx_export import ExportReport, ParityCheck, export_onnx, fixed_size_copy
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._features import extract_features
+from rsp_zoo.runtime import _onnx_export as export_module
+from rsp_zoo.runtime._onnx_export import ExportReport, ParityCheck, export_onnx, fixed_size_copy
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ from _core_helpers import tiny_entry, write_manifest
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo.verify import golden_image
-from rsp_zoo.video import iter_frames
+from rsp_zoo.data._video import iter_frames
+from rsp_zoo.hub._verify import golden_image
 
 
 @pytest.fixture

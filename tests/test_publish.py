@@ -14,7 +14,8 @@ import torch
 from _core_hfserver import COMMIT, FakeHub, Hosted
 
 import rsp_zoo
-from rsp_zoo import cli, publish
+from rsp_zoo.cli import _main as cli
+from rsp_zoo.hub import _publish as publish
 
 MODEL = rsp_zoo.DEFAULT_MODEL
 REPO = "rsp-test/published"

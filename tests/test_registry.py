@@ -12,8 +12,8 @@ from _core_helpers import tiny_entry, write_manifest
 from timm.models.vision_transformer import VisionTransformer
 
 import rsp_zoo
-from rsp_zoo import registry
-from rsp_zoo.registry import ManifestError
+from rsp_zoo.hub import _registry as registry
+from rsp_zoo.hub._registry import ManifestError
 
 
 def test_the_shipped_manifest_validates_and_lists_the_release_models():
@@ -130,7 +130,7 @@ def test_a_user_model_is_registered_outside_the_package_manifest(tmp_path, capsy
     from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict
 
     import rsp_zoo
-    from rsp_zoo import cli
+    from rsp_zoo.cli import _main as cli
 
     blob, sha = safetensors_bytes(tiny_state_dict(seed=3))
     weights = tmp_path / "my_model.safetensors"

@@ -18,8 +18,12 @@ from _drive_server import DriveFile, FakeDrive
 from test_convert import authors_checkpoint
 
 import rsp_zoo
-from rsp_zoo import cache, cli, hf_hub, release_download, weights
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from rsp_zoo.hub import _cache as cache
+from rsp_zoo.hub import _hf as hf_hub
+from rsp_zoo.hub import _release_download as release_download
+from rsp_zoo.hub import _sources as weights
 
 FILE_ID = "1TinyRspReleaseFileId_for-tests"
 LINK = f"https://drive.google.com/file/d/{FILE_ID}/view?usp=sharing"
@@ -261,7 +265,7 @@ def test_torch_hub_fetches_the_release(release, drive, encoder):
 
 
 def test_manifest_release_fields_are_validated(tmp_path, monkeypatch):
-    from rsp_zoo.registry import ManifestError
+    from rsp_zoo.hub._registry import ManifestError
 
     for fields, problem in [
         ({"release_sha256": "ABC", "release_size_bytes": 1}, "64 lower-case hex"),

@@ -12,7 +12,7 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from rsp_zoo.cli import main  # noqa: E402
+from rsp_zoo.cli._main import main  # noqa: E402
 from rsp_zoo.eval.datasets import load_davis, read_label_map, write_indexed_png  # noqa: E402
 from rsp_zoo.eval.metrics import davis_sequence_scores, summarize_davis  # noqa: E402
 from rsp_zoo.eval.robot.davis_export import export_metaworld_davis  # noqa: E402
@@ -86,7 +86,7 @@ def test_cli_writes_and_eval_davis_reads_it(mw_davis, tmp_path, capsys):
 def test_the_scripted_experts_print_no_gain_warning():
     import warnings
 
-    from rsp_zoo.eval.robot.env import RobotEnv, scripted_policy
+    from rsp_zoo.envs.metaworld import RobotEnv, scripted_policy
 
     with RobotEnv("hammer", size=32) as env, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -12,10 +12,10 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from rsp_zoo import cli  # noqa: E402
+from rsp_zoo.cli import _main as cli  # noqa: E402
+from rsp_zoo.envs.metaworld import RobotEnv, check_camera, random_camera_offset  # noqa: E402
 from rsp_zoo.eval.robot import probe  # noqa: E402
 from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402
-from rsp_zoo.eval.robot.env import RobotEnv, check_camera, random_camera_offset  # noqa: E402
 from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
 from rsp_zoo.eval.robot.sources import OracleState, ProprioOnly  # noqa: E402
 

@@ -14,13 +14,13 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 import rsp_zoo
-from rsp_zoo.eval.robot import _deps
+from rsp_zoo.envs import _deps
 from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
 
 metaworld = pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
+from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402
-from rsp_zoo.eval.robot.env import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.probe import embed_demos, load_encoders, run_metaworld  # noqa: E402
 from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
 from rsp_zoo.eval.robot.report import format_table  # noqa: E402
@@ -155,7 +155,7 @@ def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path
 
 
 def test_the_probe_embeds_frames_through_the_gym_wrappers_embedder():
-    from rsp_zoo.gym import FrameEmbedder
+    from rsp_zoo.envs.gym import FrameEmbedder
 
     runner = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))["pretrained"]
     assert isinstance(runner.embedder, FrameEmbedder) and runner.embedder.output == "cls"

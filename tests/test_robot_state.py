@@ -12,7 +12,7 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from rsp_zoo import cli  # noqa: E402
+from rsp_zoo.cli import _main as cli  # noqa: E402
 from rsp_zoo.eval.robot import state_probe  # noqa: E402
 
 

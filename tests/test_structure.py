@@ -295,7 +295,7 @@ def test_checker_resolves_imports_and_finds_the_cycle(toy_package):
 def test_checker_finds_rsp_zoo_imports_past_the_surface(tmp_path):
     files = {
         "__init__.py": "",
-        "zoo.py": "from rsp_zoo.video import probe\n",
+        "zoo.py": "from rsp_zoo.data._video import probe\n",
         "loop.py": "from .zoo import probe\nimport rsp_zoo.weights\n",
         "recipes/__init__.py": "",
         "recipes/a.py": "from rsp_zoo.eval.run import evaluate\nfrom rsp_zoo.weights import _cached_copy\n",

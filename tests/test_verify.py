@@ -6,7 +6,8 @@ import pytest
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import verify, weights
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub import _verify as verify
 
 
 @pytest.fixture

@@ -15,8 +15,8 @@ from _core_hfserver import FakeHub, Hosted
 from safetensors.torch import load_file
 
 import rsp_zoo
-from rsp_zoo import weights
 from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from rsp_zoo.hub import _sources as weights
 
 REPO = "rsp-test/tiny"
 

@@ -11,27 +11,34 @@ from __future__ import annotations
 from pathlib import Path
 
 import rsp_zoo
-from rsp_zoo.architectures import VIT_SIZES
-from rsp_zoo.convert import encoder_state_dict
+from rsp_zoo.data import (
+    VIDEO_SUFFIXES,
+    atomic_write,
+    denormalize_to_uint8,
+    is_lerobot_root,
+    normalize,
+    probe,
+    read_dataset,
+    read_frames,
+    sha256_file,
+)
 from rsp_zoo.errors import CheckpointError, RspZooError
-from rsp_zoo.factory import create_encoder
-from rsp_zoo.fileio import atomic_write
-from rsp_zoo.lerobot import is_lerobot_root, read_dataset
-from rsp_zoo.memory import reuse_freed_memory
-from rsp_zoo.pos_embed import sincos_2d
-from rsp_zoo.preprocessing import denormalize_to_uint8, normalize
-from rsp_zoo.registry import (
+from rsp_zoo.hub import (
     DEFAULT_PREPROCESSING,
     IMAGENET_MEAN,
     IMAGENET_STD,
+    VIT_SIZES,
     add_user_model,
+    create_encoder,
+    encoder_state_dict,
+    golden_stats,
+    safetensors_bytes,
+    sincos_2d,
     validate_entry,
     validate_manifest,
 )
-from rsp_zoo.runtime import TRAINING_PRECISIONS, autocast, training_precision
-from rsp_zoo.verify import golden_stats
-from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
-from rsp_zoo.weights import safetensors_bytes, sha256_file
+from rsp_zoo.memory import reuse_freed_memory
+from rsp_zoo.runtime._precision import TRAINING_PRECISIONS, autocast, training_precision
 
 # Where the installed package lies (export records a file inside it by its package-relative path).
 PACKAGE_DIR = Path(rsp_zoo.__file__).resolve().parent

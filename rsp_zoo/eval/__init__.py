@@ -2,7 +2,7 @@
 
 Label propagation (DAVIS 2017, VIP, JHMDB; the paper's Section 4.3, hyperparameters in Appendix A):
 
-- ``benchmarks``: each benchmark as data (:class:`~rsp_zoo.eval.benchmarks.Benchmark` in ``BENCHMARKS``):
+- ``benchmarks``: each benchmark as data (:class:`~rsp_zoo.eval.suites.Benchmark` in ``BENCHMARKS``):
   its reader, frame size, propagation preset, what it predicts, how it is scored, its options;
 - ``run``: :func:`~rsp_zoo.eval.run.evaluate` runs any of them (resumable, ``summary.json``, CSV tables),
   :func:`~rsp_zoo.eval.run.score_results` scores a results folder from any method;

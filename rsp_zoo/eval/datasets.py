@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from ..errors import DatasetError
-from ..fileio import IMAGE_SUFFIXES, atomic_write, open_image, read_image
+from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_write, open_image, read_image
+from rsp_zoo.errors import DatasetError
 
 JHMDB_NUM_JOINTS = 15
 

@@ -16,12 +16,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import WeightsUnavailableError
-from ..features import extract_features
-from ..preprocessing import normalize
-from ..registry import IMAGENET_MEAN
-from . import labelprop
-from .labelprop import PropagationConfig
+from rsp_zoo.data._features import extract_features
+from rsp_zoo.data._preprocessing import normalize
+from rsp_zoo.errors import WeightsUnavailableError
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.labelprop import PropagationConfig
+from rsp_zoo.hub._registry import IMAGENET_MEAN
 
 # The authors' DAVIS script normalises with 0.228, not ImageNet's 0.229, for the red channel.
 DAVIS_MEAN = IMAGENET_MEAN
@@ -125,7 +125,7 @@ def load_encoder(
     """
     import timm
 
-    from ..factory import load
+    from rsp_zoo.hub._factory import load
 
     try:
         return load(name_or_path, pretrained=pretrained, device=device)

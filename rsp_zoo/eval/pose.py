@@ -18,13 +18,13 @@ from typing import Any
 import numpy as np
 import torch.nn.functional as F
 
-from ..errors import DatasetError
-from ..fileio import atomic_write
-from . import labelprop
-from .datasets import VideoSequence
-from .metrics import pck
-from .pipeline import Propagator
-from .results import Scores, sequence_table
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.errors import DatasetError
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.datasets import VideoSequence
+from rsp_zoo.eval.metrics import pck
+from rsp_zoo.eval.pipeline import Propagator
+from rsp_zoo.eval.results import Scores, sequence_table
 
 
 def joints_path(seq: VideoSequence, folder: Path) -> list[Path]:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..fileio import atomic_write
+from rsp_zoo.data._fileio import atomic_write
 
 Table = tuple[list[str], list[list[Any]]]  # header, rows
 

@@ -1,6 +1,6 @@
 """Run an encoder over a label-propagation benchmark and score it, or score a results folder.
 
-One run (:func:`evaluate`), the same for every benchmark of :data:`~rsp_zoo.eval.benchmarks.BENCHMARKS`:
+One run (:func:`evaluate`), the same for every benchmark of :data:`~rsp_zoo.eval.suites.BENCHMARKS`:
 record the settings, then per video resize and normalise its frames, encode them, propagate
 frame 0's labels and write the predictions (:mod:`rsp_zoo.eval.pipeline`); then score
 everything written (:func:`score_results`) and write the tables and the summary.
@@ -28,13 +28,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import DatasetError
-from ..fileio import atomic_write
-from .benchmarks import Benchmark, get_benchmark
-from .datasets import VideoSequence
-from .labelprop import PropagationConfig
-from .pipeline import FeatureSource, FrameSize, Propagator
-from .results import Scores
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.errors import DatasetError
+from rsp_zoo.eval.datasets import VideoSequence
+from rsp_zoo.eval.labelprop import PropagationConfig
+from rsp_zoo.eval.pipeline import FeatureSource, FrameSize, Propagator
+from rsp_zoo.eval.results import Scores
+from rsp_zoo.eval.suites import Benchmark, get_benchmark
 
 SUMMARY_FILE = "summary.json"
 SETTINGS_FILE = "settings.json"
@@ -139,7 +139,7 @@ def score_results(
     """Score a results folder in the benchmark's layout, from any method, as the benchmark's evaluator does.
 
     Args:
-        benchmark: ``"davis"``, ``"vip"``, ``"jhmdb"`` (or a :class:`~rsp_zoo.eval.benchmarks.Benchmark`).
+        benchmark: ``"davis"``, ``"vip"``, ``"jhmdb"`` (or a :class:`~rsp_zoo.eval.suites.Benchmark`).
         data_root: the dataset root with the ground truth.
         results_dir: the predictions (DAVIS / VIP: ``<seq>/<frame>.png`` indexed PNGs of the annotations'
             size; JHMDB: ``<action>/<video>/keypoints.npy``).
@@ -172,7 +172,7 @@ def evaluate(
     """Propagate a benchmark's first-frame labels with ``features``, write the results folder and score it.
 
     Args:
-        benchmark: ``"davis"``, ``"vip"``, ``"jhmdb"`` (or a :class:`~rsp_zoo.eval.benchmarks.Benchmark`).
+        benchmark: ``"davis"``, ``"vip"``, ``"jhmdb"`` (or a :class:`~rsp_zoo.eval.suites.Benchmark`).
         data_root: the dataset root (layouts: :mod:`rsp_zoo.eval.datasets`).
         out_dir: the results folder (created; reruns skip finished videos).
         features: a feature source, e.g. ``ModelFeatures(rsp_zoo.load("vit_s16_k400"))``.

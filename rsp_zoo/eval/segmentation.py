@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..errors import DatasetError
-from ..fileio import atomic_write
-from . import labelprop
-from .datasets import VideoSequence, davis_palette, read_label_map, write_indexed_png
-from .metrics import (
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.errors import DatasetError
+from rsp_zoo.eval import labelprop
+from rsp_zoo.eval.datasets import VideoSequence, davis_palette, read_label_map, write_indexed_png
+from rsp_zoo.eval.metrics import (
     DAVIS_MEASURES,
     DAVIS_VOID,
     ObjectScores,
@@ -30,8 +30,8 @@ from .metrics import (
     mean_iou,
     summarize_davis,
 )
-from .pipeline import Propagator
-from .results import Scores, sequence_table
+from rsp_zoo.eval.pipeline import Propagator
+from rsp_zoo.eval.results import Scores, sequence_table
 
 VIP_NUM_CLASSES = 20  # 19 human parts + background
 DAVIS_OBJECT_COLUMNS = ["Sequence", "J-Mean", "F-Mean", "J-Recall", "J-Decay", "F-Recall", "F-Decay"]

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..video import iter_frames
-from .datasets import JHMDB_NUM_JOINTS, write_indexed_png
+from rsp_zoo.data._video import iter_frames
+from rsp_zoo.eval.datasets import JHMDB_NUM_JOINTS, write_indexed_png
 
 # Saturated, well separated colours, one per object.
 OBJECT_COLOURS = np.array(

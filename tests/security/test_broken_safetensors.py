@@ -11,8 +11,9 @@ import torch
 from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli, weights
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CheckpointError
+from rsp_zoo.hub import _sources as weights
 
 
 def _header(obj) -> bytes:

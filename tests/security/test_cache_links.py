@@ -6,8 +6,9 @@ import pytest
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli, weights
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import ChecksumError
+from rsp_zoo.hub import _sources as weights
 
 
 @pytest.fixture

@@ -9,8 +9,12 @@ from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict, write_
 from _drive_server import DriveFile, FakeDrive
 
 import rsp_zoo
-from rsp_zoo import cli, publish, registry, release_download, weights
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CachePathError
+from rsp_zoo.hub import _publish as publish
+from rsp_zoo.hub import _registry as registry
+from rsp_zoo.hub import _release_download as release_download
+from rsp_zoo.hub import _sources as weights
 
 
 def _snapshot(folder):

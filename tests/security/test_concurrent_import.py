@@ -10,7 +10,7 @@ import sys
 import torch
 from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 
-from rsp_zoo import weights
+from rsp_zoo.hub import _sources as weights
 
 
 def test_parallel_imports_of_two_files_leave_one_good_copy(tmp_path, monkeypatch):

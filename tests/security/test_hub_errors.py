@@ -11,7 +11,7 @@ import torch
 from _core_helpers import hosted_entry, safetensors_bytes, tiny_entry, tiny_state_dict, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CheckpointError, WeightsUnavailableError
 
 REPO = "rsp-test/tiny"

@@ -14,9 +14,9 @@ from _tiny_model import tiny_vit32
 from PIL import Image
 
 import rsp_zoo
-from rsp_zoo import video
-from rsp_zoo.embed import collect_inputs, embed
-from rsp_zoo.fileio import read_image
+from rsp_zoo.data import _video as video
+from rsp_zoo.data._fileio import read_image
+from rsp_zoo.embed._files import collect_inputs, embed
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,7 @@ def test_a_decompression_bomb_is_refused_naming_the_file(bomb_png, tmp_path):
 
 
 def test_cli_refuses_a_decompression_bomb_in_one_line(bomb_png, tmp_path, capsys):
-    from rsp_zoo.cli import main
+    from rsp_zoo.cli._main import main
 
     out = tmp_path / "emb.npy"
     assert main(["embed", "vit_t16_metaworld", str(bomb_png), "--random-init", "--no-progress", "--out", str(out)]) == 1
@@ -124,7 +124,7 @@ def test_cli_refuses_a_decompression_bomb_in_one_line(bomb_png, tmp_path, capsys
 )
 def test_image_sizes_beyond_the_bound_are_a_usage_error(argv, capsys):
     # Parsed only: the old code went on to resample a 10000x10000 position table (a 77 GB allocation).
-    from rsp_zoo.cli import build_parser
+    from rsp_zoo.cli._main import build_parser
 
     with pytest.raises(SystemExit) as exc:
         build_parser(argv[0]).parse_args([*argv, "160000"])
@@ -350,7 +350,7 @@ def test_a_pipe_is_not_a_file(tmp_path):
 
 
 def test_cli_refuses_a_folder_as_the_output_file(tmp_path, capsys):
-    from rsp_zoo.cli import main
+    from rsp_zoo.cli._main import main
 
     (tmp_path / "image.png").write_bytes(b"")
     (tmp_path / "out.npy").mkdir()

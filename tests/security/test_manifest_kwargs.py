@@ -9,7 +9,8 @@ import torch
 from _core_helpers import tiny_entry, write_manifest
 
 import rsp_zoo
-from rsp_zoo import cli, registry
+from rsp_zoo.cli import _main as cli
+from rsp_zoo.hub import _registry as registry
 
 
 class _Payload:

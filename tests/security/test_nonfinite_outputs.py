@@ -10,8 +10,10 @@ from _core_helpers import tiny_entry, tiny_state_dict, write_manifest
 from safetensors.torch import save_file
 
 import rsp_zoo
-from rsp_zoo import cli, verify, weights
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CheckpointError
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub import _verify as verify
 
 
 def _float64_beyond_float32(seed: int = 3) -> dict[str, torch.Tensor]:

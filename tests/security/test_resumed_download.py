@@ -12,8 +12,9 @@ from _drive_server import DriveFile, FakeDrive
 from test_convert import authors_checkpoint
 
 import rsp_zoo
-from rsp_zoo import release_download, weights
 from rsp_zoo.errors import WeightsUnavailableError
+from rsp_zoo.hub import _release_download as release_download
+from rsp_zoo.hub import _sources as weights
 
 LINK = "https://drive.google.com/file/d/tinyId/view"
 

@@ -24,7 +24,8 @@ from pathlib import Path
 
 import timm, torch
 
-from rsp_zoo import cli, registry
+from rsp_zoo.cli import _main as cli
+from rsp_zoo.hub import _registry as registry
 
 
 class Payload:

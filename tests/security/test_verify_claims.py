@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from _core_helpers import safetensors_bytes, tiny_entry, tiny_state_dict, write_manifest
 
-from rsp_zoo import verify, weights
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub import _verify as verify
 
 
 def test_a_file_copied_into_the_cache_is_not_called_recorded(tmp_path, monkeypatch):

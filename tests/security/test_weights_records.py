@@ -15,7 +15,7 @@ from PIL import Image
 from safetensors.torch import save, save_file
 
 import rsp_zoo
-from rsp_zoo import cli
+from rsp_zoo.cli import _main as cli
 from rsp_zoo.errors import CheckpointError
 
 ARCH = "vit_tiny_patch16_224"

@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-import rsp_zoo.runtime as runtime
+import rsp_zoo.runtime._precision as runtime
 from training.config import DataConfig, ModelConfig, TrainConfig, config_fields, flags_of
 from training.pretrain import get_args_parser, parse_config
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import training.data as data
-from rsp_zoo.video import iter_frames, probe, read_frames
+from rsp_zoo.data._video import iter_frames, probe, read_frames
 from training.data import (
     FramePairDataset,
     ResumableDistributedSampler,

@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from rsp_zoo.convert import encoder_state_dict
-from rsp_zoo.pos_embed import sincos_2d
+from rsp_zoo.hub._convert import encoder_state_dict
+from rsp_zoo.hub._pos_embed import sincos_2d
 from training.config import ModelConfig, model_config
 from training.model import (
     RSP,
@@ -286,7 +286,7 @@ def test_config_rejects_bad_values_with_the_fix():
 
 
 def test_release_layout_and_the_encoder_keys_load_into_the_zoo_architecture():
-    from rsp_zoo.factory import create_encoder
+    from rsp_zoo.hub._factory import create_encoder
 
     torch.manual_seed(0)
     model = RSP(tiny(mae_decoder="separate"))

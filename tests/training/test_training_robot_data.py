@@ -9,8 +9,8 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
-from rsp_zoo.eval.robot.env import TASKS
-from rsp_zoo.video import probe, read_frames
+from rsp_zoo.data._video import probe, read_frames
+from rsp_zoo.envs.metaworld import TASKS
 from training.data import build_index
 from training.recipes import metaworld_video
 

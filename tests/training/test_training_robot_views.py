@@ -11,8 +11,8 @@ import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL 
 
 pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
 
+from rsp_zoo.envs.metaworld import CAMERA, CAMERA_TARGET, RobotEnv, all_tasks, random_camera_offset
 from rsp_zoo.eval.robot import demos, state_probe
-from rsp_zoo.eval.robot.env import CAMERA, CAMERA_TARGET, RobotEnv, all_tasks, random_camera_offset
 from training.recipes import metaworld_video
 from training.recipes.metaworld_randomise import Appearance, aim_views, view_camera, view_pose
 

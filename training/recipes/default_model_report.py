@@ -31,13 +31,13 @@ from pathlib import Path
 
 import torch
 
-from rsp_zoo import factory
+from rsp_zoo.envs.metaworld import CAMERA, TASKS
 from rsp_zoo.eval import synthetic
 from rsp_zoo.eval.datasets import load_davis
 from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures
 from rsp_zoo.eval.robot.davis_export import DEFAULT_FRAMES, export_metaworld_davis
-from rsp_zoo.eval.robot.env import CAMERA, TASKS
 from rsp_zoo.eval.run import SUMMARY_FILE, evaluate
+from rsp_zoo.hub import create_encoder
 from training.checkpoint import load_checkpoint
 from training.config import ModelConfig
 from training.data import FramePairDataset, build_index
@@ -130,7 +130,7 @@ def label_propagation(
             if set(summary["per_sequence"]) == sequences:
                 return summary["global"]
         torch.manual_seed(seed)
-        model = factory.create_encoder(entry)
+        model = create_encoder(entry)
         if state is not None:
             model.load_state_dict(state, strict=True)
         features = ModelFeatures(model.eval())

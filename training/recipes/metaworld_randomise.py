@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from rsp_zoo.eval.robot.env import CAMERA_TARGET, RobotEnv
+from rsp_zoo.envs.metaworld import CAMERA_TARGET, RobotEnv
 
 VIEW_STREAM = 21  # the evaluation's random camera uses 20 in this place (random_camera_offset)
 APPEARANCE_STREAM = 22

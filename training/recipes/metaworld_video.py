@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 # The package sets MUJOCO_GL=egl before mujoco loads; metaworld and mujoco load only when a task is rendered.
-from rsp_zoo.eval.robot.env import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy
+from rsp_zoo.envs.metaworld import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy
 from training.preresize import encode_video
 from training.recipes.metaworld_randomise import Appearance, aim_views, view_camera
 

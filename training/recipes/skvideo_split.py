@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rsp_zoo.video import probe, sample_clips
+from rsp_zoo.data import probe, sample_clips
 from training.preresize import resize_video
 
 

@@ -19,9 +19,9 @@ import numpy as np
 from PIL import Image
 from tqdm.auto import tqdm
 
-from ...fileio import atomic_write
-from ..datasets import write_indexed_png
-from .env import CAMERA, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.envs.metaworld import CAMERA, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
+from rsp_zoo.eval.datasets import write_indexed_png
 
 DEFAULT_FRAMES = 40
 DEFAULT_HEIGHT = 480

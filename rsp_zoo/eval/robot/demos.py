@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ...fileio import atomic_write
-from .env import CAMERA, RobotEnv, scripted_policy
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.envs.metaworld import CAMERA, RobotEnv, scripted_policy
 
 # Demo i of seed s uses layout seed s * 100_000 + i; test layouts 10**6 + ..., validation 2 * 10**6 + ...
 DEMO_SEED_BASE = 0

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .env import ACTION_DIM, PROPRIO_DIM
+from rsp_zoo.envs.metaworld import ACTION_DIM, PROPRIO_DIM
 
 HISTORY = 3
 HIDDEN = (256, 256, 256)

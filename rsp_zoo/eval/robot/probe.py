@@ -29,13 +29,13 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ...fileio import atomic_write
-from . import report
-from .demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos, val_layout_seed
-from .env import CAMERA, TASKS, RobotEnv, check_camera, check_tasks
-from .policy import BCPolicy, fuse_history, fuse_window, policy_input
-from .protocol import PROTOCOLS, SMOKE_TASKS, Protocol
-from .sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.envs.metaworld import CAMERA, TASKS, RobotEnv, check_camera, check_tasks
+from rsp_zoo.eval.robot import report
+from rsp_zoo.eval.robot.demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos, val_layout_seed
+from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
+from rsp_zoo.eval.robot.protocol import PROTOCOLS, SMOKE_TASKS, Protocol
+from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
     CONTROLS,
     ENCODERS,
     EncoderRunner,

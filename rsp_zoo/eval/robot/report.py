@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ...fileio import atomic_write
-from ..results import write_csv
-from . import stats
-from .protocol import DEVIATIONS, SELECTION_RULES, Protocol
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.eval.results import write_csv
+from rsp_zoo.eval.robot import stats
+from rsp_zoo.eval.robot.protocol import DEVIATIONS, SELECTION_RULES, Protocol
 
 HEADLINE = ("pretrained", "random-init")
 # (a, b): "a - b" is reported when both ran. The A/A pairs measure the noise; the last flags tasks without vision.

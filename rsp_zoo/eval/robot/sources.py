@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...calibrate import weights_sha256
-from ...engine import Encoder
-from ...gym import FrameEmbedder
+from rsp_zoo.envs.gym import FrameEmbedder
+from rsp_zoo.runtime._calibrate import weights_sha256
+from rsp_zoo.runtime._engine import Encoder
 
 ENCODERS = ("pretrained", "random-init")
 CONTROLS = ("proprio-only", "oracle-state")

@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ...fileio import atomic_write
-from .env import CAMERA, PROPRIO_DIM, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
-from .report import cpu_name, pair_name, render_rows
-from .sources import EncoderRunner, OracleState, load_encoders, resize_size
-from .stats import BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.envs.metaworld import CAMERA, PROPRIO_DIM, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
+from rsp_zoo.eval.robot.report import cpu_name, pair_name, render_rows
+from rsp_zoo.eval.robot.sources import EncoderRunner, OracleState, load_encoders, resize_size
+from rsp_zoo.eval.robot.stats import BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED
 
 LAYOUT_SEED_BASE = 3_000_000  # away from the demos', the validation and the test layouts
 RIDGE_STRENGTHS = (0.1, 1.0, 10.0, 100.0, 1000.0)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from ...cli_common import positive_int
-from .env import CAMERA, TASKS
-from .protocol import PROTOCOLS
+from rsp_zoo.cli._common import positive_int
+from rsp_zoo.envs.metaworld import CAMERA, TASKS
+from rsp_zoo.eval.robot.protocol import PROTOCOLS
 
 # What --json prints (those a summary has): the state read-out has no power, cost or vision mark.
 JSON_FIELDS = ("paired", "encoders", "per_task", "protocol", "power", "cost", "tasks_without_vision_signal")
@@ -97,8 +97,8 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
 
 
 def cmd_metaworld(args: argparse.Namespace) -> int:
-    from .probe import run_metaworld
-    from .report import format_table
+    from rsp_zoo.eval.robot.probe import run_metaworld
+    from rsp_zoo.eval.robot.report import format_table
 
     summary = run_metaworld(
         args.model,
@@ -134,7 +134,7 @@ def _print_result(args: argparse.Namespace, summary: dict, table: str, note: str
 
 def add_metaworld_state_parser(benchmarks: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``metaworld-state``: the ridge read-out of positions from the frozen [CLS]."""
-    from .state_probe import DEFAULT_EPISODES, DEFAULT_STEPS
+    from rsp_zoo.eval.robot.state_probe import DEFAULT_EPISODES, DEFAULT_STEPS
 
     p = benchmarks.add_parser(
         "metaworld-state",
@@ -154,7 +154,7 @@ def add_metaworld_state_parser(benchmarks: argparse._SubParsersAction) -> argpar
 
 
 def cmd_metaworld_state(args: argparse.Namespace) -> int:
-    from .state_probe import format_state_table, run_state_probe
+    from rsp_zoo.eval.robot.state_probe import format_state_table, run_state_probe
 
     summary = run_state_probe(
         args.model,
@@ -171,7 +171,7 @@ def cmd_metaworld_state(args: argparse.Namespace) -> int:
 
 def add_metaworld_davis_parser(data: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``metaworld-davis`` on ``rsp-zoo data``'s subparsers."""
-    from .davis_export import DEFAULT_FRAMES, DEFAULT_HEIGHT
+    from rsp_zoo.eval.robot.davis_export import DEFAULT_FRAMES, DEFAULT_HEIGHT
 
     p = data.add_parser(
         "metaworld-davis",
@@ -193,7 +193,7 @@ def add_metaworld_davis_parser(data: argparse._SubParsersAction) -> argparse.Arg
 
 
 def cmd_metaworld_davis(args: argparse.Namespace) -> int:
-    from .davis_export import export_metaworld_davis
+    from rsp_zoo.eval.robot.davis_export import export_metaworld_davis
 
     root = export_metaworld_davis(
         args.out,

@@ -18,9 +18,9 @@ from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .errors import ChecksumError
-from .fileio import atomic_write, locked, sha256_file
-from .registry import cache_dir, check_name, inside_cache
+from rsp_zoo.data._fileio import atomic_write, locked, sha256_file
+from rsp_zoo.errors import ChecksumError
+from rsp_zoo.hub._registry import cache_dir, check_name, inside_cache
 
 if TYPE_CHECKING:  # torch and safetensors are imported where weights are read or written
     import torch
@@ -102,7 +102,7 @@ def write_incoming(
     folder: Path, weights: Mapping[str, torch.Tensor] | Path, metadata: Mapping[str, str] | None, *, source: str
 ) -> Path:
     """Write the weights under a private temporary name in ``folder``, checked (readable, finite)."""
-    from . import convert
+    from rsp_zoo.hub import _convert as convert
 
     tmp = folder / f".incoming-{os.getpid()}-{time.monotonic_ns()}.partial"
     if isinstance(weights, Mapping):

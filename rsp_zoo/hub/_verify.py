@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import weights
-from .cache import import_record
-from .errors import RspZooError
-from .registry import model_info
+from rsp_zoo.errors import RspZooError
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub._cache import import_record
+from rsp_zoo.hub._registry import model_info
 
 GOLDEN_IMAGE_ID = "rsp_zoo.verify.golden_image/v1 240x320"
 GOLDEN_HEAD = 8  # how many leading [CLS] values the record keeps
@@ -37,7 +37,7 @@ def golden_image() -> np.ndarray:
 
 def golden_stats(model: torch.nn.Module) -> dict[str, Any]:
     """The manifest's ``golden`` record for a model: [CLS] statistics of :func:`golden_image`."""
-    from .preprocessing import preprocess
+    from rsp_zoo.data._preprocessing import preprocess
 
     batch = preprocess(model)(golden_image())
     param = next(model.parameters())
@@ -129,7 +129,7 @@ def verify(name: str) -> VerifyReport:
 
     Nothing is downloaded. Unknown names raise ValueError; every other problem is a failed check.
     """
-    from .factory import load
+    from rsp_zoo.hub._factory import load
 
     entry = model_info(name)
     report = VerifyReport(name=entry["name"], ok=False)

@@ -30,8 +30,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .architectures import ARCHITECTURE_RE, is_number, is_positive_int, model_kwargs_problem
-from .errors import CachePathError
+from rsp_zoo.errors import CachePathError
+from rsp_zoo.hub._architectures import ARCHITECTURE_RE, is_number, is_positive_int, model_kwargs_problem
 
 MANIFEST_ENV = "RSP_ZOO_MANIFEST"  # a path to another manifest, for tests and private zoos
 HOME_ENV = "RSP_ZOO_HOME"
@@ -358,7 +358,7 @@ def add_user_model(entry: dict[str, Any]) -> Path:
     Raises:
         ManifestError: the entry is invalid, or its name or an alias is a package model's.
     """
-    from .fileio import atomic_write
+    from rsp_zoo.data._fileio import atomic_write
 
     entry = copy.deepcopy(entry)
     name = check_name(entry.pop("name", None), "a user model's name")

@@ -16,8 +16,8 @@ import warnings
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-from .cli_common import format_table
-from .cli_encoder import add_embed_parser, add_export_parser
+from rsp_zoo.cli._common import format_table
+from rsp_zoo.cli._encoder import add_embed_parser, add_export_parser
 
 PROG = "rsp-zoo"
 # Exceptions that describe a problem the user can fix; anything else is a bug and keeps its traceback.
@@ -32,7 +32,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from .errors import RspZooError
+    from rsp_zoo.errors import RspZooError
 
     return (RspZooError, *_USER_ERRORS)
 
@@ -66,7 +66,7 @@ def _vit_param_count(architecture: str, model_kwargs: dict[str, Any]) -> int | N
     """
     import re
 
-    from .architectures import VIT_SIZES
+    from rsp_zoo.hub._architectures import VIT_SIZES
 
     match = re.fullmatch(rf"vit_({'|'.join(VIT_SIZES)})_patch(\d+)_(\d+)", architecture)
     if match is None or not set(model_kwargs) <= _VIT_COUNTED_KWARGS:
@@ -90,7 +90,7 @@ def _param_count(entry: dict[str, Any]) -> int | None:
     None when they cannot be counted. timm sees checked architecture kwargs only: anything else (a
     ``checkpoint_path``, say) would make it read a file.
     """
-    from .architectures import ARCHITECTURE_RE, model_kwargs_problem
+    from rsp_zoo.hub._architectures import ARCHITECTURE_RE, model_kwargs_problem
 
     architecture, kwargs = entry["architecture"], entry["model_kwargs"]
     if not ARCHITECTURE_RE.fullmatch(architecture) or model_kwargs_problem(kwargs) is not None:
@@ -111,8 +111,8 @@ def _param_count(entry: dict[str, Any]) -> int | None:
 
 def _cache_state(name: str) -> tuple[str | None, str]:
     """(local path or None, state) without touching the network; a corrupt copy reads as 'corrupt'."""
-    from . import weights
-    from .errors import ChecksumError, RspZooError
+    from rsp_zoo.errors import ChecksumError, RspZooError
+    from rsp_zoo.hub import _sources as weights
 
     try:
         path = weights.cached_path(name)
@@ -124,7 +124,7 @@ def _cache_state(name: str) -> tuple[str | None, str]:
 
 
 def _model_row(name: str) -> dict[str, Any]:
-    from .registry import is_user_model, model_info
+    from rsp_zoo.hub._registry import is_user_model, model_info
 
     entry = model_info(name)
     path, state = _cache_state(name)
@@ -142,7 +142,7 @@ def _model_row(name: str) -> dict[str, Any]:
 
 def cmd_list(args: argparse.Namespace) -> int:
     """Print every registry model: name, architecture, parameters, cache state, source."""
-    from .registry import list_models
+    from rsp_zoo.hub._registry import list_models
 
     rows = [_model_row(name) for name in list_models()]
     if args.json:
@@ -159,9 +159,9 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print a model's manifest entry, its cache path, state and sha256, and its release (pinned, imported)."""
-    from .cache import release_status
-    from .registry import model_info
-    from .weights import sha256_file
+    from rsp_zoo.hub._cache import release_status
+    from rsp_zoo.hub._registry import model_info
+    from rsp_zoo.hub._sources import sha256_file
 
     entry = model_info(args.name)
     path, state = _cache_state(entry["name"])
@@ -182,7 +182,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_download(args: argparse.Namespace) -> int:
     """Fetch and verify a model's weights: the Hub copy, or the authors' release file, imported safely."""
-    from . import weights
+    from rsp_zoo.hub import _sources as weights
 
     # stdout is the path alone (scripts read it); the release importer's notes go to stderr.
     print(weights.download(args.name, progress=not args.no_progress))
@@ -191,7 +191,7 @@ def cmd_download(args: argparse.Namespace) -> int:
 
 def cmd_publish(args: argparse.Namespace) -> int:
     """Write a model as a timm Hub folder (config.json, model.safetensors, README.md); --push uploads it."""
-    from .publish import publish, push
+    from rsp_zoo.hub._publish import publish, push
 
     if args.push and not args.repo_id:
         raise ValueError("--push needs --repo-id ORG/REPO (the Hub repo to upload to)")
@@ -206,7 +206,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Convert the authors' release checkpoint (or an encoder .safetensors) into the zoo cache."""
-    from .weights import import_release
+    from rsp_zoo.hub._sources import import_release
 
     print(import_release(args.name, args.file))
     return 0
@@ -214,7 +214,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_verify(args: argparse.Namespace) -> int:
     """Check a model's weights hash and golden embedding; exit 1 when a check fails."""
-    from .verify import verify
+    from rsp_zoo.hub._verify import verify
 
     report = verify(args.name)
     if args.json:
@@ -232,7 +232,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def _repo_id(text: str) -> str:
     """argparse type of ``--repo-id``: ``ORG/REPO``, each part as the Hub allows it."""
-    from .hf_hub import is_repo_id
+    from rsp_zoo.hub._hf import is_repo_id
 
     if not is_repo_id(text):
         raise argparse.ArgumentTypeError(
@@ -248,7 +248,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         command: build only this one of the torch-importing subcommands (``_HEAVY_COMMANDS``) in
             full and list the others by name and help; None builds every subcommand.
     """
-    from .version import __version__
+    from rsp_zoo import __version__
 
     parser = _Parser(prog=PROG, description="Pre-trained RSP encoders: list, fetch, verify, embed, export, evaluate.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -296,13 +296,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _add_eval_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from .eval.cli import add_eval_parser
+    from rsp_zoo.cli._eval import add_eval_parser
 
     add_eval_parser(sub)  # words its own help
 
 
 def _add_data_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from .eval.robot.cli import add_metaworld_davis_parser
+    from rsp_zoo.cli._robot import add_metaworld_davis_parser
 
     p = sub.add_parser("data", help=help_text, description="Generate evaluation datasets.")
     add_metaworld_davis_parser(p.add_subparsers(dest="data_command", metavar="DATASET", required=True))

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from .errors import ImageTooLargeError
+from rsp_zoo.errors import ImageTooLargeError
 
 if TYPE_CHECKING:  # NumPy and PIL are imported by the image functions: the writer serves torch-free commands
     import numpy as np
@@ -171,7 +171,7 @@ def locked(lock_file: str | os.PathLike[str]) -> Iterator[None]:
     """Hold an inter-process lock on ``lock_file`` (created if missing, left in place) for the block."""
     from filelock import FileLock
 
-    from .errors import CachePathError
+    from rsp_zoo.errors import CachePathError
 
     Path(lock_file).parent.mkdir(parents=True, exist_ok=True)
     if os.path.islink(lock_file):  # the lock is opened with O_TRUNC: through a link it would empty another file

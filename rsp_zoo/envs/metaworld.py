@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ._deps import require
+from rsp_zoo.envs._deps import require
 
 # CortexBench's five MetaWorld tasks (paper Sec. 5: robot learning).
 TASKS: tuple[str, ...] = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")

@@ -36,7 +36,7 @@ except ModuleNotFoundError as err:  # a ModuleNotFoundError, so tools that skip 
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import DEFAULT_MODEL  # ships inside the package: wrapping an environment works offline
+from rsp_zoo import DEFAULT_MODEL  # ships inside the package: wrapping an environment works offline
 
 OUTPUTS = ("cls", "patch", "both")
 
@@ -71,7 +71,7 @@ def image_space(space: spaces.Space, key: str | None, who: str = "EmbedObservati
 
 
 def _engine_pair(engine: Engine) -> tuple[str, str]:
-    from .engine import PRECISIONS
+    from rsp_zoo.runtime._engine import PRECISIONS
 
     if isinstance(engine, tuple) and len(engine) == 2:
         return engine
@@ -106,8 +106,7 @@ class FrameEmbedder:
         device: str | torch.device | None = None,
     ) -> None:
         import rsp_zoo
-
-        from .engine import Encoder, check_engine
+        from rsp_zoo.runtime._engine import Encoder, check_engine
 
         if output not in OUTPUTS:
             raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")

@@ -27,7 +27,7 @@ import torch
 from PIL import Image
 from torchvision import transforms
 
-from .fileio import SIXTEEN_BIT_MODES, pil_to_rgb
+from rsp_zoo.data._fileio import SIXTEEN_BIT_MODES, pil_to_rgb
 
 _FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 _UINT8_RANGE = (0.0, 255.0)

@@ -31,8 +31,8 @@ from timm.layers import Format
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
-from .errors import RspZooError
-from .preprocessing import denormalize_to_uint8, normalize
+from rsp_zoo.data._preprocessing import denormalize_to_uint8, normalize
+from rsp_zoo.errors import RspZooError
 
 OUTPUT_NAMES = ("cls", "patch_tokens")
 DEFAULT_OPSET = 18
@@ -205,7 +205,7 @@ def default_real_frames(count: int = max(VERIFY_BATCH_SIZES)) -> tuple[np.ndarra
 
     Returns (uint8 (count, H, W, 3) frames or None, a description of where they came from).
     """
-    from .video import probe, read_frames, sample_clips
+    from rsp_zoo.data._video import probe, read_frames, sample_clips
 
     clips = sample_clips()
     if not clips:

@@ -27,8 +27,8 @@ from typing import Any
 import timm
 import torch
 
-from .architectures import VIT_SIZES, model_kwargs_problem
-from .errors import CheckpointError
+from rsp_zoo.errors import CheckpointError
+from rsp_zoo.hub._architectures import VIT_SIZES, model_kwargs_problem
 
 # Pre-training-only parts of the RSP model (paper Sec. 3): the decoder, its [MASK] token, posterior
 # and prior (``mae_decoder_``: the separate MAE decoder of that ablation, in training/pretrain.py checkpoints).

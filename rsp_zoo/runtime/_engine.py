@@ -31,8 +31,8 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import runtime
-from .errors import RspZooError
+from rsp_zoo.errors import RspZooError
+from rsp_zoo.runtime import _precision as runtime
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 PRECISIONS = ("auto", "fp32", "bf16", "int8")
@@ -130,7 +130,7 @@ class Encoder:
         return f"{self.backend} {self.precision}"
 
     def __call__(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        from .features import extract_features
+        from rsp_zoo.data._features import extract_features
 
         grid = (images.shape[-2] // self.patch_size, images.shape[-1] // self.patch_size)
         if self.backend == "torch":
@@ -145,7 +145,7 @@ class Encoder:
         """The verified graph for ``size`` as a function of the images: exported (and quantised) on first use."""
         if size in self._sessions:
             return self._sessions[size]  # type: ignore[return-value]
-        from .onnx_export import export_onnx
+        from rsp_zoo.runtime._onnx_export import export_onnx
 
         name = f"encoder_{size[0]}x{size[1]}"
         report = export_onnx(self._model, self._folder / f"{name}.onnx", img_size=size, batch_sizes=(2,))
@@ -154,7 +154,7 @@ class Encoder:
         path = report.path
         self.checks.append(f"{size[0]}x{size[1]} fp32 graph: max abs diff {report.max_abs_diff:.1e} (limit 1e-4)")
         if self.precision == "int8":
-            from .onnx_quantize import quantize_int8
+            from rsp_zoo.runtime._onnx_quantize import quantize_int8
 
             target = self._folder / f"{name}.int8.onnx"
             quant = quantize_int8(self._model, path, target, img_size=size, method=self.int8_method)
@@ -176,7 +176,7 @@ class Encoder:
         """The fp32 graph compiled by OpenVINO, held to fp32 (no bf16 / int8 rewrites) and checked against PyTorch."""
         import openvino as ov
 
-        from .onnx_export import ExportableEncoder, fixed_size_copy
+        from rsp_zoo.runtime._onnx_export import ExportableEncoder, fixed_size_copy
 
         config = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": torch.get_num_threads()}
         compiled = ov.Core().compile_model(str(path), "CPU", config)

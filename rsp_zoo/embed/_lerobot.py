@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 from timm.models.vision_transformer import VisionTransformer
 
-from .embed import Embeddings, _header, embed_frames
-from .fileio import atomic_write, sha256_file
-from .lerobot import INDEX_COLUMNS, read_dataset
+from rsp_zoo.data._fileio import atomic_write, sha256_file
+from rsp_zoo.data._lerobot import INDEX_COLUMNS, read_dataset
+from rsp_zoo.embed._files import Embeddings, _header, embed_frames
 
 SUFFIXES = (".safetensors", ".parquet")
 

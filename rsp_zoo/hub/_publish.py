@@ -17,12 +17,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .factory import load
-from .fileio import atomic_write
-from .hf_hub import is_repo_id
-from .registry import model_info
-from .version import __version__
-from .weights import resolve_weights, sha256_file
+from rsp_zoo import __version__
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.hub._factory import load
+from rsp_zoo.hub._hf import is_repo_id
+from rsp_zoo.hub._registry import model_info
+from rsp_zoo.hub._sources import resolve_weights, sha256_file
 
 FILES = ("config.json", "model.safetensors", "README.md")
 _PAPER_URL = "https://sites.google.com/view/2024rsp"

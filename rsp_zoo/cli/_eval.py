@@ -1,7 +1,7 @@
 """``rsp-zoo eval BENCHMARK``: the label-propagation benchmarks (and the robot probe) from the command line.
 
 ``rsp_zoo.cli`` calls :func:`add_eval_parser`. Each label-propagation subcommand is built from its
-:class:`~rsp_zoo.eval.benchmarks.Benchmark` description (its preset, frame size and options), so a
+:class:`~rsp_zoo.eval.suites.Benchmark` description (its preset, frame size and options), so a
 benchmark added to ``BENCHMARKS`` gets its subcommand; :func:`cmd_eval` calls
 :func:`~rsp_zoo.eval.run.evaluate` (``--model``) or :func:`~rsp_zoo.eval.run.score_results`
 (``--results``) and prints the scores (a table, or ``--json``).
@@ -13,9 +13,9 @@ import argparse
 import json
 from typing import Any
 
-from ..cli_common import add_weights_options, device_name, format_table, image_side, positive_int
-from .benchmarks import BENCHMARKS, Benchmark
-from .robot.cli import add_metaworld_parser
+from rsp_zoo.cli._common import add_weights_options, device_name, format_table, image_side, positive_int
+from rsp_zoo.cli._robot import add_metaworld_parser
+from rsp_zoo.eval.suites import BENCHMARKS, Benchmark
 
 _MODEL_HELP = "a zoo model (`rsp-zoo list`), weights file, hf-hub:ORG/REPO, or any timm ViT name"
 _MODES_HELP = {
@@ -90,7 +90,9 @@ def _add_benchmark_parser(subparsers: argparse._SubParsersAction, bench: Benchma
     _add_frame_size(p, bench)
     for option in bench.options:
         p.add_argument(
-            "--" + option.name.replace("_", "-"), type=option.type, default=option.default,
+            "--" + option.name.replace("_", "-"),
+            type=positive_int if option.positive else option.type,
+            default=option.default,
             help=f"{option.help} (default {_shown(option.default)})",
         )  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="recompute videos whose predictions are already in --out")
@@ -137,9 +139,9 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, Any]) -> dict[str, Any]:
     """Load ``--model``, propagate over the benchmark, write ``--out``; returns the summary."""
-    from .labelprop import get_preset
-    from .pipeline import FrameSize, ModelFeatures, load_encoder
-    from .run import evaluate
+    from rsp_zoo.eval.labelprop import get_preset
+    from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures, load_encoder
+    from rsp_zoo.eval.run import evaluate
 
     if not args.out:
         raise ValueError("--out DIR is required with --model: it receives the predictions and the summary")
@@ -165,7 +167,7 @@ def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, An
 
 def _score_folder(args: argparse.Namespace, bench: Benchmark, options: dict[str, Any]) -> dict[str, Any]:
     """Score ``--results``, write its tables (into ``--out``, else the results folder); returns the summary."""
-    from .run import score_results
+    from rsp_zoo.eval.run import score_results
 
     scores = score_results(
         bench, args.data, args.results, sequences=args.sequences, progress=not args.no_progress, **options

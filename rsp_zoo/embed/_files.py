@@ -27,10 +27,10 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import calibrate
-from .engine import AUTO, check_engine
-from .fileio import IMAGE_SUFFIXES, atomic_write, read_image
-from .video import VIDEO_SUFFIXES
+from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_write, read_image
+from rsp_zoo.data._video import VIDEO_SUFFIXES
+from rsp_zoo.runtime import _calibrate as calibrate
+from rsp_zoo.runtime._engine import AUTO, check_engine
 
 OUTPUTS = ("cls", "patch", "grid")
 ONNX_MIN_IMAGES = 64  # below this, the seconds of calibration (exports, checks, timing) cost more than they save
@@ -115,7 +115,7 @@ def _known_suffixes() -> str:
 
 def count_frames(inputs: Sequence[InputFile], *, frame_step: int = 1, max_frames: int | None = None) -> int:
     """How many rows :func:`iter_input_frames` will yield (from the video headers; for the progress bar)."""
-    from .video import probe
+    from rsp_zoo.data._video import probe
 
     total = 0
     for item in inputs:
@@ -138,7 +138,7 @@ def iter_input_frames(
         max_frames: at most this many frames per video.
         allow_partial: keep the frames of a truncated video, with a warning (default: an error).
     """
-    from . import video
+    from rsp_zoo.data import _video as video
 
     for item in inputs:
         if item.kind == "image":
@@ -262,7 +262,7 @@ def embed_frames(
     """
     from tqdm.auto import tqdm
 
-    from .preprocessing import preprocess as make_preprocess
+    from rsp_zoo.data._preprocessing import preprocess as make_preprocess
 
     _check_batching(output, batch_size)
     requested = (backend, precision)

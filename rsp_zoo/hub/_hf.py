@@ -16,9 +16,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .cache import SHA256_RE, check_file
-from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
-from .registry import list_models, model_info, resolve_name
+from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from rsp_zoo.hub._cache import SHA256_RE, check_file
+from rsp_zoo.hub._registry import list_models, model_info, resolve_name
 
 HF_PREFIX = "hf-hub:"
 OFFLINE_ENV = "RSP_ZOO_OFFLINE"
@@ -108,7 +108,7 @@ def hf_download(repo_id: str, filename: str, revision: str, *, progress: bool) -
     """``hf_hub_download`` with the call-time environment, after a quick classified probe."""
     from huggingface_hub import hf_hub_download
 
-    from .version import __version__
+    from rsp_zoo import __version__
 
     _probe(repo_id, filename, revision)
     try:

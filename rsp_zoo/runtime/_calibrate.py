@@ -30,9 +30,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from . import runtime
-from .engine import AUTO, Encoder, backend_installed, fastest_engine
-from .fileio import atomic_write, locked
+from rsp_zoo.data._fileio import atomic_write, locked
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._engine import AUTO, Encoder, backend_installed, fastest_engine
 
 MIN_CLS_COSINE = 0.9999
 # Another engine must beat eager fp32 by this much: two timed calls on a shared CPU vary by a few percent.
@@ -156,7 +156,7 @@ class Choice:
 
 def cache_path() -> Path:
     """``cache_dir()/calibration.json`` (``$RSP_ZOO_HOME`` moves it with the rest of the cache)."""
-    from .registry import cache_dir
+    from rsp_zoo.hub._registry import cache_dir
 
     return cache_dir() / CACHE_FILE
 

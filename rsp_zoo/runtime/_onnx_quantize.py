@@ -23,9 +23,14 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import runtime
-from .onnx_export import ExportableEncoder, default_real_frames, fixed_size_copy, frames_to_input
-from .preprocessing import denormalize_to_uint8
+from rsp_zoo.data._preprocessing import denormalize_to_uint8
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._onnx_export import (
+    ExportableEncoder,
+    default_real_frames,
+    fixed_size_copy,
+    frames_to_input,
+)
 
 # Lowest cosine to eager fp32 the int8 graph may reach on real frames. Dynamic int8 ViTs reach
 # 0.997-0.9995 ([CLS]) on the sample clips; a graph under these has lost more than rounding.

@@ -19,7 +19,9 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .cache import (
+from rsp_zoo.data._fileio import atomic_write, locked, sha256_file
+from rsp_zoo.errors import CheckpointError, ChecksumError, WeightsUnavailableError
+from rsp_zoo.hub._cache import (
     SHA256_RE,
     check_file,
     check_release_file,
@@ -29,11 +31,9 @@ from .cache import (
     write_incoming,
     zoo_folder,
 )
-from .errors import CheckpointError, ChecksumError, WeightsUnavailableError
-from .fileio import atomic_write, locked, sha256_file
-from .hf_hub import OFFLINE_ENV, downloads_off, hf_cache_dir, hf_cached, hf_download
-from .registry import HOME_ENV, cache_dir, inside_cache, model_info
-from .release_download import TransferError, download_url, fetch_file
+from rsp_zoo.hub._hf import OFFLINE_ENV, downloads_off, hf_cache_dir, hf_cached, hf_download
+from rsp_zoo.hub._registry import HOME_ENV, cache_dir, inside_cache, model_info
+from rsp_zoo.hub._release_download import TransferError, download_url, fetch_file
 
 if TYPE_CHECKING:  # torch, timm and safetensors are imported where weights are read or written
     import torch
@@ -378,7 +378,7 @@ def import_release(name: str, file: str | Path) -> Path:
         CheckpointError: unsafe or malformed file, non-finite weights, or one that does not fit.
         ChecksumError: the manifest records other weights for this model.
     """
-    from . import convert
+    from rsp_zoo.hub import _convert as convert
 
     entry = model_info(name)
     file = convert.require_file(file, "release checkpoint")

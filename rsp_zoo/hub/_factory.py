@@ -22,10 +22,12 @@ import timm
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from . import convert, hf_hub, weights
-from .errors import CheckpointError
-from .pos_embed import sincos_2d
-from .registry import DEFAULT_PREPROCESSING, ManifestError, model_info, validate_preprocessing
+from rsp_zoo.errors import CheckpointError
+from rsp_zoo.hub import _convert as convert
+from rsp_zoo.hub import _hf as hf_hub
+from rsp_zoo.hub import _sources as weights
+from rsp_zoo.hub._pos_embed import sincos_2d
+from rsp_zoo.hub._registry import DEFAULT_PREPROCESSING, ManifestError, model_info, validate_preprocessing
 
 _CHECKPOINT_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt")
 

@@ -15,9 +15,9 @@ if TYPE_CHECKING:
     import numpy as np
     from timm.models.vision_transformer import VisionTransformer
 
-    from .onnx_export import ExportReport
+    from rsp_zoo.runtime._onnx_export import ExportReport
 
-from .cli_common import MAX_IMAGE_SIDE, add_weights_options, device_name, image_side, positive_int
+from rsp_zoo.cli._common import MAX_IMAGE_SIDE, add_weights_options, device_name, image_side, positive_int
 
 
 def _load_model(args: argparse.Namespace) -> VisionTransformer:
@@ -50,7 +50,7 @@ def _out_file(name: str, suffixes: Sequence[str]) -> Path:
 
 def cmd_embed(args: argparse.Namespace) -> int:
     """Embed images / folders / videos and write .npy or .safetensors (or a LeRobot camera, see --lerobot)."""
-    from .embed import collect_inputs, embed, save_embeddings
+    from rsp_zoo.embed._files import collect_inputs, embed, save_embeddings
 
     if args.lerobot:
         return _embed_lerobot(args)
@@ -94,9 +94,8 @@ def _engine_options(args: argparse.Namespace) -> dict[str, Any]:
 def _embed_lerobot(args: argparse.Namespace) -> int:
     """``embed --lerobot ROOT``: every frame of one camera, with the dataset's index columns."""
     import rsp_zoo
-
-    from .embed_lerobot import SUFFIXES, embed_lerobot, save_lerobot_embeddings
-    from .lerobot import read_dataset
+    from rsp_zoo.data._lerobot import read_dataset
+    from rsp_zoo.embed._lerobot import SUFFIXES, embed_lerobot, save_lerobot_embeddings
 
     if args.inputs:
         raise ValueError(f"--lerobot embeds the dataset's frames: drop the INPUT files {args.inputs}")
@@ -125,7 +124,7 @@ def _format_shape(shape: Sequence[int | str]) -> str:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export to ONNX and verify it in ONNX Runtime; exit 1 when the parity check fails."""
-    from .onnx_export import export_onnx
+    from rsp_zoo.runtime._onnx_export import export_onnx
 
     if args.int8 and (args.fp16 or args.dynamic_size):
         raise ValueError("--int8 quantises a fixed-size fp32 graph: drop --fp16 and --dynamic-size")
@@ -168,7 +167,7 @@ def _quantize(
     args: argparse.Namespace, model: VisionTransformer, report: ExportReport, real: np.ndarray | None, target: Path
 ) -> int:
     """``export --int8``: quantise the verified fp32 graph to ``target`` and check it against fp32."""
-    from .onnx_quantize import quantize_int8
+    from rsp_zoo.runtime._onnx_quantize import quantize_int8
 
     size = tuple(model.patch_embed.img_size)
     quant = quantize_int8(
@@ -192,7 +191,7 @@ def _real_frames(path: str, model: VisionTransformer) -> np.ndarray:
     import numpy as np
     from PIL import Image
 
-    from .embed import collect_inputs, iter_input_frames
+    from rsp_zoo.embed._files import collect_inputs, iter_input_frames
 
     height, width = model.patch_embed.img_size
     frames = []
@@ -223,8 +222,8 @@ def _add_model_options(parser: argparse.ArgumentParser, *, name_optional: bool =
 
 
 def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from .embed import ONNX_MIN_IMAGES, OUTPUTS
-    from .engine import BACKENDS, PRECISIONS
+    from rsp_zoo.embed._files import ONNX_MIN_IMAGES, OUTPUTS
+    from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS
 
     p = sub.add_parser(
         "embed",
@@ -281,7 +280,7 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
 
 
 def add_export_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from .onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
+    from rsp_zoo.runtime._onnx_export import DEFAULT_OPSET, MIN_DYNAMIC_SIZE_OPSET
 
     p = sub.add_parser(
         "export",

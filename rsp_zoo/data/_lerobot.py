@@ -109,7 +109,7 @@ class LeRobotRoot:
         Raises:
             ValueError: a frame whose episode the metadata lacks, or a frame past its episode's length.
         """
-        from .video import read_frames
+        from rsp_zoo.data._video import read_frames
 
         clips = {clip.episode_index: clip for clip in self.clips[self.check_cameras([camera])[0]]}
         table = self.frame_table() if table is None else table

@@ -25,8 +25,8 @@ from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
 
-from .errors import CachePathError, RspZooError
-from .fileio import atomic_write
+from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.errors import CachePathError, RspZooError
 
 DRIVE_ENDPOINT_ENV = "RSP_ZOO_DRIVE_ENDPOINT"  # where Drive links are fetched from (a loopback server in tests)
 DRIVE_ENDPOINT = "https://drive.google.com"
@@ -139,7 +139,7 @@ def _open(
     opener: urllib.request.OpenerDirector, url: str, offset: int, validator: str | None
 ) -> http.client.HTTPResponse | None:
     """The response to a GET (from ``offset`` when resuming); None when the server cannot resume there."""
-    from .version import __version__
+    from rsp_zoo import __version__
 
     headers = {"User-Agent": f"rsp-zoo/{__version__}"}
     if offset:

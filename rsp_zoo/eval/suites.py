@@ -14,12 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..cli_common import positive_int
-from . import labelprop, pose, segmentation
-from .datasets import VideoSequence, load_davis, load_jhmdb, load_vip
-from .labelprop import PropagationConfig
-from .pipeline import FrameSize, Propagator
-from .results import Scores
+from rsp_zoo.eval import labelprop, pose, segmentation
+from rsp_zoo.eval.datasets import VideoSequence, load_davis, load_jhmdb, load_vip
+from rsp_zoo.eval.labelprop import PropagationConfig
+from rsp_zoo.eval.pipeline import FrameSize, Propagator
+from rsp_zoo.eval.results import Scores
 
 Options = Mapping[str, Any]
 
@@ -44,6 +43,7 @@ class Option:
         default: its value when not given.
         help: one line for ``--help``.
         type: parses the command-line text.
+        positive: an integer that must be at least 1 (the command line refuses others).
         for_loader: passed to the benchmark's ``load`` (``split``, ``resolution``).
         changes_predictions: recorded in ``settings.json``, so a resumed run cannot mix two values.
     """
@@ -52,6 +52,7 @@ class Option:
     default: Any
     help: str
     type: Callable[[str], Any] = str
+    positive: bool = False
     for_loader: bool = False
     changes_predictions: bool = False
 
@@ -147,7 +148,7 @@ BENCHMARKS: dict[str, Benchmark] = {
             "(560 short side) is this package's choice: the paper does not state VIP's.",
             options=(
                 Option("split", "val", "lists/<split>_videos.txt", for_loader=True),
-                Option("num_classes", segmentation.VIP_NUM_CLASSES, "classes incl. background", positive_int),
+                Option("num_classes", segmentation.VIP_NUM_CLASSES, "classes incl. background", int, positive=True),
             ),
             load=load_vip,
             frame_size=FrameSize(560, "full"),
@@ -159,9 +160,11 @@ BENCHMARKS: dict[str, Benchmark] = {
             help="JHMDB pose propagation (PCK)",
             description="JHMDB pose tracking (PCK@0.1, @0.2; the CRW / UVC protocol).",
             options=(
-                Option("split", 1, "official split whose test videos to use", positive_int, for_loader=True),
+                Option("split", 1, "official split whose test videos to use", int, positive=True, for_loader=True),
                 Option("sigma", 0.5, "joint Gaussian std in patch units", float, changes_predictions=True),
-                Option("decode_topk", 3, "pixels averaged to decode a joint", positive_int, changes_predictions=True),
+                Option(
+                    "decode_topk", 3, "pixels averaged to decode a joint", int, positive=True, changes_predictions=True
+                ),
                 Option("thresholds", (0.1, 0.2), "PCK alphas, comma-separated", float_list),
             ),
             load=load_jhmdb,

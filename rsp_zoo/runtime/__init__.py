@@ -1,0 +1,42 @@
+"""How an encoder runs: inference engines, the calibrated choice among them, precisions, ONNX.
+
+Internals: ``_precision`` (CPU detection and precision choice), ``_engine`` (one inference path:
+a backend and a precision), ``_calibrate`` (the path measured fastest on this CPU under an
+accuracy gate, cached), ``_onnx_export`` and ``_onnx_quantize`` (ONNX graphs, int8).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from rsp_zoo import lazy_exports
+
+if TYPE_CHECKING:
+    from rsp_zoo.runtime._calibrate import CalibratedEncoder
+    from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS, Encoder, fastest_engine
+    from rsp_zoo.runtime._onnx_export import ExportReport, export_onnx
+    from rsp_zoo.runtime._onnx_quantize import QuantizeReport, quantize_int8
+
+_EXPORTS = {
+    "BACKENDS": "_engine",
+    "PRECISIONS": "_engine",
+    "Encoder": "_engine",
+    "fastest_engine": "_engine",
+    "CalibratedEncoder": "_calibrate",
+    "export_onnx": "_onnx_export",
+    "ExportReport": "_onnx_export",
+    "quantize_int8": "_onnx_quantize",
+    "QuantizeReport": "_onnx_quantize",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__all__ = [
+    "BACKENDS",
+    "CalibratedEncoder",
+    "Encoder",
+    "ExportReport",
+    "PRECISIONS",
+    "QuantizeReport",
+    "export_onnx",
+    "fastest_engine",
+    "quantize_int8",
+]
