@@ -24,6 +24,22 @@ TRAINING = ROOT / "training"
 # The one module of the trainer that imports rsp_zoo; recipes are scripts that use the zoo as users do.
 ZOO_SURFACE = "training.zoo"
 MAX_MODULE_LINES = 450
+# The package's layers, lowest first (docs/architecture.md): a module imports only its own layer and those below.
+# The root package holds the version and the lazy-export helper every subpackage uses.
+LAYERS = {
+    "": 0,
+    "errors": 0,
+    "data": 1,
+    "hub": 2,
+    "runtime": 3,
+    "embed": 4,
+    "envs": 4,
+    "eval": 5,
+    "cli": 6,
+    "__main__": 7,
+}
+# The only modules beside the subpackages: the package, ``python -m rsp_zoo`` and the documented errors.
+TOP_LEVEL_MODULES = {"__init__.py", "__main__.py", "errors.py"}
 # Modules still over the limit while they are split; an entry must go once its module is under it.
 KNOWN_LONG: set[str] = set()
 
@@ -169,6 +185,16 @@ def zoo_imports(package_dir: Path, surface: str = ZOO_SURFACE) -> list[str]:
     return sorted(set(hits))
 
 
+def layer_of(module: str) -> int:
+    """The layer of ``rsp_zoo.SUB[.x]`` (``LAYERS``); a subpackage missing from the table is an error of the table."""
+    return LAYERS[module.split(".")[1] if "." in module else ""]
+
+
+def arrows_up(graph: dict[str, set[str]]) -> list[str]:
+    """``a -> b`` for every import of a higher layer than the importer's own."""
+    return sorted(f"{a} -> {b}" for a, targets in graph.items() for b in targets if layer_of(b) > layer_of(a))
+
+
 def path_edits(files: list[Path], base: Path = ROOT) -> list[str]:
     """``file:line`` (relative to ``base``) of every use of ``sys.path``."""
     hits = []
@@ -189,6 +215,33 @@ def test_rsp_zoo_never_imports_training():
 def test_rsp_zoo_has_no_import_cycles():
     cycles = find_cycles(import_graph(PACKAGE))
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_rsp_zoo_imports_only_downwards():
+    graph = import_graph(PACKAGE)
+    assert {m.split(".")[1] if "." in m else "" for m in graph} <= set(LAYERS), "a subpackage missing from LAYERS"
+    assert arrows_up(graph) == []
+
+
+def test_the_package_top_level_holds_only_subpackages_and_documented_modules():
+    assert {p.name for p in PACKAGE.glob("*.py")} == TOP_LEVEL_MODULES
+
+
+def test_every_public_name_resolves():
+    # The lazily exported names of the package and of each subpackage, in a fresh interpreter (no test's imports).
+    script = textwrap.dedent(
+        """
+        import importlib, sys
+        for package in sys.argv[1:]:
+            module = importlib.import_module(package)
+            for name in module.__all__:
+                getattr(module, name)
+        """
+    )
+    packages = ["rsp_zoo", *sorted(f"rsp_zoo.{p.parent.name}" for p in PACKAGE.glob("*/__init__.py"))]
+    packages = [p for p in packages if p not in ("rsp_zoo.eval", "rsp_zoo.envs")]  # their names need extras
+    result = subprocess.run([sys.executable, "-c", script, *packages], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 def test_importing_every_rsp_zoo_module_leaves_training_unimported():
@@ -295,7 +348,7 @@ def test_checker_resolves_imports_and_finds_the_cycle(toy_package):
 def test_checker_finds_rsp_zoo_imports_past_the_surface(tmp_path):
     files = {
         "__init__.py": "",
-        "zoo.py": "from rsp_zoo.data._video import probe\n",
+        "zoo.py": "from rsp_zoo.data import probe\n",
         "loop.py": "from .zoo import probe\nimport rsp_zoo.weights\n",
         "recipes/__init__.py": "",
         "recipes/a.py": "from rsp_zoo.eval.run import evaluate\nfrom rsp_zoo.weights import _cached_copy\n",

@@ -12,3 +12,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rsp_zoo.cli._main import main as run
 
     return run(argv)
+
+
+__all__ = ["main"]
