@@ -2,7 +2,7 @@
 
 Label propagation (DAVIS 2017, VIP, JHMDB; the paper's Section 4.3, hyperparameters in Appendix A):
 
-- ``benchmarks``: each benchmark as data (:class:`~rsp_zoo.eval.suites.Benchmark` in ``BENCHMARKS``):
+- ``suites``: each benchmark as data (:class:`~rsp_zoo.eval.suites.Benchmark` in ``BENCHMARKS``):
   its reader, frame size, propagation preset, what it predicts, how it is scored, its options;
 - ``run``: :func:`~rsp_zoo.eval.run.evaluate` runs any of them (resumable, ``summary.json``, CSV tables),
   :func:`~rsp_zoo.eval.run.score_results` scores a results folder from any method;
@@ -10,8 +10,9 @@ Label propagation (DAVIS 2017, VIP, JHMDB; the paper's Section 4.3, hyperparamet
 - ``labelprop``: k-nearest-neighbour propagation itself; ``metrics``: J&F, mIoU, PCK;
 - ``segmentation`` (DAVIS, VIP) and ``pose`` (JHMDB): per-video prediction and scoring;
 - ``datasets``: the benchmarks' folder layouts; ``results``: scores and their CSV tables;
-- ``synthetic``: small benchmark-layout videos with exact labels, for tests and examples;
-- ``cli``: ``rsp-zoo eval``, one subcommand per benchmark.
+- ``synthetic``: small benchmark-layout videos with exact labels, for tests and examples.
+
+The command line (``rsp-zoo eval``, one subcommand per benchmark) is ``rsp_zoo.cli._eval``.
 
 ``robot``: behaviour cloning on frozen features in MetaWorld (``rsp-zoo eval metaworld``) and a ridge
 read-out of positions from them (``rsp-zoo eval metaworld-state``).
