@@ -10,11 +10,8 @@ STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; pwd) | cksum | cut -d' 
 
 setup: $(STAMP)
 
-# Mesa's software OpenGL, for headless MuJoCo rendering (the robot extra): installed when missing (CI runs as root).
-RENDER_DEBS := libegl1 libegl-mesa0 libgl1-mesa-dri
-
 $(STAMP): pyproject.toml
-	dpkg -s $(RENDER_DEBS) >/dev/null 2>&1 || (apt-get update && apt-get install -y --no-install-recommends $(RENDER_DEBS))
+	@sh scripts/render_packages.sh  # Mesa's EGL for robot rendering, only where it can be installed unasked
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev,train]'

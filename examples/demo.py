@@ -23,7 +23,7 @@ from label_propagation import make_demo_sequence, overlay, propagate_sequence
 
 import rsp_zoo
 from rsp_zoo import DEFAULT_MODEL
-from rsp_zoo.embed._files import embed, save_embeddings
+from rsp_zoo.embed import embed, save_embeddings
 from rsp_zoo.eval.metrics import region_similarity
 
 

@@ -1,4 +1,4 @@
-"""A MetaWorld task seen through the encoder: rsp_zoo.gym.EmbedObservation, a random rollout, a small BC policy.
+"""A MetaWorld task seen through the encoder: rsp_zoo.envs.gym.EmbedObservation, a random rollout, a small BC policy.
 
 The camera frames of a MetaWorld v3 task (gymnasium's ``AddRenderObservation`` puts them under
 ``"pixels"`` beside the 39-d ``"state"``) become the frozen [CLS] features of the last three
@@ -11,18 +11,17 @@ cloning policy learns MetaWorld's scripted expert from the wrapped observations 
 from __future__ import annotations
 
 import argparse
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before mujoco is first imported
 
 import gymnasium as gym
-import metaworld  # noqa: F401 - registers the Meta-World/ environments
 import numpy as np
 import torch
-from metaworld.policies import ENV_POLICY_MAP
 
 import rsp_zoo
 from rsp_zoo.envs.gym import EmbedObservation
+from rsp_zoo.envs.metaworld import require  # sets the platform's headless MUJOCO_GL (unless set) first
+
+require("metaworld")  # registers the Meta-World/ environments
+ENV_POLICY_MAP = require("metaworld.policies").ENV_POLICY_MAP
 
 
 def make_env(task: str, size: int, steps: int, engine: str) -> gym.Env:

@@ -29,3 +29,7 @@ class ImageTooLargeError(RspZooError, ValueError):
 
 class CachePathError(RspZooError, OSError):
     """A path of the zoo cache is a link that leads out of it: the zoo writes and deletes nothing through it."""
+
+
+class RenderingError(RspZooError, RuntimeError):
+    """MuJoCo cannot render off-screen here: no usable OpenGL (the message says what to install)."""

@@ -7,10 +7,11 @@ import shutil
 
 import numpy as np
 import pytest
+from _robot import require_robot
 
 import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL before mujoco loads)
 
-pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
+require_robot()
 
 from rsp_zoo.cli._main import main  # noqa: E402
 from rsp_zoo.eval.datasets import load_davis, read_label_map, write_indexed_png  # noqa: E402

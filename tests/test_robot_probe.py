@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _robot import require_robot
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
@@ -17,7 +18,7 @@ import rsp_zoo
 from rsp_zoo.envs import _deps
 from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
 
-metaworld = pytest.importorskip("metaworld", reason="the robot extra is not installed: pip install 'rsp-zoo[robot]'")
+require_robot()
 
 from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402

@@ -16,7 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from rsp_zoo.envs._deps import require
+from rsp_zoo.envs._deps import RENDER_HINT
+from rsp_zoo.envs._deps import require as require  # public here: scripts import metaworld through it
+from rsp_zoo.errors import RenderingError
 
 # CortexBench's five MetaWorld tasks (paper Sec. 5: robot learning).
 TASKS: tuple[str, ...] = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
@@ -148,11 +150,10 @@ class RobotEnv:
             model.vis.global_.offheight = max(height, model.vis.global_.offheight)
             try:
                 renderer = mujoco.Renderer(model, height, width)
-            except mujoco.FatalError as err:
-                raise RuntimeError(
-                    f"MuJoCo cannot open an off-screen OpenGL context ({err}; MUJOCO_GL="
-                    f"{os.environ.get('MUJOCO_GL')}): set MUJOCO_GL=egl before mujoco is first imported and install "
-                    "Mesa's EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri), or use MUJOCO_GL=osmesa"
+            except Exception as err:  # FatalError, or the GL binding's own ImportError/OSError/AttributeError
+                raise RenderingError(
+                    f"MuJoCo cannot open an off-screen OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
+                    f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); install one: {RENDER_HINT}"
                 ) from None
             if self._fast:
                 renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0

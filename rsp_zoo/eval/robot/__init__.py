@@ -12,8 +12,8 @@ Nothing here imports metaworld or mujoco at import time: they come with the ``ro
 (``pip install 'rsp-zoo[robot]'``) and are imported when a function needs them.
 """
 
-import os
+from rsp_zoo.envs._deps import use_gl_backend
 
-# Headless machines have no display: Mesa's EGL renders off-screen. MuJoCo reads this once, when it
-# is first imported, so it is set here, before any robot module (or a caller) imports it.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# MuJoCo reads MUJOCO_GL once, at its first import: chosen here (the platform's off-screen backend,
+# unless the user set one) before any robot module, or a caller, imports it.
+use_gl_backend()
