@@ -8,9 +8,13 @@ path measured slower than eager fp32.
 
 The choice is cached in ``cache_dir()/calibration.json``, keyed by everything that can change the
 answer: the CPU model, thread count, torch / onnxruntime / openvino versions, the weights' sha256,
-the input size and the batch bucket. Another key is a miss (measured again); a corrupt file is
-treated as empty and rewritten; writers hold a lock and replace the file atomically, so
-concurrent jobs lose no entry.
+the input size and the batch bucket. Another key is a miss (measured again). The file is the
+user's to edit, so nothing in it is trusted as is: a corrupt file or entry (not JSON, a NaN or
+string rate, an unknown engine, a key edited away from its id, a choice that never held the
+gate) is named in one warning, ignored, and replaced by a new measurement; the gate is the
+code's, never the file's; and a cached choice other than eager fp32 is re-checked against eager
+fp32 on the job's first batch before it is used (:func:`recheck`). Writers hold a lock and
+replace the file atomically, so concurrent jobs lose no entry.
 
 :class:`CalibratedEncoder` is the ``("auto", "auto")`` engine: it calibrates on the first batch of
 each (input size, batch bucket) and runs the choice; :func:`encoder` builds it or a fixed
@@ -23,14 +27,16 @@ import hashlib
 import importlib.metadata
 import json
 import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+import warnings
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import torch
 from torch import nn
 
 from . import runtime
+from .calibration_cache import CACHE_FILE as CACHE_FILE  # re-exported: the name was calibrate's
+from .calibration_cache import CACHE_VERSION, cache_path, entry_id, entry_problem, key_problem, read_entries
 from .engine import AUTO, Encoder, backend_installed, fastest_engine
 from .fileio import atomic_write, locked
 
@@ -42,8 +48,6 @@ WIN_MARGIN = 1.05
 BATCH_BUCKETS = (1, 8, 32)
 MEASURE_BATCH = {1: 1, 8: 8, 32: 16}
 TIMED_ROUNDS = 2
-CACHE_FILE = "calibration.json"
-CACHE_VERSION = 1
 MAX_CACHE_ENTRIES = 256
 REFERENCE = ("torch", "fp32")
 
@@ -118,6 +122,7 @@ class Choice:
     measured_at: str = ""
     seconds: float = 0.0  # the calibration's own cost
     source: str = "measured"  # or "cache"
+    notes: list[str] = field(default_factory=list)  # this run's cache checks, for explain(); not stored
 
     def explain(self) -> list[str]:
         """Human-readable lines: the choice, where it came from, each engine's speed and cosine."""
@@ -144,61 +149,64 @@ class Choice:
             lines.append(f"  why: no engine holding the gate was {WIN_MARGIN:.2f}x eager fp32 or faster")
         else:
             lines.append(f"  why: the fastest engine whose [CLS] cosine to eager fp32 is >= {MIN_CLS_COSINE}")
-        return lines
+        return lines + [f"  {note}" for note in self.notes]
 
     def to_json(self) -> dict[str, Any]:
-        return {**asdict(self), "engine": list(self.engine), "source": "measured"}
+        stored = {k: v for k, v in asdict(self).items() if k != "notes"}
+        return {**stored, "engine": list(self.engine), "source": "measured"}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Choice:
-        return cls(**{**data, "engine": tuple(data["engine"]), "source": "cache"})
+        """The choice of a cache entry that :func:`entry_problem` passed (other fields are ignored)."""
+        names = {f.name for f in fields(cls)} - {"engine", "source", "notes"}
+        return cls(**{k: v for k, v in data.items() if k in names}, engine=tuple(data["engine"]), source="cache")
 
 
-def cache_path() -> Path:
-    """``cache_dir()/calibration.json`` (``$RSP_ZOO_HOME`` moves it with the rest of the cache)."""
-    from .registry import cache_dir
-
-    return cache_dir() / CACHE_FILE
-
-
-def _entry_id(key: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:32]
-
-
-def _read_entries(path: Path) -> dict[str, Any]:
-    """The cache's entries; {} when the file is missing, unreadable or not what this version writes."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):  # missing, or corrupt (a truncated copy, another program's file)
-        return {}
-    entries = data.get("entries") if isinstance(data, dict) and data.get("version") == CACHE_VERSION else None
-    return {k: v for k, v in entries.items() if isinstance(v, dict)} if isinstance(entries, dict) else {}
+def lookup(key: dict[str, Any]) -> tuple[Choice | None, str | None]:
+    """(The cached choice for exactly ``key`` or None, why the cache could not give it): the reason, naming
+    the file and the field, is None on a hit and on a plain miss (no such entry, no file)."""
+    path = cache_path()
+    entries, problem = read_entries(path)
+    name = entry_id(key)
+    if problem or name not in entries:
+        return None, problem and f"{path} {problem}"
+    problem = entry_problem(entries[name], MIN_CLS_COSINE, " ".join(REFERENCE))
+    problem = problem or key_problem(entries[name]["key"], key)
+    if problem:
+        return None, f"{path}: entry {name}: {problem}"
+    return Choice.from_json(entries[name]), None
 
 
 def cached_choice(key: dict[str, Any]) -> Choice | None:
-    """The cached choice for exactly ``key``, or None (missing, stale or malformed)."""
-    entry = _read_entries(cache_path()).get(_entry_id(key))
-    if not isinstance(entry, dict) or entry.get("key") != key:
-        return None
-    try:
-        choice = Choice.from_json(entry)
-    except (KeyError, TypeError, ValueError):  # a hand-edited or damaged entry: measure again
-        return None
-    return choice if len(choice.engine) == 2 else None
+    """The cached choice for exactly ``key``, or None (missing, stale or malformed: :func:`lookup` says why)."""
+    return lookup(key)[0]
 
 
 def store_choice(choice: Choice) -> None:
-    """Add ``choice`` to the cache under a lock; the file is replaced atomically (readers see old or new)."""
+    """Add ``choice`` to the cache under a lock; the file is replaced atomically (readers see old or new).
+
+    Entries that are no record of a gated measurement (:func:`entry_problem`) or whose key was edited
+    away from their id are dropped, not carried on.
+    """
     path = cache_path()
     with locked(path.with_name(path.name + ".lock")):
-        entries = _read_entries(path)
-        entries[_entry_id(choice.key)] = choice.to_json()
-        oldest = sorted(
-            entries, key=lambda k: str(entries[k].get("measured_at", "")) if isinstance(entries[k], dict) else ""
-        )
+        reference = " ".join(REFERENCE)
+        entries = {
+            k: v
+            for k, v in read_entries(path)[0].items()
+            if entry_problem(v, MIN_CLS_COSINE, reference) is None and entry_id(v["key"]) == k
+        }
+        entries[entry_id(choice.key)] = choice.to_json()
+        oldest = sorted(entries, key=lambda k: str(entries[k].get("measured_at", "")))
         for stale in oldest[: max(0, len(entries) - MAX_CACHE_ENTRIES)]:
             del entries[stale]
         atomic_write(path, json.dumps({"version": CACHE_VERSION, "entries": entries}, indent=1) + "\n")
+
+
+def _why(err: Exception) -> str:
+    """An error in one line: its type and the first line of its message."""
+    lines = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {lines[0][:160]}" if lines else type(err).__name__
 
 
 def _min_cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -217,8 +225,13 @@ def best_seconds(built: dict[str, Encoder], x: torch.Tensor) -> dict[str, float]
     return {label: min(ts) for label, ts in times.items()}
 
 
-def measure(model: nn.Module, images: torch.Tensor, key: dict[str, Any]) -> tuple[Choice, Encoder]:
-    """Time :func:`candidates` on ``images``, tiled to the bucket's batch: (the choice, its built engine)."""
+def measure(
+    model: nn.Module, images: torch.Tensor, key: dict[str, Any], excluded: dict[str, str] | None = None
+) -> tuple[Choice, Encoder]:
+    """Time :func:`candidates` on ``images``, tiled to the bucket's batch: (the choice, its built engine).
+
+    ``excluded``: engine label -> why it is not eligible (a cached choice that failed :func:`recheck`).
+    """
     start = time.perf_counter()
     batch = MEASURE_BATCH[key["bucket"]]
     x = images[torch.arange(batch) % images.shape[0]].float()
@@ -228,17 +241,20 @@ def measure(model: nn.Module, images: torch.Tensor, key: dict[str, Any]) -> tupl
     reference = None
     for engine in candidates():
         label = " ".join(engine)
+        if label in (excluded or {}) and engine != REFERENCE:
+            rejected[label] = excluded[label]  # type: ignore[index]
+            continue
         try:
             run = Encoder(model, *engine)
             cls = run(x)[0]  # builds (exports, compiles) the engine; also the warm-up call
         except Exception as err:  # a runtime that cannot run this graph here: not eligible, said why
             if engine == REFERENCE:
                 raise
-            rejected[label] = f"{type(err).__name__}: {str(err).strip().splitlines()[0][:160]}"
+            rejected[label] = _why(err)
             continue
         reference = cls if reference is None else reference
         cosines[label] = _min_cosine(cls, reference)
-        if cosines[label] < MIN_CLS_COSINE:
+        if engine != REFERENCE and not cosines[label] >= MIN_CLS_COSINE:  # NaN never holds the gate
             rejected[label] = f"[CLS] cosine to eager fp32 {cosines[label]:.6f} < {MIN_CLS_COSINE}"
             continue
         built[label] = run
@@ -273,13 +289,50 @@ def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = T
     """
     size = (int(images.shape[-2]), int(images.shape[-1]))
     key = cache_key(model, size, batch_bucket(int(images.shape[0])))
-    cached = cached_choice(key) if use_cache else None
-    if cached is not None and cached.engine in candidates():
-        return cached, Encoder(model, *cached.engine)
-    choice, run = measure(model, images, key)
+    cached, problem = lookup(key) if use_cache else (None, None)
+    excluded: dict[str, str] = {}
+    if cached is not None:
+        run, note = recheck(model, cached.engine, images)
+        if run is not None:
+            cached.notes += [note] if note else []
+            return cached, run
+        excluded[" ".join(cached.engine)] = note
+        problem = f"{cache_path()}: entry {entry_id(key)}: the cached {' '.join(cached.engine)} {note}"
+    if problem:  # one line, then measured again: the new entry replaces the bad one
+        warnings.warn(f"{problem}; ignored, measuring again", UserWarning, stacklevel=2)
+    choice, run = measure(model, images, key, excluded)
+    if problem:
+        choice.notes.append(f"calibration cache not used: {problem}")
     if use_cache:
-        store_choice(choice)
+        try:
+            store_choice(choice)
+        except OSError as err:  # the cache only saves time: a job never fails on it
+            warnings.warn(f"{cache_path()} not updated: {err}", UserWarning, stacklevel=2)
     return choice, run
+
+
+def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> tuple[Encoder | None, str]:
+    """A cached ``engine``, checked before it runs a job: (its :class:`Encoder`, a line on the check), or
+    (None, why it must not run).
+
+    The cached record alone is no proof (the file may have been edited), so the engine's [CLS] on
+    ``images``, the job's first batch, is held to :data:`MIN_CLS_COSINE` against eager fp32's. Eager
+    fp32 is the reference itself: not re-run.
+    """
+    if engine not in candidates():
+        return None, "is an engine this machine does not run"
+    if engine == REFERENCE:
+        return Encoder(model, *engine), ""
+    x = images.float()
+    try:
+        run = Encoder(model, *engine)
+        cls = run(x)[0]
+    except Exception as err:  # the cached runtime cannot run here any more (its own graph check failed)
+        return None, f"failed on this job's first batch: {_why(err)}"
+    cosine = _min_cosine(cls, Encoder(model, *REFERENCE)(x)[0])
+    if not cosine >= MIN_CLS_COSINE:  # NaN fails too
+        return None, f"strays on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} < {MIN_CLS_COSINE}"
+    return run, f"re-checked on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} >= {MIN_CLS_COSINE}"
 
 
 class CalibratedEncoder:

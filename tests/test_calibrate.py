@@ -8,6 +8,7 @@ import multiprocessing
 import numpy as np
 import pytest
 import torch
+from _fake_engine import fake_engines
 from _tiny_model import tiny_vit32
 from PIL import Image
 
@@ -48,40 +49,13 @@ def test_candidates_follow_the_cpu(monkeypatch, bf16_units, openvino):
     assert {("onnxruntime", "fp32"), ("onnxruntime", "int8")} <= set(found)  # the gate decides on int8
 
 
-class FakeEngine:
-    """An engine whose [CLS] is eager's turned by a set angle, or that cannot run."""
-
-    cosines: dict[tuple[str, str], float] = {}
-    broken: set[tuple[str, str]] = set()
-
-    def __init__(self, model, backend, precision):
-        self.engine = (backend, precision)
-        self.checks = [f"{backend} {precision} built"]
-        if self.engine in self.broken:
-            raise RuntimeError("this runtime cannot run the graph here\nsecond line")
-
-    def __call__(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        cos = self.cosines.get(self.engine, 1.0)
-        cls = torch.zeros(images.shape[0], 2, dtype=torch.float64)
-        cls[:, 0], cls[:, 1] = cos, (1 - cos**2) ** 0.5
-        return cls, torch.zeros(images.shape[0], 1, 1, 2)
-
-
-def _fake(monkeypatch, engines, seconds, cosines=None, broken=()):
-    monkeypatch.setattr(calibrate, "candidates", lambda: list(engines))
-    monkeypatch.setattr(calibrate, "Encoder", FakeEngine)
-    monkeypatch.setattr(FakeEngine, "cosines", cosines or {})
-    monkeypatch.setattr(FakeEngine, "broken", set(broken))
-    monkeypatch.setattr(calibrate, "best_seconds", lambda built, x: {k: seconds[tuple(k.split())] for k in built})
-
-
 def test_fastest_engine_that_holds_the_gate_wins(tiny, monkeypatch, bf16_units):
     engines = [("torch", "fp32"), *([("torch", "bf16")] if bf16_units else []), ("onnxruntime", "fp32")]
     engines.append(("openvino", "fp32"))
     seconds = {("torch", "fp32"): 1.0, ("torch", "bf16"): 0.2, ("onnxruntime", "fp32"): 0.8, ("openvino", "fp32"): 0.1}
     # OpenVINO is fastest but strays (as an int8 graph would); bf16 holds the gate on the AMX CPU.
     cosines = {("openvino", "fp32"): 0.9995, ("torch", "bf16"): 0.99995}
-    _fake(monkeypatch, engines, seconds, cosines)
+    fake_engines(monkeypatch, engines, seconds, cosines)
     choice, run = choose_engine(tiny, torch.randn(3, 3, 32, 32), use_cache=False)
     assert choice.engine == (("torch", "bf16") if bf16_units else ("onnxruntime", "fp32"))
     assert run.engine == choice.engine and choice.measured_batch == 8 and choice.key["bucket"] == 8
@@ -94,12 +68,12 @@ def test_fastest_engine_that_holds_the_gate_wins(tiny, monkeypatch, bf16_units):
 def test_never_slower_than_eager_and_broken_runtimes_are_skipped(tiny, monkeypatch, bf16_units):
     engines = [("torch", "fp32"), ("onnxruntime", "fp32"), ("openvino", "fp32")]
     seconds = {("torch", "fp32"): 1.0, ("onnxruntime", "fp32"): 0.97, ("openvino", "fp32"): 0.01}
-    _fake(monkeypatch, engines, seconds, broken={("openvino", "fp32")})
+    fake_engines(monkeypatch, engines, seconds, broken={("openvino", "fp32")})
     choice, _ = choose_engine(tiny, torch.randn(1, 3, 32, 32), use_cache=False)
     assert choice.engine == ("torch", "fp32")  # 3% faster is inside the noise margin
     assert choice.rejected["openvino fp32"] == "RuntimeError: this runtime cannot run the graph here"
     assert "no engine holding the gate" in choice.explain()[-1]
-    _fake(monkeypatch, [("torch", "fp32")], seconds, broken={("torch", "fp32")})
+    fake_engines(monkeypatch, [("torch", "fp32")], seconds, broken={("torch", "fp32")})
     with pytest.raises(RuntimeError, match="cannot run"):  # the reference itself failing is an error
         choose_engine(tiny, torch.randn(1, 3, 32, 32), use_cache=False)
 
@@ -135,7 +109,8 @@ def test_auto_encoder_calibrates_once_per_size_and_bucket_and_matches_eager(tiny
 
 
 def _choice(key: dict, engine=("onnxruntime", "fp32"), when: str = "2026-12-16 10:00:00 UTC") -> Choice:
-    return Choice(engine=engine, key=key, measured_batch=1, rates={"torch fp32": 1.0}, cosines={}, measured_at=when)
+    timed = {"torch fp32": 1.0, "onnxruntime fp32": 2.0}  # both held the gate: a record the cache trusts
+    return Choice(engine, key, measured_batch=1, rates=timed, cosines=dict.fromkeys(timed, 1.0), measured_at=when)
 
 
 def test_cache_key_goes_stale_with_cpu_versions_weights_and_shape(tiny, monkeypatch):
