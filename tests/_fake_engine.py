@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rsp_zoo import calibrate
+from rsp_zoo.runtime import _calibrate as calibrate
 
 
 class FakeEngine:

@@ -12,12 +12,21 @@ from _fake_engine import fake_engines
 from _tiny_model import tiny_vit32
 from PIL import Image
 
-from rsp_zoo import calibrate, runtime
-from rsp_zoo import engine as engine_module
-from rsp_zoo.calibrate import Choice, batch_bucket, cache_key, cache_path, cached_choice, choose_engine, store_choice
-from rsp_zoo.cli import main
-from rsp_zoo.embed import embed, load_embeddings
-from rsp_zoo.features import extract_features
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._features import extract_features
+from rsp_zoo.embed._files import embed, load_embeddings
+from rsp_zoo.runtime import _calibrate as calibrate
+from rsp_zoo.runtime import _engine as engine_module
+from rsp_zoo.runtime import _precision as runtime
+from rsp_zoo.runtime._calibrate import (
+    Choice,
+    batch_bucket,
+    cache_key,
+    cache_path,
+    cached_choice,
+    choose_engine,
+    store_choice,
+)
 
 EXACT_ONNX = [("torch", "fp32"), ("onnxruntime", "fp32")]
 
@@ -189,7 +198,7 @@ def test_concurrent_writers_lose_no_entry():
 
 def test_embed_explain_prints_the_calibrated_choice(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(calibrate, "candidates", lambda: list(EXACT_ONNX))
-    monkeypatch.setattr("rsp_zoo.embed.ONNX_MIN_IMAGES", 3)  # a big job, in miniature
+    monkeypatch.setattr("rsp_zoo.embed._files.ONNX_MIN_IMAGES", 3)  # a big job, in miniature
     folder = tmp_path / "images"
     folder.mkdir()
     rng = np.random.default_rng(0)

@@ -14,9 +14,9 @@ from _fake_engine import fake_engines
 from _tiny_model import tiny_vit32
 from PIL import Image
 
-from rsp_zoo import calibrate
-from rsp_zoo.calibrate import cache_path, choose_engine
 from rsp_zoo.cli import main
+from rsp_zoo.runtime import _calibrate as calibrate
+from rsp_zoo.runtime._calibrate import cache_path, choose_engine
 
 INT8 = ("onnxruntime", "int8")
 ONNX = ("onnxruntime", "fp32")
@@ -83,7 +83,7 @@ def test_oversized_file_and_another_versions_file(tiny, fakes, monkeypatch):
     cache_path().write_text(json.dumps({"version": 99, "entries": {}}))
     choice, said = _choose(tiny)  # another rsp-zoo's file: a plain miss, replaced without a word
     assert choice.source == "measured" and not said and len(_entries()) == 1
-    monkeypatch.setattr("rsp_zoo.calibration_cache.MAX_CACHE_BYTES", 4000)  # one entry takes about 1 kB
+    monkeypatch.setattr("rsp_zoo.runtime._calibration_cache.MAX_CACHE_BYTES", 4000)  # one entry takes about 1 kB
     cache_path().write_text(json.dumps({"version": 1, "entries": {}, "padding": "x" * 8000}))
     choice, said = _choose(tiny)
     _assert_measured_again_and_rewritten(tiny, choice, said, "bytes, more than a calibration cache holds")
@@ -209,7 +209,7 @@ CLI_EDITS = {  # the issue's three: a NaN rate, a string rate, a path that does 
 
 def test_embed_explain_names_a_bad_cache_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(calibrate, "candidates", lambda: [("torch", "fp32")])  # one cheap, real engine
-    monkeypatch.setattr("rsp_zoo.embed.ONNX_MIN_IMAGES", 3)
+    monkeypatch.setattr("rsp_zoo.embed._files.ONNX_MIN_IMAGES", 3)
     argv = ["embed", "vit_t16_metaworld", str(_folder(tmp_path)), "--random-init", "--img-size", "32"]
     argv += ["--out", str(tmp_path / "emb.npy"), "--no-progress", "--explain"]
     torch.manual_seed(0)  # the same random weights every run: each looks up the entry the run before wrote
