@@ -119,6 +119,13 @@ ENTRY_EDITS = {
     "cosine-above-one": (_set("cosines.onnxruntime fp32", 2.0), "field 'cosines' gives onnxruntime fp32 2.0"),
     "no-cosines": (_drop("cosines"), "field 'cosines' is missing"),
     "no-engine": (_drop("engine"), "field 'engine' is missing"),
+    "no-key": (_drop("key"), "field 'key' is missing"),
+    "key-a-string": (_set("key", "x"), "field 'key' is a string, not an object"),
+    "unknown-backend": (_set("engine", ["tensorrt", "fp32"]), "field 'engine' is ['tensorrt', 'fp32']"),
+    "engine-three-parts": (_set("engine", ["torch", "fp32", "x"]), "field 'engine' is ['torch', 'fp32', 'x']"),
+    "nan-cosine": (_set("cosines.onnxruntime fp32", math.nan), "onnxruntime fp32 is timed, but its [CLS] cosine nan"),
+    "measured-at-a-number": (_set("measured_at", 5), "field 'measured_at' is a number"),
+    "seconds-a-string": (_set("seconds", "1 s"), "field 'seconds' is a string"),
     "rates-a-list": (_set("rates", [1.0]), "field 'rates' is an array"),
     "batch-a-string": (_set("measured_batch", "8"), "field 'measured_batch' is '8'"),
     "reference-untimed": (_set("rates", {"onnxruntime fp32": 16.0}), "field 'rates' has no torch fp32"),
@@ -175,6 +182,32 @@ def test_a_cached_choice_is_rechecked_on_the_first_batch(tiny, monkeypatch, brok
     again, said = _choose(tiny)
     assert again.source == "cache" and again.engine == ONNX and not said
     assert any("re-checked on this job's first batch" in line for line in again.explain())
+
+
+def test_a_cached_engine_this_machine_does_not_run_is_measured_again(tiny, fakes):
+    honest, _ = _choose(tiny)
+    data = json.loads(cache_path().read_text())
+    (entry,) = data["entries"].values()
+    entry["engine"], entry["rates"]["openvino fp32"], entry["cosines"]["openvino fp32"] = ["openvino", "fp32"], 1e6, 1.0
+    cache_path().write_text(json.dumps(data))  # well-formed and gated, but OpenVINO is no candidate here
+    choice, said = _choose(tiny)
+    assert len(said) == 1 and "the cached openvino fp32 is an engine this machine does not run" in said[0]
+    assert choice.source == "measured" and choice.engine == ONNX
+
+
+def test_a_broken_entry_costs_no_other_entry(tiny, fakes):
+    _choose(tiny, batch=1)
+    honest, _ = _choose(tiny, batch=8)
+    data = json.loads(cache_path().read_text())
+    name = calibrate.entry_id(honest.key)
+    data["entries"][name]["rates"]["torch fp32"] = math.nan
+    other = {k: v for k, v in data["entries"].items() if k != name}
+    cache_path().write_text(json.dumps(data))
+    choice, said = _choose(tiny, batch=8)
+    assert len(said) == 1 and choice.source == "measured"
+    assert {k: v for k, v in _entries().items() if k != name} == other  # the batch-1 entry is kept as it was
+    kept, said = _choose(tiny, batch=1)
+    assert kept.source == "cache" and not said
 
 
 def test_an_engine_with_nan_output_never_holds_the_gate(tiny, monkeypatch):
