@@ -15,32 +15,40 @@ An episode's frame ``f`` of a camera is frame ``start_frame + f`` of its file, w
 ``start_frame = round(from_timestamp * fps)``: frames are read by index through
 :mod:`rsp_zoo.video` (PyAV), so no episode is decoded into its neighbour. Parquet is read with
 pyarrow (the ``lerobot`` extra).
+
+Only files inside the root are read, and the metadata is checked against itself, the data table
+and the videos (:mod:`rsp_zoo.lerobot_meta`): a problem is a :class:`~rsp_zoo.errors.DatasetError`
+naming the file, the field and the episode, never features of the wrong frames.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-VERSIONS = ("v3.0", "v2.1", "v2.0")
-INFO = Path("meta") / "info.json"
-INDEX_COLUMNS = ("index", "episode_index", "frame_index")
+from .errors import DatasetError
+from .lerobot_meta import (
+    INDEX_COLUMNS,
+    INFO,
+    Info,
+    check_episodes,
+    inside,
+    integer,
+    json_object,
+    number,
+    parquet_files,
+    read_frame_table,
+    read_info,
+    read_parquet,
+    video_file,
+)
+
+__all__ = ["INDEX_COLUMNS", "INFO", "Clip", "LeRobotRoot", "is_lerobot_root", "read_dataset"]
 _READ_CHUNK = 64  # frames decoded per seek when an episode is read in order
-
-
-def _pyarrow_parquet():  # pyarrow.parquet, an optional dependency
-    try:
-        import pyarrow.parquet as pq
-    except ModuleNotFoundError:
-        raise ModuleNotFoundError(
-            "reading LeRobot datasets needs pyarrow: pip install 'rsp-zoo[lerobot]'", name="pyarrow"
-        ) from None
-    return pq
 
 
 def is_lerobot_root(path: str | Path) -> bool:
@@ -64,8 +72,9 @@ class Clip:
 class LeRobotRoot:
     """A local LeRobot dataset's metadata, from :func:`read_dataset`.
 
-    root, name: the folder and its name; version: ``codebase_version``; fps: frames per second;
-    cameras: the video features' keys; clips: ``{camera: [Clip per episode, in episode order]}``.
+    root, name: the folder (resolved) and its name; version: ``codebase_version``; fps: frames per
+    second; cameras: the video features' keys; clips: ``{camera: [Clip per episode, in episode
+    order]}``; table: :meth:`frame_table`.
     """
 
     root: Path
@@ -74,6 +83,7 @@ class LeRobotRoot:
     fps: float
     cameras: tuple[str, ...]
     clips: dict[str, list[Clip]]
+    table: dict[str, np.ndarray] = field(repr=False, compare=False)
 
     def check_cameras(self, cameras: Sequence[str] | None) -> list[str]:
         """The cameras asked for (all when None), each checked; an unknown one raises naming the cameras."""
@@ -85,19 +95,35 @@ class LeRobotRoot:
         return list(dict.fromkeys(cameras))
 
     def frame_table(self) -> dict[str, np.ndarray]:
-        """``index``, ``episode_index`` and ``frame_index`` of every frame, in the dataset's order (by ``index``)."""
-        pq = _pyarrow_parquet()
-        files = sorted((self.root / "data").rglob("*.parquet"))
-        if not files:
-            raise ValueError(f"the LeRobot dataset {self.root} has no data/**.parquet files")
-        columns: dict[str, list[np.ndarray]] = {c: [] for c in INDEX_COLUMNS}
-        for path in files:
-            table = pq.read_table(path, columns=list(INDEX_COLUMNS))
-            for name in INDEX_COLUMNS:
-                columns[name].append(table.column(name).to_numpy().astype(np.int64))
-        table = {name: np.concatenate(parts) for name, parts in columns.items()}
-        order = np.argsort(table["index"], kind="stable")
-        return {name: values[order] for name, values in table.items()}
+        """``index``, ``episode_index`` and ``frame_index`` of every frame, in the dataset's order (by ``index``).
+
+        :func:`read_dataset` checked it: every row of a listed episode, inside it, once.
+        """
+        return self.table
+
+    def video_frames(self, camera: str) -> dict[str, int | str]:
+        """The frames each of ``camera``'s video files holds (probed once), or why it cannot be read.
+
+        Raises:
+            DatasetError: an episode that ends past the last frame of its file.
+        """
+        from .video import probe
+
+        frames: dict[str, int | str] = {}
+        for clip in self.clips[self.check_cameras([camera])[0]]:
+            if clip.video not in frames:
+                try:
+                    frames[clip.video] = probe(self.root / clip.video).num_frames
+                except ValueError as err:
+                    frames[clip.video] = str(err)
+            held = frames[clip.video]
+            if isinstance(held, int) and clip.start_frame + clip.length > held:
+                raise DatasetError(
+                    f"{self.name}: episode {clip.episode_index} of {camera} ends at frame "
+                    f"{clip.start_frame + clip.length - 1} of {clip.video}, which has {held} frames: "
+                    "the episodes metadata and the video disagree"
+                )
+        return frames
 
     def iter_frames(
         self, camera: str, table: dict[str, np.ndarray] | None = None
@@ -107,12 +133,13 @@ class LeRobotRoot:
         ``table`` is :meth:`frame_table` when the caller has read it already.
 
         Raises:
-            ValueError: a frame whose episode the metadata lacks, or a frame past its episode's length.
+            DatasetError: an episode that ends past the last frame of its video (:meth:`video_frames`).
         """
         from .video import read_frames
 
-        clips = {clip.episode_index: clip for clip in self.clips[self.check_cameras([camera])[0]]}
-        table = self.frame_table() if table is None else table
+        self.video_frames(camera)
+        clips = {clip.episode_index: clip for clip in self.clips[camera]}
+        table = self.table if table is None else table
         rows = len(table["index"])
         start = 0
         while start < rows:  # runs of consecutive rows of one episode, read _READ_CHUNK frames a seek
@@ -120,94 +147,95 @@ class LeRobotRoot:
             end = start + 1
             while end < rows and end - start < _READ_CHUNK and table["episode_index"][end] == episode:
                 end += 1
-            clip = clips.get(episode)
-            if clip is None:
-                raise ValueError(
-                    f"{self.name}: frame index {table['index'][start]} is of episode {episode}, "
-                    "which meta/episodes does not list"
-                )
-            wanted = table["frame_index"][start:end]
-            if wanted.min() < 0 or wanted.max() >= clip.length:
-                raise ValueError(
-                    f"{self.name}: episode {episode} has frame_index {wanted.max()}, past its "
-                    f"length {clip.length} in meta/episodes"
-                )
-            frames = read_frames(self.root / clip.video, (clip.start_frame + wanted).tolist())
+            clip = clips[episode]
+            frames = read_frames(self.root / clip.video, (clip.start_frame + table["frame_index"][start:end]).tolist())
             for i, frame in enumerate(frames):
                 yield {name: int(table[name][start + i]) for name in INDEX_COLUMNS}, frame
             start = end
 
 
 def read_dataset(root: str | Path) -> LeRobotRoot:
-    """Read a LeRobot dataset's metadata (v3.0 or v2.1): its cameras and where each episode's frames are.
+    """Read a LeRobot dataset's metadata (v3.0 or v2.1) and data table, checked (:mod:`rsp_zoo.lerobot_meta`).
 
     Raises:
-        ValueError: naming the problem and the file: no ``meta/info.json``, an unsupported version,
-            no video camera, episodes metadata that is missing or lacks a camera's columns, a
-            video file that does not exist.
+        DatasetError: naming the problem and the file: no ``meta/info.json``, an unsupported
+            version, no video camera, a file outside the root, metadata that is missing, of the
+            wrong type or inconsistent, a video file that does not exist.
     """
-    root = Path(root)
     if not is_lerobot_root(root):
-        raise ValueError(f"{str(root)!r} is not a LeRobot dataset root: it has no {INFO.as_posix()}")
-    info = json.loads((root / INFO).read_text())
-    version = str(info.get("codebase_version"))
-    if version not in VERSIONS:
-        raise ValueError(
-            f"{root / INFO}: LeRobot format {version} is not supported (only {', '.join(VERSIONS)}): convert it "
-            "with LeRobot's own converter (python -m lerobot.scripts.convert_dataset_v21_to_v30)"
-        )
-    features: dict[str, Any] = info.get("features", {})
-    cameras = tuple(key for key, feature in features.items() if feature.get("dtype") == "video")
-    if not cameras:
-        images = [key for key, feature in features.items() if feature.get("dtype") == "image"]
-        stored = f": its cameras {images} are stored as images in parquet, which is not read" if images else ""
-        raise ValueError(f"the LeRobot dataset {root} has no video camera{stored}")
-    fps = float(info["fps"])
-    read = _v3_clips if version == "v3.0" else _v2_clips
-    clips = {camera: read(root, info, camera, fps) for camera in cameras}
+        raise DatasetError(f"{str(root)!r} is not a LeRobot dataset root: it has no {INFO.as_posix()}")
+    root = Path(root).resolve()
+    info = read_info(root)
+    clips, where = (_v3_clips if info.family == "v3.0" else _v2_clips)(root, info)
+    check_episodes(clips, where)
     for camera_clips in clips.values():
         for video in sorted({clip.video for clip in camera_clips}):
-            if not (root / video).is_file():
-                raise ValueError(f"the LeRobot dataset {root} lacks the video file {video} its metadata names")
-    return LeRobotRoot(root, root.resolve().name, version, fps, cameras, clips)
+            if not inside(root, video, "the video file").is_file():
+                raise DatasetError(f"the LeRobot dataset {root} lacks the video file {video} its metadata names")
+    lengths = {clip.episode_index: clip.length for clip in clips[info.cameras[0]]}
+    table = read_frame_table(root, lengths, "meta/episodes" if info.family == "v3.0" else "meta/episodes.jsonl")
+    return LeRobotRoot(root, root.name, info.version, info.fps, info.cameras, clips, table)
 
 
-def _v3_clips(root: Path, info: dict[str, Any], camera: str, fps: float) -> list[Clip]:
-    pq = _pyarrow_parquet()
-    files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
+_Clips = tuple[dict[str, list[Clip]], dict[int, str]]  # each camera's clips, each episode's metadata file
+
+
+def _v3_clips(root: Path, info: Info) -> _Clips:
+    files = parquet_files(root, "meta/episodes")
     if not files:
-        raise ValueError(f"the LeRobot v3.0 dataset {root} has no meta/episodes/**.parquet files")
-    prefix = f"videos/{camera}/"
-    wanted = ["episode_index", "length", "dataset_from_index"] + [
-        prefix + c for c in ("chunk_index", "file_index", "from_timestamp")
-    ]
-    clips = []
+        raise DatasetError(f"the LeRobot v3.0 dataset {root} has no meta/episodes/**.parquet files")
+    prefixes = {camera: f"videos/{camera}/" for camera in info.cameras}
+    per_camera = [p + c for p in prefixes.values() for c in ("chunk_index", "file_index", "from_timestamp")]
+    required = ["episode_index", "length", "dataset_from_index", *per_camera]
+    optional = ["dataset_to_index", *(p + "to_timestamp" for p in prefixes.values())]
+    clips: dict[str, list[Clip]] = {camera: [] for camera in info.cameras}
+    where: dict[int, str] = {}
     for path in files:
-        names = pq.read_schema(path).names
-        missing = [c for c in wanted if c not in names]
-        if missing:
-            raise ValueError(f"{path}: the episodes metadata lacks the columns {missing}")
-        for row in pq.read_table(path, columns=wanted).to_pylist():
-            video = info["video_path"].format(
-                video_key=camera, chunk_index=row[prefix + "chunk_index"], file_index=row[prefix + "file_index"]
-            )
-            start = int(round(row[prefix + "from_timestamp"] * fps))
-            clips.append(Clip(row["episode_index"], camera, video, start, row["length"], row["dataset_from_index"]))
-    return sorted(clips, key=lambda clip: clip.episode_index)
+        for row in read_parquet(path, required, optional).to_pylist():
+            episode = integer(row, "episode_index", str(path))
+            at = f"{path}, episode {episode}"
+            where.setdefault(episode, str(path))
+            length = integer(row, "length", at, minimum=1)
+            from_index = integer(row, "dataset_from_index", at)
+            if "dataset_to_index" in row and integer(row, "dataset_to_index", at) != from_index + length:
+                raise DatasetError(f"{at}: dataset_to_index {row['dataset_to_index']} is not dataset_from_index + "
+                                   f"length ({from_index} + {length})")  # fmt: skip
+            for camera, prefix in prefixes.items():
+                start = number(row, prefix + "from_timestamp", at)
+                if prefix + "to_timestamp" in row and number(row, prefix + "to_timestamp", at) <= start:
+                    raise DatasetError(f"{at}: {prefix}to_timestamp {row[prefix + 'to_timestamp']} is not after "
+                                       f"{prefix}from_timestamp {start}")  # fmt: skip
+                chunk, file = integer(row, prefix + "chunk_index", at), integer(row, prefix + "file_index", at)
+                video = video_file(info, video_key=camera, chunk_index=chunk, file_index=file)
+                clips[camera].append(Clip(episode, camera, video, round(start * info.fps), length, from_index))
+    return {camera: sorted(c, key=lambda clip: clip.episode_index) for camera, c in clips.items()}, where
 
 
-def _v2_clips(root: Path, info: dict[str, Any], camera: str, fps: float) -> list[Clip]:
-    path = root / "meta" / "episodes.jsonl"
+def _v2_clips(root: Path, info: Info) -> _Clips:
+    relative = Path("meta") / "episodes.jsonl"
+    path, where = inside(root, relative, "the file"), str(root / relative)
     if not path.is_file():
-        raise ValueError(f"the LeRobot {info['codebase_version']} dataset {root} has no meta/episodes.jsonl")
-    episodes = sorted(
-        (json.loads(line) for line in path.read_text().splitlines() if line.strip()), key=lambda e: e["episode_index"]
-    )
-    clips, from_index = [], 0
-    for episode in episodes:
-        index = int(episode["episode_index"])
-        chunk = index // int(info.get("chunks_size", 1000))
-        video = info["video_path"].format(episode_chunk=chunk, video_key=camera, episode_index=index)
-        clips.append(Clip(index, camera, video, 0, int(episode["length"]), from_index))
-        from_index += int(episode["length"])
-    return clips
+        raise DatasetError(f"the LeRobot {info.version} dataset {root} has no meta/episodes.jsonl")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{where}: cannot read it: {err}") from None
+    episodes = []
+    for line_number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        at = f"{where} line {line_number}"
+        try:
+            record = json_object(json.loads(line), at)
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{at}: not JSON: {err}") from None
+        episode = integer(record, "episode_index", at)
+        episodes.append((episode, integer(record, "length", f"{at} (episode {episode})", minimum=1)))
+    clips: dict[str, list[Clip]] = {camera: [] for camera in info.cameras}
+    from_index = 0
+    for episode, length in sorted(episodes):
+        for camera in info.cameras:
+            video = video_file(info, episode_chunk=episode // info.chunks_size, video_key=camera, episode_index=episode)
+            clips[camera].append(Clip(episode, camera, video, 0, length, from_index))
+        from_index += length
+    return clips, {episode: where for episode, _ in episodes}

@@ -13,17 +13,31 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute
 import pyarrow.parquet as pq
 import pytest
 import torch
+from _lerobot_helpers import (
+    DATA_FILE,
+    EPISODES_FILE,
+    FIXTURE,
+    TOP,
+    V3_VIDEO_PATH,
+    WRIST,
+    copy_fixture,
+    edit_info,
+    edit_table,
+    rename_camera,
+    set_values,
+    write_v21,
+)
 
 import rsp_zoo
 from rsp_zoo.cli import main
-from rsp_zoo.lerobot import is_lerobot_root, read_dataset
+from rsp_zoo.errors import DatasetError
+from rsp_zoo.lerobot import INFO, is_lerobot_root, read_dataset
 from rsp_zoo.video import read_frames
 
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "lerobot_tiny"
-TOP, WRIST = "observation.images.top", "observation.images.wrist"
 LENGTHS = [20, 14, 26]
 
 
@@ -72,43 +86,6 @@ def test_iter_frames_follows_the_data_table():
     assert all(abs(square_column(frame) - 4 - r["frame_index"]) <= 1 for r, frame in rows)
 
 
-def write_v21(root: Path, lengths: list[int]) -> None:
-    """A LeRobot v2.1 dataset after its spec: one mp4 per episode, meta/episodes.jsonl, one parquet per episode."""
-    import av
-
-    info = {
-        "codebase_version": "v2.1",
-        "fps": 10,
-        "chunks_size": 1000,
-        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-        "features": {"observation.images.cam": {"dtype": "video", "shape": [32, 32, 3]}},
-    }
-    (root / "meta").mkdir(parents=True)
-    (root / "meta" / "info.json").write_text(json.dumps(info))
-    episodes = [{"episode_index": e, "tasks": ["t"], "length": n} for e, n in enumerate(lengths)]
-    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    index = 0
-    for e, n in enumerate(lengths):
-        video = root / info["video_path"].format(episode_chunk=0, video_key="observation.images.cam", episode_index=e)
-        video.parent.mkdir(parents=True, exist_ok=True)
-        with av.open(str(video), "w") as container:
-            stream = container.add_stream("libx264", rate=10)
-            stream.width = stream.height = 32
-            stream.pix_fmt = "yuv420p"
-            for t in range(n):
-                image = np.zeros((32, 32, 3), np.uint8)
-                image[..., e] = 200
-                image[12:20, 2 + t : 8 + t] = 255
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
-            container.mux(stream.encode())
-        data = root / info["data_path"].format(episode_chunk=0, episode_index=e)
-        data.parent.mkdir(parents=True, exist_ok=True)
-        table = {"index": range(index, index + n), "episode_index": [e] * n, "frame_index": range(n)}
-        pq.write_table(pa.table({k: pa.array(list(v), pa.int64()) for k, v in table.items()}), data)
-        index += n
-
-
 def test_reads_a_v21_dataset(tmp_path):
     write_v21(tmp_path, [5, 7])
     dataset = read_dataset(tmp_path)
@@ -119,16 +96,12 @@ def test_reads_a_v21_dataset(tmp_path):
     assert [int(np.argmax(f[-2:, -2:].reshape(-1, 3).mean(0))) for _, f in rows] == [0] * 5 + [1] * 7
 
 
-def copy_fixture(tmp_path: Path) -> Path:
-    return Path(shutil.copytree(FIXTURE, tmp_path / "copy"))
-
-
 @pytest.mark.parametrize(
     "damage,message",
     [
         (lambda root: (root / "meta" / "info.json").unlink(), "has no meta/info.json"),
-        (lambda root: _edit_info(root, codebase_version="v1.6"), "v1.6 is not supported"),
-        (lambda root: _edit_info(root, features={"x": {"dtype": "image"}}), "stored as images"),
+        (lambda root: edit_info(root, codebase_version="v1.6"), "v1.6 is not supported"),
+        (lambda root: edit_info(root, features={"x": {"dtype": "image"}}), "stored as images"),
         (lambda root: shutil.rmtree(root / "videos" / WRIST), f"lacks the video file videos/{WRIST}"),
         (lambda root: shutil.rmtree(root / "meta" / "episodes"), "no meta/episodes"),
     ],
@@ -138,11 +111,6 @@ def test_bad_datasets_raise_naming_the_problem(tmp_path, damage, message):
     damage(root)
     with pytest.raises(ValueError, match=message):
         read_dataset(root)
-
-
-def _edit_info(root: Path, **changes: object) -> None:
-    path = root / "meta" / "info.json"
-    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
 
 
 def test_unknown_camera_names_the_cameras():
@@ -208,3 +176,302 @@ def test_embed_lerobot_bad_usage_is_one_error_line(argv, needles, capsys):
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("rsp-zoo: error: ")
     assert all(needle in lines[0] for needle in needles), lines[0]
+
+
+# ---------------------------------------------------------------------------------------- only inside the root
+
+
+def _outside_copy(tmp_path: Path) -> Path:
+    """A copy of the fixture's videos beside the dataset root (tmp_path/copy), where no read may go."""
+    return Path(shutil.copytree(FIXTURE / "videos", tmp_path / "outside"))
+
+
+def _symlink(link: Path, target: Path) -> None:
+    if link.is_dir():
+        shutil.rmtree(link)
+    else:
+        link.unlink()
+    link.symlink_to(target, target_is_directory=target.is_dir())
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        pytest.param(lambda root, out: edit_info(root, video_path=f"{out}/{V3_VIDEO_PATH[7:]}"), id="absolute"),
+        pytest.param(lambda root, out: edit_info(root, video_path=f"../outside/{V3_VIDEO_PATH[7:]}"), id="dotdot"),
+        pytest.param(lambda root, out: rename_camera(root, TOP, f"../../outside/{TOP}"), id="camera-dotdot"),
+        pytest.param(lambda root, out: rename_camera(root, TOP, ".."), id="camera-is-dotdot"),
+        pytest.param(lambda root, out: _symlink(root / "videos" / TOP, out / TOP), id="video-folder-link"),
+        pytest.param(lambda root, out: _symlink(root / DATA_FILE, _copied(root / DATA_FILE, out)), id="data-file-link"),
+        pytest.param(
+            lambda root, out: _symlink(root / EPISODES_FILE, _copied(root / EPISODES_FILE, out)), id="episodes-link"
+        ),
+        pytest.param(
+            lambda root, out: _symlink(root / "meta" / "episodes", _copied(root / EPISODES_FILE, out).parent),
+            id="episodes-folder-link",
+        ),  # fmt: skip
+        pytest.param(lambda root, out: _symlink(root / "data", _copied(root / DATA_FILE, out).parent), id="data-link"),
+        pytest.param(lambda root, out: _symlink(root / INFO, _copied(root / INFO, out)), id="info-link"),
+    ],
+)
+def test_nothing_outside_the_root_is_read(tmp_path, damage):
+    root, outside = copy_fixture(tmp_path), _outside_copy(tmp_path)
+    damage(root, outside)
+    with pytest.raises(DatasetError, match=r"leads out of the dataset root|must be one plain name"):
+        read_dataset(root)
+
+
+def _copied(path: Path, folder: Path) -> Path:
+    target = folder / "copied" / path.name
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return Path(shutil.copy2(path, target))
+
+
+def test_links_inside_the_root_are_followed(tmp_path):
+    root = copy_fixture(tmp_path)
+    (root / "store").mkdir()
+    shutil.move(root / "videos" / TOP, root / "store" / "top")
+    (root / "videos" / TOP).symlink_to("../store/top", target_is_directory=True)
+    edit_info(root, video_path="videos/../videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+    clips = read_dataset(root).clips[TOP]
+    assert [c.length for c in clips] == LENGTHS and read_dataset(tmp_path / "copy" / ".." / "copy").name == "copy"
+
+
+@pytest.mark.parametrize(
+    "template,message",
+    [
+        ("videos/{video_key.__class__.__mro__}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+         "uses the field {video_key.__class__.__mro__}"),
+        ("videos/{video_key[0]}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", r"uses the field {video_key\[0\]}"),
+        ("videos/{0}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "uses the field {0}"),
+        ("videos/{}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "uses the field {}"),
+        ("videos/{video_key}/{episode_index:06d}/file-{file_index:03d}.mp4", "uses the field {episode_index}"),
+        ("videos/{video_key!r}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "formats {video_key!r}"),
+        ("videos/{video_key:>40}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "formats {video_key:>40}"),
+        ("videos/{video_key}/chunk-{chunk_index:{file_index}}/file-{file_index:03d}.mp4",
+         "formats {chunk_index:{file_index}}"),
+        ("videos/{video_key}/chunk-{chunk_index:x}/file-{file_index:03d}.mp4", "formats {chunk_index:x}"),
+        ("videos/{video_key}/chunk-{chunk_index:03d}.mp4", r"lacks \['file_index'\]"),
+        ("videos/observation.images.top/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", r"lacks \['video_key'\]"),
+        ("videos/{video_key/chunk.mp4", "is not a template"),
+        (42, "video_path must be a string, not 42"),
+    ],
+)  # fmt: skip
+def test_video_path_takes_only_lerobots_fields(tmp_path, template, message):
+    root = copy_fixture(tmp_path)
+    edit_info(root, video_path=template)
+    with pytest.raises(DatasetError, match=rf"info.json: video_path .*{message}|{message}"):
+        read_dataset(root)
+
+
+# ---------------------------------------------------------------------------------------- metadata checked
+
+
+def _write_info(root: Path, text: str) -> None:
+    (root / INFO).write_text(text)
+
+
+@pytest.mark.parametrize(
+    "damage,message",
+    [
+        (lambda root: edit_info(root, fps=0), "info.json: fps must be a number > 0, not 0"),
+        (lambda root: edit_info(root, fps=-10), "fps must be a number > 0, not -10"),
+        (lambda root: edit_info(root, fps=float("nan")), "fps must be a number > 0, not nan"),
+        (lambda root: edit_info(root, fps="10"), "fps must be a number > 0, not '10'"),
+        (lambda root: edit_info(root, fps=None), "fps must be a number > 0, not null"),
+        (lambda root: edit_info(root, fps=True), "fps must be a number > 0, not True"),
+        (lambda root: edit_info(root, fps=...), "info.json: has no fps"),
+        (lambda root: edit_info(root, video_path=...), "info.json: has no video_path"),
+        (lambda root: edit_info(root, features=...), "info.json: has no features"),
+        (lambda root: edit_info(root, features=[TOP]), "features must be an object .* not a list"),
+        (lambda root: edit_info(root, features={TOP: "video"}), f"feature '{TOP}' must be an object .* not a string"),
+        (lambda root: edit_info(root, features={"a/b": {"dtype": "video"}}), "'a/b' must be one plain name"),
+        (lambda root: _write_info(root, "[1, 2]"), "info.json: must hold a JSON object, not a list"),
+        (lambda root: _write_info(root, "{not json"), "info.json: cannot read it as JSON"),
+        (lambda root: _write_info(root, "null"), "must hold a JSON object, not a null"),
+    ],
+)
+def test_bad_info_json_is_one_dataset_error(tmp_path, damage, message):
+    root = copy_fixture(tmp_path)
+    damage(root)
+    with pytest.raises(DatasetError, match=message):
+        read_dataset(root)
+
+
+def _from_timestamp(camera: str = TOP) -> str:
+    return f"videos/{camera}/from_timestamp"
+
+
+EPISODE_DAMAGE = [
+    ((_from_timestamp(), 1, 1.5), rf"episode 1 of {TOP} in videos/{TOP}/chunk-000/file-000.mp4 starts at frame 15, "
+                                  r"before the end of episode 0 \(frame 0 .. 19\)"),
+    ([(_from_timestamp(WRIST), 0, 4.0), (f"videos/{WRIST}/to_timestamp", 0, 6.0)],
+     f"episode 1 of {WRIST} .* starts at frame 20, before the end of episode 0 \\(frame 40 .. 59\\)"),
+    ([("dataset_from_index", 1, 10), ("dataset_to_index", 1, 24)],
+     "episode 1 starts at dataset_from_index 10, before the end of episode 0"),
+    ((_from_timestamp(), 1, None), f"episode 1: {_from_timestamp()} must be a number >= 0, not null"),
+    ((_from_timestamp(), 1, -0.5), f"episode 1: {_from_timestamp()} must be a number >= 0, not -0.5"),
+    ((_from_timestamp(), 1, float("nan")), f"episode 1: {_from_timestamp()} must be a number >= 0, not nan"),
+    ((f"videos/{TOP}/to_timestamp", 1, 1.0), f"episode 1: videos/{TOP}/to_timestamp 1.0 is not after .* 2.0"),
+    (("length", 1, 0), "episode 1: length must be an integer >= 1, not 0"),
+    (("length", 1, -3), "episode 1: length must be an integer >= 1, not -3"),
+    (("length", 1, None), "episode 1: length must be an integer >= 1, not null"),
+    (("episode_index", 1, 0), "episode 0 is listed twice"),
+    (("episode_index", 1, None), "file-000.parquet: episode_index must be an integer >= 0, not null"),
+    (("episode_index", 1, -1), "file-000.parquet: episode_index must be an integer >= 0, not -1"),
+    (("dataset_from_index", 1, None), "episode 1: dataset_from_index must be an integer >= 0, not null"),
+    (("dataset_to_index", 1, 40), r"episode 1: dataset_to_index 40 is not dataset_from_index \+ length \(20 \+ 14\)"),
+    ((f"videos/{TOP}/chunk_index", 2, None), f"episode 2: videos/{TOP}/chunk_index must be an integer >= 0, not null"),
+    ((f"videos/{TOP}/file_index", 2, -1), f"episode 2: videos/{TOP}/file_index must be an integer >= 0, not -1"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("cell,message", EPISODE_DAMAGE)
+def test_inconsistent_episodes_metadata_is_an_error(tmp_path, cell, message):
+    root = copy_fixture(tmp_path)
+    for one in cell if isinstance(cell, list) else [cell]:
+        set_values(root / EPISODES_FILE, *one)
+    with pytest.raises(DatasetError, match=rf"meta/episodes/chunk-000/file-000.parquet: .*{message}|{message}"):
+        read_dataset(root)
+
+
+def _drop_episode(table: pa.Table, episode: int) -> pa.Table:
+    return table.filter(pa.compute.not_equal(table.column("episode_index"), episode))
+
+
+DATA_DAMAGE = [
+    (lambda path: edit_table(path, lambda t: pa.concat_tables([t, t.slice(5, 1)])),
+     r"row 60 \(index 5, episode 0\): has the index of .* row 5 \(index 5, episode 0\)"),
+    (lambda path: set_values(path, "index", 3, None), r"file-000.parquet: row 3: index is null"),
+    (lambda path: set_values(path, "episode_index", 3, None), r"file-000.parquet: row 3: episode_index is null"),
+    (lambda path: set_values(path, "frame_index", 3, -1),
+     r"row 3 \(index 3, episode 0\): frame_index -1 is outside the episode's frames 0 .. 19"),
+    (lambda path: set_values(path, "frame_index", 21, 14),
+     r"row 21 \(index 21, episode 1\): frame_index 14 is outside the episode's frames 0 .. 13 \(length 14"),
+    (lambda path: set_values(path, "frame_index", 4, 3), r"row 4 .* has the episode_index and frame_index of .* row 3"),
+    (lambda path: set_values(path, "index", 0, -1), r"row 0 \(index -1, episode 0\): index must be >= 0, not -1"),
+    (lambda path: set_values(path, "episode_index", 59, 7), r"row 59 .*: meta/episodes does not list episode 7"),
+    (lambda path: edit_table(path, lambda t: _drop_episode(t, 2)),
+     "meta/episodes: episode 2 has length 26, but the data table has 0 rows of it"),
+    (lambda path: edit_table(path, lambda t: t.slice(0, 59)), "episode 2 has length 26, but .* 25 rows"),
+    (lambda path: edit_table(path, lambda t: t.set_column(t.schema.get_field_index("index"), "index",
+                                                          pa.array(np.arange(60.0)))),
+     "file-000.parquet: the column index must hold integers, not double"),
+    (lambda path: edit_table(path, lambda t: t.drop_columns(["frame_index"])), r"lacks the columns \['frame_index'\]"),
+    (lambda path: path.write_bytes(b"not parquet"), "file-000.parquet: cannot read it as parquet"),
+    (lambda path: path.unlink(), "has no data/\\*\\*.parquet files"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("damage,message", DATA_DAMAGE)
+def test_a_data_table_that_disagrees_with_the_episodes_is_an_error(tmp_path, damage, message):
+    root = copy_fixture(tmp_path)
+    damage(root / DATA_FILE)
+    with pytest.raises(DatasetError, match=message):
+        read_dataset(root)
+
+
+def test_an_episode_past_the_end_of_its_video_is_an_error(tmp_path):
+    root = copy_fixture(tmp_path)
+    set_values(root / EPISODES_FILE, _from_timestamp(), 2, 3.5)  # frames 35 .. 60 of a 60-frame video
+    dataset = read_dataset(root)
+    message = rf"episode 2 of {TOP} ends at frame 60 of videos/{TOP}/chunk-000/file-000.mp4, which has 60 frames"
+    with pytest.raises(DatasetError, match=message):
+        dataset.video_frames(TOP)
+    with pytest.raises(DatasetError, match=message):
+        next(dataset.iter_frames(TOP))
+    assert set(dataset.video_frames(WRIST).values()) == {60}
+
+
+@pytest.fixture(scope="module")
+def v21_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("v21") / "dataset"
+    write_v21(root, [5, 7])
+    return root
+
+
+def _jsonl(root: Path, *lines: str) -> None:
+    (root / "meta" / "episodes.jsonl").write_text("".join(line + "\n" for line in lines))
+
+
+V21_DAMAGE = [
+    (lambda root: edit_info(root, chunks_size=0), "info.json: chunks_size must be an integer >= 1, not 0"),
+    (lambda root: edit_info(root, chunks_size="1000"), "chunks_size must be an integer >= 1, not '1000'"),
+    (lambda root: edit_info(root, fps=0), "info.json: fps must be a number > 0, not 0"),
+    (lambda root: _jsonl(root, '{"episode_index": 0, "length": 5}', '{"episode_index": 1, "tasks": []}'),
+     r"episodes.jsonl line 2 \(episode 1\): has no length"),
+    (lambda root: _jsonl(root, '{"episode_index": 0, "length": 0}', '{"episode_index": 1, "length": 7}'),
+     r"episodes.jsonl line 1 \(episode 0\): length must be an integer >= 1, not 0"),
+    (lambda root: _jsonl(root, '{"length": 5}'), "episodes.jsonl line 1: has no episode_index"),
+    (lambda root: _jsonl(root, '{"episode_index": "0", "length": 5}'), "episode_index must be .* not '0'"),
+    (lambda root: _jsonl(root, "[0, 5]"), "episodes.jsonl line 1: must hold a JSON object, not a list"),
+    (lambda root: _jsonl(root, "{0: 5}"), "episodes.jsonl line 1: not JSON"),
+    (lambda root: _jsonl(root, '{"episode_index": 0, "length": 5}', '{"episode_index": 0, "length": 7}'),
+     "episodes.jsonl: episode 0 is listed twice"),
+    (lambda root: _jsonl(root, '{"episode_index": 0, "length": 5}'),
+     r"row 0 \(index 5, episode 1\): meta/episodes.jsonl does not list episode 1"),
+    (lambda root: edit_info(root, video_path="../../{video_key}/episode_{episode_index:06d}.mp4"),
+     "leads out of the dataset root"),
+    (lambda root: edit_info(root, video_path="videos/{video_key}/{chunk_index:03d}/{episode_index:06d}.mp4"),
+     "uses the field {chunk_index}: a LeRobot v2 video_path has only the fields video_key, episode_chunk"),
+    (lambda root: edit_info(root, video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode.mp4"),
+     r"lacks \['episode_index'\]"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("damage,message", V21_DAMAGE)
+def test_bad_v21_metadata_is_an_error(tmp_path, v21_root, damage, message):
+    root = Path(shutil.copytree(v21_root, tmp_path / "copy"))
+    damage(root)
+    with pytest.raises(DatasetError, match=message):
+        read_dataset(root)
+
+
+def test_a_v21_episode_longer_than_its_video_is_an_error(tmp_path, v21_root):
+    root = Path(shutil.copytree(v21_root, tmp_path / "copy"))
+    _jsonl(root, '{"episode_index": 0, "length": 5}', '{"episode_index": 1, "length": 8}')
+    row = pa.table({name: pa.array([value], pa.int64()) for name, value in (("index", 12), ("episode_index", 1),
+                                                                              ("frame_index", 7))})  # fmt: skip
+    edit_table(next((root / "data").rglob("episode_000001.parquet")), lambda table: pa.concat_tables([table, row]))
+    with pytest.raises(DatasetError, match=r"episode 1 of observation.images.cam ends at frame 7 of .*, which has 7"):
+        read_dataset(root).video_frames("observation.images.cam")
+
+
+# ---------------------------------------------------------------------------------------- one line on the CLI
+
+
+def _embed(root: Path, tmp_path: Path, *flags: str) -> list[str]:
+    out = tmp_path / "out.safetensors"
+    argv = ["embed", "--lerobot", str(root), "--out", str(out), "--random-init", "--fp32", "--no-progress", *flags]
+    assert main(argv) == 1 and not out.exists()
+    return argv
+
+
+@pytest.mark.parametrize(
+    "damage,message",
+    [
+        (lambda root: edit_info(root, fps=0), "fps must be a number > 0, not 0"),
+        (lambda root: edit_info(root, video_path="{video_key.__class__.__mro__}"), "uses the field"),
+        (lambda root: edit_info(root, video_path=f"../outside/{V3_VIDEO_PATH[7:]}"), "leads out of the dataset root"),
+        (lambda root: _write_info(root, "[]"), "must hold a JSON object, not a list"),
+        (lambda root: edit_info(root, features=[]), "features must be an object"),
+        (lambda root: set_values(root / EPISODES_FILE, _from_timestamp(), 1, None), "from_timestamp must be a number"),
+        (lambda root: set_values(root / EPISODES_FILE, _from_timestamp(), 2, 3.5), "ends at frame 60"),
+        (lambda root: set_values(root / DATA_FILE, "index", 3, None), "index is null"),
+    ],
+)
+def test_embed_lerobot_bad_dataset_is_one_error_line(tmp_path, capsys, damage, message):
+    root = copy_fixture(tmp_path)
+    _outside_copy(tmp_path)
+    damage(root)
+    _embed(root, tmp_path, "--camera", TOP)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith("rsp-zoo: error: "), err
+    assert message in lines[0], lines[0]
+
+
+def test_embed_lerobot_camera_that_is_not_a_video_is_one_error_line(tmp_path, capsys):
+    _embed(FIXTURE, tmp_path, "--camera", "observation.state")
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "camera 'observation.state' is not in the LeRobot dataset" in lines[0], lines

@@ -144,23 +144,19 @@ def build_lerobot_index(
 
     Episode boundaries come from the dataset's episodes metadata (:mod:`rsp_zoo.lerobot`): an
     entry's frames are ``start_frame .. start_frame + num_frames - 1`` of ``path``, which in v3.0
-    holds other episodes before and after them. Each mp4 is probed once, to check it holds them.
-    The index is rewritten to ``index_path`` each time (it costs no decoding).
+    holds other episodes before and after them. The reader checks the metadata, the data table
+    and that each mp4 (probed once) holds its episodes: inconsistent metadata raises; an mp4 that
+    cannot be read has its episodes skipped. The index is rewritten to ``index_path`` each time.
 
     Returns:
         ``{"version", "root", "source", "videos": [{"path", "num_frames", "start_frame", "dataset",
         "episode_index", "camera"}], "skipped": [...]}``.
     """
     dataset = read_dataset(root)
-    probed: dict[str, int | str] = {}  # video path -> frames it holds, or why it cannot be read
     videos, skipped = [], []
     for camera in dataset.check_cameras(cameras):
+        held = dataset.video_frames(camera)  # frames per mp4, or why it cannot be read
         for clip in dataset.clips[camera]:
-            if clip.video not in probed:
-                try:
-                    probed[clip.video] = probe(dataset.root / clip.video).num_frames
-                except ValueError as err:
-                    probed[clip.video] = str(err)
             entry: dict[str, Any] = {
                 "path": clip.video,
                 "num_frames": clip.length,
@@ -169,11 +165,8 @@ def build_lerobot_index(
                 "episode_index": clip.episode_index,
                 "camera": camera,
             }
-            held = probed[clip.video]
-            if isinstance(held, str):
-                entry["reason"] = held
-            elif clip.start_frame + clip.length > held:
-                entry["reason"] = f"episode ends at frame {clip.start_frame + clip.length - 1}, the video has {held}"
+            if isinstance(held[clip.video], str):
+                entry["reason"] = held[clip.video]
             elif clip.length < min_frames:
                 entry["reason"] = f"only {clip.length} frames (need at least {min_frames})"
             (skipped if "reason" in entry else videos).append(entry)

@@ -3,18 +3,30 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _training_helpers import REPO, TINY_FLAGS
+from _lerobot_helpers import (
+    DATA_FILE,
+    EPISODES_FILE,
+    FIXTURE,
+    TOP,
+    V3_VIDEO_PATH,
+    WRIST,
+    copy_fixture,
+    edit_info,
+    set_values,
+)
+from _training_helpers import TINY_FLAGS
 
 import training.data
+from rsp_zoo.errors import DatasetError
 from training.data import FramePairDataset, build_index
+from training.pretrain import cli
 from training.pretrain import main as pretrain_main
 
-FIXTURE = REPO / "tests" / "fixtures" / "lerobot_tiny"  # tests/fixtures/write_lerobot_fixture.py wrote it
-TOP, WRIST = "observation.images.top", "observation.images.wrist"
 EPISODES = [(0, 20), (20, 14), (34, 26)]  # (first frame in the camera's mp4, length)
 
 
@@ -68,3 +80,50 @@ def test_pretrain_trains_three_steps_on_the_lerobot_fixture(tmp_path):
     index = json.loads((out / "video_index.json").read_text())
     assert [(v["episode_index"], v["camera"]) for v in index["videos"]] == [(e, TOP) for e in range(3)]
     assert (out / "checkpoint-00000003.pth").is_file()
+
+
+def test_an_episode_past_the_end_of_its_video_is_an_error_not_a_skip(tmp_path):
+    root = copy_fixture(tmp_path)
+    set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 2, 3.5)  # frames 35 .. 60 of a 60-frame video
+    with pytest.raises(DatasetError, match=f"episode 2 of {TOP} ends at frame 60 of videos/{TOP}/.*, which has 60"):
+        build_index(root, cameras=[TOP])
+    assert len(build_index(root, cameras=[WRIST])["videos"]) == 3  # the other camera's episodes are where they say
+
+
+def test_an_unreadable_camera_video_is_still_skipped(tmp_path):
+    root = copy_fixture(tmp_path)
+    (root / "videos" / WRIST / "chunk-000" / "file-000.mp4").write_bytes(b"not a video")
+    index = build_index(root)
+    assert [v["camera"] for v in index["videos"]] == [TOP] * 3
+    assert [(s["camera"], "cannot open video" in s["reason"]) for s in index["skipped"]] == [(WRIST, True)] * 3
+
+
+def _outside(root: Path) -> str:
+    """A copy of the videos beside ``root``, and a video_path template that reads them there."""
+    shutil.copytree(FIXTURE / "videos", root.parent / "outside")
+    return f"{root.parent / 'outside'}/{V3_VIDEO_PATH[7:]}"
+
+
+@pytest.mark.parametrize(
+    "damage,message",
+    [
+        (lambda root: edit_info(root, fps=0), "info.json: fps must be a number > 0, not 0"),
+        (lambda root: edit_info(root, fps=...), "info.json: has no fps"),
+        (lambda root: edit_info(root, video_path=_outside(root)), "leads out of the dataset root"),
+        (lambda root: edit_info(root, video_path="{video_key.__class__}/{chunk_index}/{file_index}"), "uses the field"),
+        (lambda root: (root / "meta" / "info.json").write_text("[]"), "must hold a JSON object, not a list"),
+        (lambda root: edit_info(root, features={TOP: "video"}), f"feature '{TOP}' must be an object"),
+        (lambda root: set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 1, None), "not null"),
+        (lambda root: set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 1, 1.5), "before the end of"),
+        (lambda root: set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 2, 3.5), "ends at frame 60"),
+        (lambda root: set_values(root / DATA_FILE, "frame_index", 3, -1), "frame_index -1 is outside"),
+    ],
+)
+def test_pretrain_on_a_bad_lerobot_dataset_is_one_error_line(tmp_path, capsys, damage, message):
+    root = copy_fixture(tmp_path)
+    damage(root)
+    argv = [*TINY_FLAGS, "--data_path", str(root), "--camera", TOP, "--output_dir", str(tmp_path / "run")]
+    assert cli([*argv, "--max_steps", "1"]) == 1
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and last.startswith("pretrain.py: error: ") and message in last, err
