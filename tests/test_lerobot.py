@@ -1,4 +1,4 @@
-"""rsp_zoo.lerobot (the LeRobot format reader) and `rsp-zoo embed --lerobot`, on the fixture LeRobot's writer made.
+"""rsp_zoo.data._lerobot (the LeRobot reader) and `rsp-zoo embed --lerobot`, on the fixture LeRobot's writer made.
 
 tests/fixtures/lerobot_tiny (tests/fixtures/write_lerobot_fixture.py): three episodes of 20, 14
 and 26 frames, coloured red, green and blue, a white square moving one pixel a frame; two
@@ -33,10 +33,10 @@ from _lerobot_helpers import (
 )
 
 import rsp_zoo
-from rsp_zoo.cli import main
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._lerobot import INFO, is_lerobot_root, read_dataset
+from rsp_zoo.data._video import read_frames
 from rsp_zoo.errors import DatasetError
-from rsp_zoo.lerobot import INFO, is_lerobot_root, read_dataset
-from rsp_zoo.video import read_frames
 
 LENGTHS = [20, 14, 26]
 
