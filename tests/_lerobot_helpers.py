@@ -24,6 +24,20 @@ def copy_fixture(tmp_path: Path, name: str = "copy") -> Path:
     return Path(shutil.copytree(FIXTURE, tmp_path / name))
 
 
+def copy_outside(root: Path) -> Path:
+    """A copy of the fixture's videos beside ``root`` (``root.parent / "outside"``), where no read may go."""
+    return Path(shutil.copytree(FIXTURE / "videos", root.parent / "outside", dirs_exist_ok=True))
+
+
+def replace_with_link(link: Path, target: Path) -> None:
+    """Replace the file or folder ``link`` with a symlink to ``target``."""
+    if link.is_dir():
+        shutil.rmtree(link)
+    else:
+        link.unlink()
+    link.symlink_to(target, target_is_directory=target.is_dir())
+
+
 def edit_info(root: Path, **changes: Any) -> None:
     """Set (or, for a value of ``...``, remove) fields of ``meta/info.json``."""
     path = root / "meta" / "info.json"

@@ -25,9 +25,11 @@ from _lerobot_helpers import (
     V3_VIDEO_PATH,
     WRIST,
     copy_fixture,
+    copy_outside,
     edit_info,
     edit_table,
     rename_camera,
+    replace_with_link,
     set_values,
     write_v21,
 )
@@ -181,19 +183,6 @@ def test_embed_lerobot_bad_usage_is_one_error_line(argv, needles, capsys):
 # ---------------------------------------------------------------------------------------- only inside the root
 
 
-def _outside_copy(tmp_path: Path) -> Path:
-    """A copy of the fixture's videos beside the dataset root (tmp_path/copy), where no read may go."""
-    return Path(shutil.copytree(FIXTURE / "videos", tmp_path / "outside"))
-
-
-def _symlink(link: Path, target: Path) -> None:
-    if link.is_dir():
-        shutil.rmtree(link)
-    else:
-        link.unlink()
-    link.symlink_to(target, target_is_directory=target.is_dir())
-
-
 @pytest.mark.parametrize(
     "damage",
     [
@@ -201,30 +190,28 @@ def _symlink(link: Path, target: Path) -> None:
         pytest.param(lambda root, out: edit_info(root, video_path=f"../outside/{V3_VIDEO_PATH[7:]}"), id="dotdot"),
         pytest.param(lambda root, out: rename_camera(root, TOP, f"../../outside/{TOP}"), id="camera-dotdot"),
         pytest.param(lambda root, out: rename_camera(root, TOP, ".."), id="camera-is-dotdot"),
-        pytest.param(lambda root, out: _symlink(root / "videos" / TOP, out / TOP), id="video-folder-link"),
-        pytest.param(lambda root, out: _symlink(root / DATA_FILE, _copied(root / DATA_FILE, out)), id="data-file-link"),
-        pytest.param(
-            lambda root, out: _symlink(root / EPISODES_FILE, _copied(root / EPISODES_FILE, out)), id="episodes-link"
-        ),
-        pytest.param(
-            lambda root, out: _symlink(root / "meta" / "episodes", _copied(root / EPISODES_FILE, out).parent),
-            id="episodes-folder-link",
-        ),  # fmt: skip
-        pytest.param(lambda root, out: _symlink(root / "data", _copied(root / DATA_FILE, out).parent), id="data-link"),
-        pytest.param(lambda root, out: _symlink(root / INFO, _copied(root / INFO, out)), id="info-link"),
+        pytest.param(lambda root, out: replace_with_link(root / "videos" / TOP, out / TOP), id="video-folder-link"),
+        pytest.param(lambda root, out: _link_out(root, out, DATA_FILE), id="data-file-link"),
+        pytest.param(lambda root, out: _link_out(root, out, DATA_FILE, Path("data")), id="data-folder-link"),
+        pytest.param(lambda root, out: _link_out(root, out, EPISODES_FILE), id="episodes-link"),
+        pytest.param(lambda root, out: _link_out(root, out, EPISODES_FILE, Path("meta/episodes")), id="episodes-dir"),
+        pytest.param(lambda root, out: _link_out(root, out, INFO), id="info-link"),
+        pytest.param(lambda root, out: _link_out(root, out, INFO, Path("meta")), id="meta-folder-link"),
     ],
 )
 def test_nothing_outside_the_root_is_read(tmp_path, damage):
-    root, outside = copy_fixture(tmp_path), _outside_copy(tmp_path)
+    root = copy_fixture(tmp_path)
+    outside = copy_outside(root)
     damage(root, outside)
     with pytest.raises(DatasetError, match=r"leads out of the dataset root|must be one plain name"):
         read_dataset(root)
 
 
-def _copied(path: Path, folder: Path) -> Path:
-    target = folder / "copied" / path.name
-    target.parent.mkdir(parents=True, exist_ok=True)
-    return Path(shutil.copy2(path, target))
+def _link_out(root: Path, out: Path, relative: Path, link: Path | None = None) -> None:
+    """Copy ``root / relative`` into ``out`` and make ``link`` (default: the file itself) a link to the copy."""
+    (out / "copied" / relative).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(root / relative, out / "copied" / relative)
+    replace_with_link(root / (link or relative), out / "copied" / (link or relative))
 
 
 def test_links_inside_the_root_are_followed(tmp_path):
@@ -462,7 +449,7 @@ def _embed(root: Path, tmp_path: Path, *flags: str) -> list[str]:
 )
 def test_embed_lerobot_bad_dataset_is_one_error_line(tmp_path, capsys, damage, message):
     root = copy_fixture(tmp_path)
-    _outside_copy(tmp_path)
+    copy_outside(root)
     damage(root)
     _embed(root, tmp_path, "--camera", TOP)
     err = capsys.readouterr().err

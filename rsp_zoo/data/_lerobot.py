@@ -24,6 +24,7 @@ naming the file, the field and the episode, never features of the wrong frames.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,7 @@ from rsp_zoo.errors import DatasetError
 
 __all__ = ["INDEX_COLUMNS", "INFO", "Clip", "LeRobotRoot", "is_lerobot_root", "read_dataset"]
 _READ_CHUNK = 64  # frames decoded per seek when an episode is read in order
+FPS_TOLERANCE = 1e-3  # 29.97 passes for 30: under a frame of drift in 1000
 
 
 def is_lerobot_root(path: str | Path) -> bool:
@@ -105,7 +107,8 @@ class LeRobotRoot:
         """The frames each of ``camera``'s video files holds (probed once), or why it cannot be read.
 
         Raises:
-            DatasetError: an episode that ends past the last frame of its file.
+            DatasetError: a file whose frame rate is not ``fps`` (the episodes' starts, in seconds,
+                would fall on other frames), an episode that ends past the last frame of its file.
         """
         from rsp_zoo.data._video import probe
 
@@ -113,9 +116,16 @@ class LeRobotRoot:
         for clip in self.clips[self.check_cameras([camera])[0]]:
             if clip.video not in frames:
                 try:
-                    frames[clip.video] = probe(self.root / clip.video).num_frames
+                    video = probe(self.root / clip.video)
                 except ValueError as err:
                     frames[clip.video] = str(err)
+                else:
+                    if abs(video.fps - self.fps) > FPS_TOLERANCE * self.fps:
+                        raise DatasetError(
+                            f"{self.root / INFO}: fps {self.fps:g}, but {clip.video} plays at {video.fps:g} "
+                            "frames a second: set fps to the videos' rate"
+                        )
+                    frames[clip.video] = video.num_frames
             held = frames[clip.video]
             if isinstance(held, int) and clip.start_frame + clip.length > held:
                 raise DatasetError(
@@ -168,12 +178,17 @@ def read_dataset(root: str | Path) -> LeRobotRoot:
     info = read_info(root)
     clips, where = (_v3_clips if info.family == "v3.0" else _v2_clips)(root, info)
     check_episodes(clips, where)
-    for camera_clips in clips.values():
-        for video in sorted({clip.video for clip in camera_clips}):
+    for camera, camera_clips in clips.items():
+        for video, clip in {clip.video: clip for clip in reversed(camera_clips)}.items():  # each file's first
             if not inside(root, video, "the video file").is_file():
-                raise DatasetError(f"the LeRobot dataset {root} lacks the video file {video} its metadata names")
+                raise DatasetError(
+                    f"the LeRobot dataset {root} lacks the video file {video} that its metadata names for "
+                    f"episode {clip.episode_index} of {camera}"
+                )
+    # v2 derives each episode's first index from the lengths; v3 records it, and the table must agree
+    starts = {clip.episode_index: clip.from_index for clip in clips[info.cameras[0]]} if info.family == "v3.0" else None
     lengths = {clip.episode_index: clip.length for clip in clips[info.cameras[0]]}
-    table = read_frame_table(root, lengths, "meta/episodes" if info.family == "v3.0" else "meta/episodes.jsonl")
+    table = read_frame_table(root, lengths, "meta/episodes" if info.family == "v3.0" else "meta/episodes.jsonl", starts)
     return LeRobotRoot(root, root.name, info.version, info.fps, info.cameras, clips, table)
 
 
@@ -207,7 +222,12 @@ def _v3_clips(root: Path, info: Info) -> _Clips:
                                        f"{prefix}from_timestamp {start}")  # fmt: skip
                 chunk, file = integer(row, prefix + "chunk_index", at), integer(row, prefix + "file_index", at)
                 video = video_file(info, video_key=camera, chunk_index=chunk, file_index=file)
-                clips[camera].append(Clip(episode, camera, video, round(start * info.fps), length, from_index))
+                frame = start * info.fps
+                if not math.isfinite(frame):  # round() would raise OverflowError
+                    raise DatasetError(f"{at}: {prefix}from_timestamp {start} times fps {info.fps} is no frame")
+                clips[camera].append(Clip(episode, camera, video, round(frame), length, from_index))
+    if not where:
+        raise DatasetError(f"{root / 'meta' / 'episodes'}: its parquet files list no episode")
     return {camera: sorted(c, key=lambda clip: clip.episode_index) for camera, c in clips.items()}, where
 
 
@@ -231,6 +251,8 @@ def _v2_clips(root: Path, info: Info) -> _Clips:
             raise DatasetError(f"{at}: not JSON: {err}") from None
         episode = integer(record, "episode_index", at)
         episodes.append((episode, integer(record, "length", f"{at} (episode {episode})", minimum=1)))
+    if not episodes:
+        raise DatasetError(f"{where}: lists no episode")
     clips: dict[str, list[Clip]] = {camera: [] for camera in info.cameras}
     from_index = 0
     for episode, length in sorted(episodes):

@@ -9,7 +9,8 @@
 - The metadata is checked against itself: fps a number > 0; episode indices unique integers;
   lengths > 0; timestamps finite and ordered; the episodes of one video file following each
   other without overlapping, as their ``dataset_from_index`` ranges do; the data table's
-  ``index`` unique and non-null, each episode's ``frame_index`` exactly ``0 .. length - 1``.
+  ``index`` unique and non-null (in v3.0 ``dataset_from_index + frame_index``), each episode's
+  ``frame_index`` exactly ``0 .. length - 1``. Each video's frame rate must be ``fps``.
 
 Every failure is a :class:`~rsp_zoo.errors.DatasetError` naming the file, the field and the episode.
 """
@@ -161,7 +162,7 @@ def read_info(root: Path) -> Info:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise DatasetError(f"{where}: cannot read it as JSON: {err}") from None
     json_object(info, where)
-    version = str(info.get("codebase_version"))
+    version = str(_get(info, "codebase_version", where))
     if version not in VERSIONS:
         raise DatasetError(
             f"{where}: LeRobot format {version} is not supported (only {', '.join(VERSIONS)}): convert it "
@@ -228,8 +229,6 @@ def check_episodes(clips: Mapping[str, Sequence[Clip]], where: Mapping[int, str]
     ``clips``: each camera's clips in episode order; ``where``: the metadata file of each episode.
     """
     first = next(iter(clips.values()))
-    if not first:
-        raise DatasetError(f"{next(iter(where.values()), 'meta/episodes')}: lists no episode")
     seen: set[int] = set()
     for clip in first:
         if clip.episode_index in seen:
@@ -262,10 +261,13 @@ def _check_ranges(
 # ----------------------------------------------------------------------------------------------- the data table
 
 
-def read_frame_table(root: Path, lengths: Mapping[int, int], episodes: str) -> dict[str, np.ndarray]:
+def read_frame_table(
+    root: Path, lengths: Mapping[int, int], episodes: str, starts: Mapping[int, int] | None = None
+) -> dict[str, np.ndarray]:
     """``index``, ``episode_index``, ``frame_index`` of every row of ``data/**.parquet``, by ``index``, checked.
 
-    ``lengths``: each episode's length in the episodes metadata (``episodes`` names it in messages).
+    ``lengths``: each episode's length in the episodes metadata (``episodes`` names it in messages);
+    ``starts``: each episode's ``dataset_from_index`` where the metadata records it (v3.0).
     """
     import pyarrow as pa
 
@@ -288,12 +290,18 @@ def read_frame_table(root: Path, lengths: Mapping[int, int], episodes: str) -> d
     columns = {name: np.concatenate(values) for name, values in parts.items()}
     order = np.argsort(columns["index"], kind="stable")
     columns = {name: values[order] for name, values in columns.items()}
-    _check_rows(columns, files, lengths, episodes)
+    _check_rows(columns, files, lengths, episodes, starts)
     return {name: columns[name] for name in INDEX_COLUMNS}
 
 
-def _check_rows(table: dict[str, np.ndarray], files: Sequence[Path], lengths: Mapping[int, int], episodes: str) -> None:
-    """Each row of a listed episode, inside it, once; ``index`` unique and >= 0; every frame of every episode there."""
+def _check_rows(
+    table: dict[str, np.ndarray],
+    files: Sequence[Path],
+    lengths: Mapping[int, int],
+    episodes: str,
+    starts: Mapping[int, int] | None,
+) -> None:
+    """Each row of a listed episode, inside it, once; ``index`` unique, >= 0 (v3.0: from + frame); no frame missing."""
     index, episode, frame = table["index"], table["episode_index"], table["frame_index"]
 
     def at(i: int) -> str:
@@ -326,6 +334,15 @@ def _check_rows(table: dict[str, np.ndarray], files: Sequence[Path], lengths: Ma
         if same.any():
             i = int(np.argmax(same))
             raise DatasetError(f"{at(order[i + 1])}: has the {name} of {at(order[i])}: each frame has one row")
+    if starts is not None:
+        first = np.array([starts[e] for e in ids.tolist()], dtype=np.int64)[position]
+        wrong = index != first + frame
+        if wrong.any():
+            i = int(np.argmax(wrong))
+            raise DatasetError(
+                f"{at(i)}: index {index[i]} is not dataset_from_index + frame_index ({first[i]} + {frame[i]}, "
+                f"dataset_from_index in {episodes})"
+            )
     counts = np.bincount(position, minlength=len(ids))
     if (counts != expected).any():
         i = int(np.argmax(counts != expected))

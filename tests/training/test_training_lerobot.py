@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ from _lerobot_helpers import (
     V3_VIDEO_PATH,
     WRIST,
     copy_fixture,
+    copy_outside,
     edit_info,
     set_values,
 )
@@ -99,9 +99,8 @@ def test_an_unreadable_camera_video_is_still_skipped(tmp_path):
 
 
 def _outside(root: Path) -> str:
-    """A copy of the videos beside ``root``, and a video_path template that reads them there."""
-    shutil.copytree(FIXTURE / "videos", root.parent / "outside")
-    return f"{root.parent / 'outside'}/{V3_VIDEO_PATH[7:]}"
+    """A video_path template that reads a copy of the videos beside ``root``."""
+    return f"{copy_outside(root)}/{V3_VIDEO_PATH[7:]}"
 
 
 @pytest.mark.parametrize(
