@@ -104,7 +104,7 @@ def test_reads_a_v21_dataset(tmp_path):
         (lambda root: (root / "meta" / "info.json").unlink(), "has no meta/info.json"),
         (lambda root: edit_info(root, codebase_version="v1.6"), "v1.6 is not supported"),
         (lambda root: edit_info(root, features={"x": {"dtype": "image"}}), "stored as images"),
-        (lambda root: shutil.rmtree(root / "videos" / WRIST), f"lacks the video file videos/{WRIST}"),
+        (lambda root: shutil.rmtree(root / "videos" / WRIST), f"lacks the video file videos/{WRIST}/.* episode 0 of"),
         (lambda root: shutil.rmtree(root / "meta" / "episodes"), "no meta/episodes"),
     ],
 )
@@ -268,6 +268,8 @@ def _write_info(root: Path, text: str) -> None:
         (lambda root: edit_info(root, fps=None), "fps must be a number > 0, not null"),
         (lambda root: edit_info(root, fps=True), "fps must be a number > 0, not True"),
         (lambda root: edit_info(root, fps=...), "info.json: has no fps"),
+        (lambda root: edit_info(root, fps=1e308), r"from_timestamp 2.0 times fps 1e\+308 is no frame"),
+        (lambda root: edit_info(root, codebase_version=...), "info.json: has no codebase_version"),
         (lambda root: edit_info(root, video_path=...), "info.json: has no video_path"),
         (lambda root: edit_info(root, features=...), "info.json: has no features"),
         (lambda root: edit_info(root, features=[TOP]), "features must be an object .* not a list"),
@@ -310,6 +312,8 @@ EPISODE_DAMAGE = [
     (("dataset_to_index", 1, 40), r"episode 1: dataset_to_index 40 is not dataset_from_index \+ length \(20 \+ 14\)"),
     ((f"videos/{TOP}/chunk_index", 2, None), f"episode 2: videos/{TOP}/chunk_index must be an integer >= 0, not null"),
     ((f"videos/{TOP}/file_index", 2, -1), f"episode 2: videos/{TOP}/file_index must be an integer >= 0, not -1"),
+    ([("dataset_from_index", 2, 40), ("dataset_to_index", 2, 66)],
+     r"row 34 \(index 34, episode 2\): index 34 is not dataset_from_index \+ frame_index \(40 \+ 0"),
 ]  # fmt: skip
 
 
@@ -337,6 +341,9 @@ DATA_DAMAGE = [
      r"row 21 \(index 21, episode 1\): frame_index 14 is outside the episode's frames 0 .. 13 \(length 14"),
     (lambda path: set_values(path, "frame_index", 4, 3), r"row 4 .* has the episode_index and frame_index of .* row 3"),
     (lambda path: set_values(path, "index", 0, -1), r"row 0 \(index -1, episode 0\): index must be >= 0, not -1"),
+    (lambda path: set_values(path, "index", 59, 100),
+     r"row 59 \(index 100, episode 2\): index 100 is not dataset_from_index \+ frame_index \(34 \+ 25"),
+    (lambda path: edit_table(path, lambda t: t.slice(0, 0)), "episode 0 has length 20, but the data table has 0 rows"),
     (lambda path: set_values(path, "episode_index", 59, 7), r"row 59 .*: meta/episodes does not list episode 7"),
     (lambda path: edit_table(path, lambda t: _drop_episode(t, 2)),
      "meta/episodes: episode 2 has length 26, but the data table has 0 rows of it"),
@@ -370,6 +377,20 @@ def test_an_episode_past_the_end_of_its_video_is_an_error(tmp_path):
     assert set(dataset.video_frames(WRIST).values()) == {60}
 
 
+def test_an_episodes_table_without_rows_is_an_error(tmp_path):
+    root = copy_fixture(tmp_path)
+    edit_table(root / EPISODES_FILE, lambda table: table.slice(0, 0))
+    with pytest.raises(DatasetError, match=r"meta/episodes: its parquet files list no episode"):
+        read_dataset(root)
+
+
+def test_fps_that_is_not_the_videos_rate_is_an_error(tmp_path):
+    root = copy_fixture(tmp_path)
+    edit_info(root, fps=20)  # the starts 0, 40, 68 still follow each other: only the video tells
+    with pytest.raises(DatasetError, match=rf"info.json: fps 20, but videos/{TOP}/.* plays at 10 frames a second"):
+        read_dataset(root).video_frames(TOP)
+
+
 @pytest.fixture(scope="module")
 def v21_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("v21") / "dataset"
@@ -392,6 +413,10 @@ V21_DAMAGE = [
     (lambda root: _jsonl(root, '{"length": 5}'), "episodes.jsonl line 1: has no episode_index"),
     (lambda root: _jsonl(root, '{"episode_index": "0", "length": 5}'), "episode_index must be .* not '0'"),
     (lambda root: _jsonl(root, "[0, 5]"), "episodes.jsonl line 1: must hold a JSON object, not a list"),
+    (lambda root: _jsonl(root, "", "  "), "episodes.jsonl: lists no episode"),
+    (lambda root: edit_info(root, chunks_size=None), "info.json: chunks_size must be an integer >= 1, not null"),
+    (lambda root: edit_info(root, fps=20), "info.json: fps 20, but .*episode_000000.mp4 plays at 10 frames a second"),
+    (lambda root: (root / "meta" / "episodes.jsonl").unlink(), "has no meta/episodes.jsonl"),
     (lambda root: _jsonl(root, "{0: 5}"), "episodes.jsonl line 1: not JSON"),
     (lambda root: _jsonl(root, '{"episode_index": 0, "length": 5}', '{"episode_index": 0, "length": 7}'),
      "episodes.jsonl: episode 0 is listed twice"),
@@ -411,7 +436,7 @@ def test_bad_v21_metadata_is_an_error(tmp_path, v21_root, damage, message):
     root = Path(shutil.copytree(v21_root, tmp_path / "copy"))
     damage(root)
     with pytest.raises(DatasetError, match=message):
-        read_dataset(root)
+        read_dataset(root).video_frames("observation.images.cam")
 
 
 def test_a_v21_episode_longer_than_its_video_is_an_error(tmp_path, v21_root):
@@ -445,6 +470,12 @@ def _embed(root: Path, tmp_path: Path, *flags: str) -> list[str]:
         (lambda root: set_values(root / EPISODES_FILE, _from_timestamp(), 1, None), "from_timestamp must be a number"),
         (lambda root: set_values(root / EPISODES_FILE, _from_timestamp(), 2, 3.5), "ends at frame 60"),
         (lambda root: set_values(root / DATA_FILE, "index", 3, None), "index is null"),
+        (lambda root: edit_table(root / DATA_FILE, lambda t: pa.concat_tables([t, t.slice(5, 1)])), "has the index of"),
+        (lambda root: set_values(root / DATA_FILE, "frame_index", 3, -1), "frame_index -1 is outside"),
+        (lambda root: edit_info(root, fps=20), "plays at 10 frames a second"),
+        (lambda root: rename_camera(root, TOP, ".."), "must be one plain name"),
+        (lambda root: replace_with_link(root / "videos" / TOP, root.parent / "outside" / TOP), "leads out of"),
+        (lambda root: edit_info(root, video_path="{video_key}/{episode_chunk}/{file_index}"), "uses the field"),
     ],
 )
 def test_embed_lerobot_bad_dataset_is_one_error_line(tmp_path, capsys, damage, message):

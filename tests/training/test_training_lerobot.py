@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from _lerobot_helpers import (
     DATA_FILE,
@@ -17,7 +18,11 @@ from _lerobot_helpers import (
     copy_fixture,
     copy_outside,
     edit_info,
+    edit_table,
+    rename_camera,
+    replace_with_link,
     set_values,
+    write_v21,
 )
 from _training_helpers import TINY_FLAGS
 
@@ -116,12 +121,35 @@ def _outside(root: Path) -> str:
         (lambda root: set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 1, 1.5), "before the end of"),
         (lambda root: set_values(root / EPISODES_FILE, f"videos/{TOP}/from_timestamp", 2, 3.5), "ends at frame 60"),
         (lambda root: set_values(root / DATA_FILE, "frame_index", 3, -1), "frame_index -1 is outside"),
+        (lambda root: set_values(root / DATA_FILE, "index", 3, None), "row 3: index is null"),
+        (lambda root: edit_table(root / DATA_FILE, lambda t: pa.concat_tables([t, t.slice(5, 1)])), "has the index of"),
+        (lambda root: edit_info(root, fps=20), "fps 20, but videos/"),
+        (lambda root: rename_camera(root, TOP, f"../../outside/{TOP}"), "must be one plain name"),
+        (lambda root: replace_with_link(root / "videos" / TOP, copy_outside(root) / TOP), "leads out of"),
     ],
 )
 def test_pretrain_on_a_bad_lerobot_dataset_is_one_error_line(tmp_path, capsys, damage, message):
     root = copy_fixture(tmp_path)
     damage(root)
-    argv = [*TINY_FLAGS, "--data_path", str(root), "--camera", TOP, "--output_dir", str(tmp_path / "run")]
+    _assert_one_error_line(root, TOP, tmp_path, capsys, message)
+
+
+@pytest.mark.parametrize(
+    "damage,message",
+    [
+        (lambda root: edit_info(root, chunks_size=0), "info.json: chunks_size must be an integer >= 1, not 0"),
+        (lambda root: (root / "meta" / "episodes.jsonl").write_text('{"episode_index": 0}\n'), "has no length"),
+        (lambda root: edit_info(root, video_path="/{video_key}/{episode_index}.mp4"), "leads out of"),
+    ],
+)
+def test_pretrain_on_a_bad_v21_dataset_is_one_error_line(tmp_path, capsys, damage, message):
+    write_v21(tmp_path / "v21", [5, 7])
+    damage(tmp_path / "v21")
+    _assert_one_error_line(tmp_path / "v21", "observation.images.cam", tmp_path, capsys, message)
+
+
+def _assert_one_error_line(root: Path, camera: str, tmp_path: Path, capsys, message: str) -> None:
+    argv = [*TINY_FLAGS, "--data_path", str(root), "--camera", camera, "--output_dir", str(tmp_path / "run")]
     assert cli([*argv, "--max_steps", "1"]) == 1
     err = capsys.readouterr().err
     last = err.strip().splitlines()[-1]
