@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -437,6 +438,12 @@ def test_bad_v21_metadata_is_an_error(tmp_path, v21_root, damage, message):
     damage(root)
     with pytest.raises(DatasetError, match=message):
         read_dataset(root).video_frames("observation.images.cam")
+
+
+def test_without_pyarrow_the_error_names_the_extra(v21_root, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow then fails
+    with pytest.raises(ModuleNotFoundError, match=r"pip install 'rsp-zoo\[lerobot\]'"):
+        read_dataset(v21_root)
 
 
 def test_a_v21_episode_longer_than_its_video_is_an_error(tmp_path, v21_root):

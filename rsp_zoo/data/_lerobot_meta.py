@@ -47,14 +47,16 @@ REQUIRED_FIELDS = {"v3.0": ("video_key", "chunk_index", "file_index"), "v2": ("v
 _WIDTH = re.compile(r"(?:0?[1-9]\d?)?d")  # :d, :3d, :03d, :06d
 
 
-def pyarrow_parquet():  # pyarrow.parquet, an optional dependency
+def _pyarrow() -> Any:
+    """``pyarrow`` with ``pyarrow.parquet`` loaded: an optional dependency, so its absence names the extra."""
     try:
-        import pyarrow.parquet as pq
+        import pyarrow
+        import pyarrow.parquet
     except ModuleNotFoundError:
         raise ModuleNotFoundError(
             "reading LeRobot datasets needs pyarrow: pip install 'rsp-zoo[lerobot]'", name="pyarrow"
         ) from None
-    return pq
+    return pyarrow
 
 
 @dataclass(frozen=True)
@@ -96,9 +98,8 @@ def parquet_files(root: Path, folder: str) -> list[Path]:
 
 def read_parquet(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> Any:
     """The ``required`` columns of a parquet file, with those of ``optional`` it has; DatasetError naming it."""
-    import pyarrow as pa
-
-    pq = pyarrow_parquet()
+    pa = _pyarrow()
+    pq = pa.parquet
     try:
         names = pq.read_schema(path).names
         missing = [c for c in required if c not in names]
@@ -269,8 +270,7 @@ def read_frame_table(
     ``lengths``: each episode's length in the episodes metadata (``episodes`` names it in messages);
     ``starts``: each episode's ``dataset_from_index`` where the metadata records it (v3.0).
     """
-    import pyarrow as pa
-
+    pa = _pyarrow()
     files = parquet_files(root, "data")
     if not files:
         raise DatasetError(f"the LeRobot dataset {root} has no data/**.parquet files")
