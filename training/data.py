@@ -1,11 +1,11 @@
 """Frame pairs from a folder tree of videos (paper section 4.1; docs/method.md, Inputs).
 
-* :func:`build_index` finds the videos (``rsp_zoo.video.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
+* :func:`build_index` finds the videos (``rsp_zoo.data.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
   in any tree, Kinetics-400's ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
   that cannot be read, are empty or too short are reported, counted and left out. A LeRobot dataset
-  root (``meta/info.json``; :mod:`rsp_zoo.lerobot`) gives one entry per episode and camera instead:
+  root (``meta/info.json``; :mod:`rsp_zoo.data._lerobot`) gives one entry per episode and camera instead:
   a clip of its camera's mp4 from ``start_frame``, so that no pair spans two episodes.
-* :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
+* :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.data``),
   applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
   times per video. Its randomness is a pure function of (seed, epoch, index), so a resumed run
   sees exactly the batches an uninterrupted one would, whatever the number of workers.
@@ -142,25 +142,21 @@ def build_lerobot_index(
 ) -> dict[str, Any]:
     """The index of a LeRobot dataset: one entry per episode and camera, a clip of the camera's mp4.
 
-    Episode boundaries come from the dataset's episodes metadata (:mod:`rsp_zoo.lerobot`): an
+    Episode boundaries come from the dataset's episodes metadata (:mod:`rsp_zoo.data._lerobot`): an
     entry's frames are ``start_frame .. start_frame + num_frames - 1`` of ``path``, which in v3.0
-    holds other episodes before and after them. Each mp4 is probed once, to check it holds them.
-    The index is rewritten to ``index_path`` each time (it costs no decoding).
+    holds other episodes before and after them. The reader checks the metadata, the data table
+    and that each mp4 (probed once) holds its episodes: inconsistent metadata raises; an mp4 that
+    cannot be read has its episodes skipped. The index is rewritten to ``index_path`` each time.
 
     Returns:
         ``{"version", "root", "source", "videos": [{"path", "num_frames", "start_frame", "dataset",
         "episode_index", "camera"}], "skipped": [...]}``.
     """
     dataset = read_dataset(root)
-    probed: dict[str, int | str] = {}  # video path -> frames it holds, or why it cannot be read
     videos, skipped = [], []
     for camera in dataset.check_cameras(cameras):
+        held = dataset.video_frames(camera)  # frames per mp4, or why it cannot be read
         for clip in dataset.clips[camera]:
-            if clip.video not in probed:
-                try:
-                    probed[clip.video] = probe(dataset.root / clip.video).num_frames
-                except ValueError as err:
-                    probed[clip.video] = str(err)
             entry: dict[str, Any] = {
                 "path": clip.video,
                 "num_frames": clip.length,
@@ -169,11 +165,8 @@ def build_lerobot_index(
                 "episode_index": clip.episode_index,
                 "camera": camera,
             }
-            held = probed[clip.video]
-            if isinstance(held, str):
-                entry["reason"] = held
-            elif clip.start_frame + clip.length > held:
-                entry["reason"] = f"episode ends at frame {clip.start_frame + clip.length - 1}, the video has {held}"
+            if isinstance(held[clip.video], str):
+                entry["reason"] = held[clip.video]
             elif clip.length < min_frames:
                 entry["reason"] = f"only {clip.length} frames (need at least {min_frames})"
             (skipped if "reason" in entry else videos).append(entry)
