@@ -7,7 +7,7 @@ them only when one of them is the command; this module itself imports nothing he
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from .onnx_export import ExportReport
 
 from .cli_common import MAX_IMAGE_SIDE, add_weights_options, device_name, image_side, positive_int
+from .fileio import check_new_output
 
 
 def _load_model(args: argparse.Namespace) -> VisionTransformer:
@@ -37,20 +38,22 @@ def _load_model(args: argparse.Namespace) -> VisionTransformer:
     return model
 
 
-def _out_file(name: str, suffixes: Sequence[str]) -> Path:
+def _out_file(name: str, suffixes: Sequence[str], option: str = "--out") -> Path:
     out = Path(name)
     if out.suffix.lower() not in suffixes:
-        raise ValueError(f"--out {name!r} must end in {' or '.join(suffixes)}")
-    if out.is_dir():
-        raise ValueError(
-            f"--out {name!r} is a folder: name the file to write, e.g. {str(out / ('emb' + suffixes[0]))!r}"
-        )
+        raise ValueError(f"{option} {name!r} must end in {' or '.join(suffixes)}")
     return out
+
+
+def _check_outputs(args: argparse.Namespace, files: Mapping[Path, str], inputs: Sequence[str] = ()) -> None:
+    """Refuse, before the model loads, any file the command would write that must not be (``check_new_output``)."""
+    for file, role in files.items():
+        check_new_output(file, overwrite=args.overwrite, inputs=inputs, role=role)
 
 
 def cmd_embed(args: argparse.Namespace) -> int:
     """Embed images / folders / videos and write .npy or .safetensors (or a LeRobot camera, see --lerobot)."""
-    from .embed import collect_inputs, embed, save_embeddings
+    from .embed import collect_inputs, embed, output_files, save_embeddings
 
     if args.lerobot:
         return _embed_lerobot(args)
@@ -59,12 +62,13 @@ def cmd_embed(args: argparse.Namespace) -> int:
     if args.name is None or not args.inputs:
         raise ValueError("name the model and the inputs: rsp-zoo embed NAME INPUT... --out FILE (or --lerobot ROOT)")
     out = _out_file(args.out, (".npy", ".safetensors"))
+    _check_outputs(args, output_files(out), args.inputs)
     inputs = collect_inputs(args.inputs)  # before loading the model: a typo fails fast
     model = _load_model(args)
     frames = {"frame_step": args.frame_step, "max_frames": args.max_frames, "allow_partial": args.allow_partial}
     result = embed(model, inputs, **frames, **_engine_options(args))
     result.metadata["model"] = args.name
-    written = save_embeddings(result, out)
+    written = save_embeddings(result, out, overwrite=args.overwrite)
     shape = "x".join(str(v) for v in result.array.shape)
     print(
         f"wrote {shape} {args.output} embeddings ({result.backend} {result.precision}) "
@@ -103,12 +107,13 @@ def _embed_lerobot(args: argparse.Namespace) -> int:
     if args.frame_step != 1 or args.max_frames or args.allow_partial:
         raise ValueError("--frame-step, --max-frames and --allow-partial apply to video files, not to --lerobot")
     out = _out_file(args.out, SUFFIXES)
+    _check_outputs(args, {out: ""}, [args.lerobot])  # e.g. not the dataset's own data/chunk-000/file-000.parquet
     read_dataset(args.lerobot).check_cameras([args.camera] if args.camera else None)  # fails fast, before the model
     args.name = args.name or rsp_zoo.DEFAULT_MODEL
     model = _load_model(args)
     result = embed_lerobot(model, args.lerobot, args.camera, **_engine_options(args))
     result.metadata["model"] = args.name
-    written = save_lerobot_embeddings(result, out)
+    written = save_lerobot_embeddings(result, out, overwrite=args.overwrite)
     shape = "x".join(str(v) for v in result.array.shape)
     meta = result.metadata
     print(
@@ -129,12 +134,15 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if args.int8 and (args.fp16 or args.dynamic_size):
         raise ValueError("--int8 quantises a fixed-size fp32 graph: drop --fp16 and --dynamic-size")
+    target = _out_file(args.onnx, (".onnx",), "--onnx")
+    graph = target.with_name(target.stem + ".fp32.onnx") if args.int8 else target
+    files = {target: "", graph: f"the fp32 graph kept beside {target.name}"} if args.int8 else {target: ""}
+    _check_outputs(args, files, [args.verify_input] if args.verify_input else [])
     model = _load_model(args)
     real = _real_frames(args.verify_input, model) if args.verify_input else None
-    target = Path(args.onnx)
     report = export_onnx(
         model,
-        target.with_name(target.stem + ".fp32.onnx") if args.int8 else target,
+        graph,
         img_size=None,  # the model's input size (after --img-size)
         dynamic_size=args.dynamic_size,
         opset=args.opset,
@@ -142,6 +150,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         preprocess_in_graph=args.preprocess_in_graph,
         verify=not args.no_verify,
         real_frames=real,
+        overwrite=args.overwrite,
     )
     dtype = "uint8" if report.preprocess_in_graph else "float32"
     print(f"wrote {report.path} (opset {report.opset}, {'fp16' if report.fp16 else 'fp32'} weights)")
@@ -179,6 +188,7 @@ def _quantize(
         preprocess_in_graph=args.preprocess_in_graph,
         real_frames=real,
         verify=not args.no_verify,
+        overwrite=args.overwrite,
     )
     print(f"wrote {quant.path} (int8 weights, dynamic int8 activations; fp32 graph kept at {report.path})")
     for note in quant.notes:
@@ -238,7 +248,14 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
     _add_model_options(p, name_optional=True)
     p.add_argument("inputs", metavar="INPUT", nargs="*", help="image files, folders of images, video files")
     p.add_argument(
-        "--out", required=True, help="output file: .npy or .safetensors (--lerobot: .safetensors or .parquet)"
+        "--out",
+        required=True,
+        help="output file: .npy or .safetensors (--lerobot: .safetensors or .parquet, outside the dataset)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out (and, for NAME.npy, the NAME.json beside it); without it they are refused",
     )
     p.add_argument("--lerobot", metavar="ROOT", help="a local LeRobot dataset root (holding meta/info.json)")
     p.add_argument("--camera", metavar="KEY", help="with --lerobot: the camera, e.g. observation.images.top")
@@ -292,6 +309,11 @@ def add_export_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
     )
     _add_model_options(p)
     p.add_argument("--onnx", required=True, metavar="OUT", help="the .onnx file to write")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing OUT (and OUT.fp32.onnx with --int8); without it they are refused",
+    )
     p.add_argument(
         "--opset",
         type=positive_int,

@@ -29,7 +29,7 @@ from timm.models.vision_transformer import VisionTransformer
 
 from . import calibrate
 from .engine import AUTO, check_engine
-from .fileio import IMAGE_SUFFIXES, atomic_write, read_image
+from .fileio import IMAGE_SUFFIXES, atomic_write, check_new_output, read_image
 from .video import VIDEO_SUFFIXES
 
 OUTPUTS = ("cls", "patch", "grid")
@@ -316,26 +316,38 @@ def _sidecar(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
-def save_embeddings(result: Embeddings, path: str | Path) -> list[Path]:
+def output_files(path: str | Path) -> dict[Path, str]:
+    """The files :func:`save_embeddings` writes for ``path``, each with what it is when the user did not name it."""
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        return {path: "", _sidecar(path): f"the input order written beside {path.name}"}
+    return {path: ""}
+
+
+def save_embeddings(result: Embeddings, path: str | Path, *, overwrite: bool = True) -> list[Path]:
     """Write ``result`` as ``.npy`` (+ ``NAME.json`` with the header and input order) or ``.safetensors``.
 
-    Returns the files written. Raises ValueError for another suffix.
+    With ``overwrite=False`` nothing is written when either file exists (OutputExistsError); a folder
+    is always refused (see :func:`rsp_zoo.fileio.check_new_output`). Returns the files written.
+    Raises ValueError for another suffix.
     """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".npy", ".safetensors"):
         raise ValueError(f"output file {str(path)!r} must end in .npy or .safetensors")
+    files = output_files(path)
+    for file, role in files.items():  # all before any: a refused sidecar leaves no .npy without its order
+        check_new_output(file, overwrite=overwrite, role=role)
     header = _header(result)
     if suffix == ".npy":
-        sidecar = _sidecar(path)
-        atomic_write(path, functools.partial(np.save, arr=result.array))
-        atomic_write(sidecar, json.dumps(header, indent=1) + "\n")
-        return [path, sidecar]
+        atomic_write(path, functools.partial(np.save, arr=result.array), overwrite=overwrite)
+        atomic_write(_sidecar(path), json.dumps(header, indent=1) + "\n", overwrite=overwrite)
+        return list(files)
     from safetensors.numpy import save
 
     # safetensors metadata is str -> str: the header travels as one JSON string.
     tensors = {"embeddings": np.ascontiguousarray(result.array)}
-    atomic_write(path, save(tensors, metadata={"rsp_zoo": json.dumps(header)}))
+    atomic_write(path, save(tensors, metadata={"rsp_zoo": json.dumps(header)}), overwrite=overwrite)
     return [path]
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from timm.models.vision_transformer import VisionTransformer
 
 from .embed import Embeddings, _header, embed_frames
-from .fileio import atomic_write, sha256_file
+from .fileio import atomic_write, check_new_output, sha256_file
 from .lerobot import INDEX_COLUMNS, read_dataset
 
 SUFFIXES = (".safetensors", ".parquet")
@@ -70,23 +70,27 @@ def lerobot_header(result: Embeddings) -> dict[str, Any]:
     return {**header, "columns": list(INDEX_COLUMNS)}
 
 
-def save_lerobot_embeddings(result: Embeddings, path: str | Path) -> Path:
-    """Write :func:`embed_lerobot`'s result as ``.safetensors`` or ``.parquet`` (see the module docstring)."""
+def save_lerobot_embeddings(result: Embeddings, path: str | Path, *, overwrite: bool = True) -> Path:
+    """Write :func:`embed_lerobot`'s result as ``.safetensors`` or ``.parquet`` (see the module docstring).
+
+    ``overwrite=False`` refuses an existing file (OutputExistsError), as :func:`rsp_zoo.fileio.check_new_output`.
+    """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise ValueError(f"output file {str(path)!r} must end in {' or '.join(SUFFIXES)} for --lerobot")
+    check_new_output(path, overwrite=overwrite)
     columns = {name: np.array([r[name] for r in result.records], dtype=np.int64) for name in INDEX_COLUMNS}
     header = json.dumps(lerobot_header(result))
     if suffix == ".safetensors":
         from safetensors.numpy import save
 
         tensors = {"embeddings": np.ascontiguousarray(result.array), **columns}
-        return atomic_write(path, save(tensors, metadata={"rsp_zoo": header}))
+        return atomic_write(path, save(tensors, metadata={"rsp_zoo": header}), overwrite=overwrite)
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     flat = np.ascontiguousarray(result.array.reshape(len(result.array), -1))
     embedding = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), flat.shape[1])
     table = pa.table({**columns, "embedding": embedding}).replace_schema_metadata({"rsp_zoo": header})
-    return atomic_write(path, lambda handle: pq.write_table(table, handle))
+    return atomic_write(path, lambda handle: pq.write_table(table, handle), overwrite=overwrite)

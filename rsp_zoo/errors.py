@@ -29,3 +29,11 @@ class ImageTooLargeError(RspZooError, ValueError):
 
 class CachePathError(RspZooError, OSError):
     """A path of the zoo cache is a link that leads out of it: the zoo writes and deletes nothing through it."""
+
+
+class OutputPathError(RspZooError, ValueError):
+    """An output path is refused: a folder, a path under a file, or one inside an input it would overwrite."""
+
+
+class OutputExistsError(OutputPathError, FileExistsError):
+    """An output file (or a file written beside it) exists and replacing it was not asked for (``--overwrite``)."""

@@ -5,6 +5,10 @@ the bytes go to a temporary file in the same folder, are fsynced, and the file i
 the target (``os.replace`` is atomic within a file system); the folder is fsynced as well so the
 rename survives a power cut. On any error, interruption included, the temporary file is removed
 and an existing file under the final name is left untouched.
+
+What the command line writes follows one rule, :func:`check_new_output`: an existing output is
+replaced only when asked (``--overwrite``), never a folder, and never a file inside the inputs.
+With ``overwrite=False`` the final rename cannot replace a file that appeared meanwhile either.
 """
 
 from __future__ import annotations
@@ -12,12 +16,12 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from .errors import ImageTooLargeError
+from .errors import ImageTooLargeError, OutputExistsError, OutputPathError
 
 if TYPE_CHECKING:  # NumPy and PIL are imported by the image functions: the writer serves torch-free commands
     import numpy as np
@@ -49,21 +53,103 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write(path: str | os.PathLike[str], content: bytes | str | Writer) -> Path:
+def _refusal(
+    path: Path, overwrite: bool, inputs: Iterable[str | os.PathLike[str]], role: str, folder: bool = False
+) -> OutputPathError | None:
+    """Why writing ``path`` is refused (see :func:`check_new_output`), or None."""
+    shown = f"{path} ({role})" if role else str(path)
+    if not folder and path.is_dir():
+        return OutputPathError(f"{shown} is a folder: name the file to write")
+    if folder and os.path.lexists(path) and not path.is_dir():
+        return OutputPathError(f"{shown} is a file: name the folder to write")
+    parent = next(p for p in path.absolute().parents if os.path.lexists(p))
+    if not parent.is_dir():
+        return OutputPathError(f"{shown} cannot be written: {parent} is a file, not a folder")
+    real = path.resolve()
+    for given in inputs:
+        source = Path(given).resolve()
+        if real == source or source in real.parents:  # writing there would replace what is being read
+            where = "is the input" if real == source else "lies inside the input"
+            return OutputPathError(f"{shown} {where} {given}: write the output outside the inputs")
+    # lexists: a link, dangling or not, is a file the write would replace
+    if not folder and not overwrite and os.path.lexists(path):
+        return OutputExistsError(f"{shown} exists: pass --overwrite (overwrite=True) to replace it, or write elsewhere")
+    return None
+
+
+def check_new_output(
+    path: str | os.PathLike[str],
+    *,
+    overwrite: bool = False,
+    inputs: Iterable[str | os.PathLike[str]] = (),
+    role: str = "",
+    folder: bool = False,
+) -> Path:
+    """Refuse an output path whose writing would lose a file; returns it as a :class:`~pathlib.Path`.
+
+    Refused always: an existing folder, a path under a file, a path that is one of ``inputs`` or
+    lies inside one of them (a dataset's own files). Refused unless ``overwrite``: an existing file
+    or link (a write replaces the link, never its target). A missing parent folder is fine: the
+    writers create it. With ``folder=True`` the path is a results folder the command fills and
+    resumes (``rsp-zoo eval --out``): an existing folder is fine, an existing file is refused.
+
+    Args:
+        path: the file about to be written.
+        overwrite: whether an existing file may be replaced.
+        inputs: the files and folders the command reads.
+        role: what the file is, when the user did not name it (e.g. the JSON written beside a ``.npy``).
+        folder: ``path`` is a folder to write into, not a file.
+
+    Raises:
+        OutputExistsError: the file exists and ``overwrite`` is False.
+        OutputPathError: any other refusal.
+    """
+    path = Path(path)
+    error = _refusal(path, overwrite, inputs, role, folder)
+    if error is not None:
+        raise error
+    return path
+
+
+def _temporary_beside(path: Path, suffix: str = ".partial") -> IO[bytes]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # A dot name ending in .partial: never mistaken for a finished file by a glob or a reader.
+    return tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=suffix, delete=False)
+
+
+def _commit(temporary: str, path: Path, overwrite: bool) -> None:
+    """Rename the finished ``temporary`` to ``path``; over an existing file only with ``overwrite``."""
+    os.chmod(temporary, 0o666 & ~_umask())  # NamedTemporaryFile is owner-only; give the usual mode
+    if overwrite:
+        os.replace(temporary, path)
+    else:
+        try:
+            os.link(temporary, path)  # fails on an existing name: no moment where another file is replaced
+        except FileExistsError:
+            raise _refusal(path, False, (), "") or FileExistsError(path) from None
+        except OSError:  # no hard links on this file system (FAT, some network shares): check, then rename
+            check_new_output(path)
+            os.replace(temporary, path)
+        else:
+            os.unlink(temporary)
+    _fsync_dir(path.parent)
+
+
+def atomic_write(path: str | os.PathLike[str], content: bytes | str | Writer, *, overwrite: bool = True) -> Path:
     """Write ``path`` atomically (see the module docstring); its folder is created if needed.
 
     Args:
         path: the final file name.
         content: the bytes (a ``str`` is written as UTF-8), or a callable that writes to the open
             binary handle (e.g. ``lambda f: torch.save(state, f)``).
+        overwrite: replace an existing file (the default); False raises :class:`OutputExistsError`
+            instead, and leaves the existing file as it was.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A dot name ending in .partial: never mistaken for a finished file by a glob or a reader.
-    handle = tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".partial", delete=False)
+    handle = _temporary_beside(path)
     try:
         with handle:
             if callable(content):
@@ -72,13 +158,33 @@ def atomic_write(path: str | os.PathLike[str], content: bytes | str | Writer) ->
                 handle.write(content.encode() if isinstance(content, str) else content)
             handle.flush()
             os.fsync(handle.fileno())
-        os.chmod(handle.name, 0o666 & ~_umask())  # NamedTemporaryFile is owner-only; give the usual mode
-        os.replace(handle.name, path)
+        _commit(handle.name, path, overwrite)
     except BaseException:
         Path(handle.name).unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
     return path
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike[str], *, overwrite: bool = True) -> Iterator[Path]:
+    """A temporary name beside ``path`` for writers that want a file name, not a handle (ONNX export and
+    quantisation); when the block completes the file is fsynced and renamed to ``path`` as by
+    :func:`atomic_write`, and on any error it is removed. The name keeps ``path``'s suffix.
+    """
+    path = Path(path)
+    with _temporary_beside(path, suffix=f".partial{path.suffix}") as handle:
+        temporary = Path(handle.name)
+    try:
+        yield temporary
+        fd = os.open(temporary, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        _commit(str(temporary), path, overwrite)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def pil_to_rgb(image: PIL.Image.Image) -> PIL.Image.Image:

@@ -32,6 +32,7 @@ from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from .errors import RspZooError
+from .fileio import atomic_path, check_new_output
 from .preprocessing import denormalize_to_uint8, normalize
 
 OUTPUT_NAMES = ("cls", "patch_tokens")
@@ -229,6 +230,7 @@ def export_onnx(
     verify: bool = True,
     real_frames: np.ndarray | None = None,
     batch_sizes: Sequence[int] = VERIFY_BATCH_SIZES,
+    overwrite: bool = True,
 ) -> ExportReport:
     """Export ``model`` to ONNX and check it in ONNX Runtime against PyTorch.
 
@@ -245,6 +247,8 @@ def export_onnx(
         real_frames: uint8 (N, H, W, 3) frames for the real-image check; default
             :func:`default_real_frames`. They are resized to the input size.
         batch_sizes: batch sizes for the checks.
+        overwrite: replace an existing file at ``path``; False refuses it (OutputExistsError). The
+            graph is traced to a temporary name and renamed to ``path`` once complete.
 
     Returns:
         An :class:`ExportReport`; ``report.ok`` says whether every difference stayed under
@@ -259,8 +263,7 @@ def export_onnx(
         raise ValueError(f"opset {opset} is not supported: choose {MIN_OPSET} to {MAX_OPSET} (default {DEFAULT_OPSET})")
     if dynamic_size and opset < MIN_DYNAMIC_SIZE_OPSET:
         raise ValueError(f"--dynamic-size needs opset {MIN_DYNAMIC_SIZE_OPSET} or later, got {opset}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = check_new_output(path, overwrite=overwrite)
     if dynamic_size:
         if not model.dynamic_img_size:
             raise ValueError("dynamic-size export needs a model built with dynamic_img_size=True (rsp_zoo.load does)")
@@ -269,7 +272,8 @@ def export_onnx(
         source = fixed_size_copy(model, size)
     wrapper = ExportableEncoder(source, preprocess_in_graph=preprocess_in_graph, fp16=fp16).eval()
     input_name = "frames" if preprocess_in_graph else "images"
-    _trace_to_onnx(wrapper, path, size, opset=opset, dynamic_size=dynamic_size, input_name=input_name)
+    with atomic_path(path, overwrite=overwrite) as partial:
+        _trace_to_onnx(wrapper, partial, size, opset=opset, dynamic_size=dynamic_size, input_name=input_name)
 
     patch = source.patch_embed.patch_size[0]
     grid = (size[0] // patch) * (size[1] // patch)

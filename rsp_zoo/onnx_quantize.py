@@ -24,6 +24,7 @@ import torch
 from timm.models.vision_transformer import VisionTransformer
 
 from . import runtime
+from .fileio import atomic_path, check_new_output
 from .onnx_export import ExportableEncoder, default_real_frames, fixed_size_copy, frames_to_input
 from .preprocessing import denormalize_to_uint8
 
@@ -67,6 +68,7 @@ def quantize_int8(
     real_frames: np.ndarray | None = None,
     verify: bool = True,
     method: str = "dynamic",
+    overwrite: bool = True,
 ) -> QuantizeReport:
     """Quantise ``fp32_graph`` (from :func:`rsp_zoo.onnx_export.export_onnx`, fixed size) to int8 at ``path``.
 
@@ -80,24 +82,25 @@ def quantize_int8(
         verify: compare against eager fp32 on real frames at batch 1 and 7.
         method: ``"dynamic"`` (activation ranges per call) or ``"static"`` (QDQ, ranges calibrated
             on ``STATIC_CALIBRATION_FRAMES`` real frames: ``real_frames`` or the sample clips).
+        overwrite: replace an existing file at ``path``; False refuses it (OutputExistsError). The
+            graph is written to a temporary name and renamed to ``path`` once complete.
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     if method not in QUANT_METHODS:
         raise ValueError(f"method must be one of {', '.join(QUANT_METHODS)}, got {method!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = check_new_output(path, overwrite=overwrite)
     reduce_range = not runtime.cpu_has_int8_dot()
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)  # quantize_dynamic logs an advisory warning on every call
     try:
-        if method == "static":
-            _quantize_static(model, fp32_graph, path, img_size, preprocess_in_graph, real_frames, reduce_range)
-        else:
-            quantize_dynamic(
-                str(fp32_graph), str(path), weight_type=QuantType.QInt8, per_channel=True, reduce_range=reduce_range
-            )
+        with atomic_path(path, overwrite=overwrite) as partial:
+            if method == "static":
+                _quantize_static(model, fp32_graph, partial, img_size, preprocess_in_graph, real_frames, reduce_range)
+            else:
+                options = {"weight_type": QuantType.QInt8, "per_channel": True, "reduce_range": reduce_range}
+                quantize_dynamic(str(fp32_graph), str(partial), **options)
     finally:
         root.setLevel(level)
     report = QuantizeReport(path=path, source=Path(fp32_graph), reduce_range=reduce_range, method=method)

@@ -90,6 +90,7 @@ def test_export_int8_command_writes_and_checks_the_quantised_graph(tmp_path, cap
     assert "parity ok" in printed and "int8 vs fp32 cosine" in printed and printed.rstrip().endswith("ok")
     assert "MatMulInteger" in {n.op_type for n in onnx.load(str(out)).graph.node}
     assert (tmp_path / "enc.fp32.onnx").is_file()
+    argv.append("--overwrite")  # the reruns replace both graphs
     monkeypatch.setitem(onnx_quantize.INT8_MIN_COSINE, "patch_tokens", 1.01)
     assert main(argv) == 1
     assert capsys.readouterr().out.rstrip().endswith("FAILED")

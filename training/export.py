@@ -33,6 +33,7 @@ from .zoo import (
     RspZooError,
     add_user_model,
     atomic_write,
+    check_new_output,
     create_encoder,
     encoder_state_dict,
     golden_stats,
@@ -92,15 +93,17 @@ def _listed(keys: list[str], shown: int = 4) -> str:
 
 
 def export_encoder(
-    checkpoint: str | Path, out: str | Path, dtype: torch.dtype = torch.float32
+    checkpoint: str | Path, out: str | Path, dtype: torch.dtype = torch.float32, *, overwrite: bool = True
 ) -> tuple[Path, ModelConfig, dict[str, Any]]:
     """Write the checkpoint's encoder as safetensors (atomically) and check ``rsp_zoo`` can build it.
 
     ``dtype`` is the stored precision (float16 halves the file; the zoo loads it into float32).
+    ``out`` is never the checkpoint itself; an existing ``out`` is replaced only with ``overwrite``.
 
     Returns:
         (the file, the model config, the run's settings by field name plus ``_step`` and the ``_golden`` record).
     """
+    check_new_output(out, overwrite=overwrite, inputs=[checkpoint])  # before the minutes of loading
     state = load_checkpoint(checkpoint)
     if "model_config" not in state:
         raise ValueError(
@@ -127,7 +130,7 @@ def export_encoder(
     # The golden [CLS] record `rsp-zoo verify` checks, from the stored (possibly float16) weights.
     golden = golden_stats(encoder.eval())
     metadata = {"format": "pt", "architecture": cfg.timm_arch, "model_kwargs": json.dumps(entry["model_kwargs"])}
-    out = atomic_write(out, safetensors_bytes(tensors, metadata))
+    out = atomic_write(out, safetensors_bytes(tensors, metadata), overwrite=overwrite)
     args: dict[str, Any] = {f.name: getattr(getattr(run, section), f.name) for section, f in config_fields()}
     args["_world_size"] = int(state.get("world_size", 1))
     args["_step"] = int(state.get("step", 0))
@@ -198,6 +201,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("checkpoint", help="a checkpoint-*.pth written by training/pretrain.py")
     p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_metaworld)")
     p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.add_argument(
         "--manifest",
         default=None,
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     a = p.parse_args(argv)
     out = Path(a.out) if a.out else Path(a.checkpoint).with_name(f"{a.name}.safetensors")
-    path, cfg, args = export_encoder(a.checkpoint, out, getattr(torch, a.dtype))
+    path, cfg, args = export_encoder(a.checkpoint, out, getattr(torch, a.dtype), overwrite=a.overwrite)
     entry = make_entry(path, cfg, args, a.description, a.license or "MIT")
     if a.manifest:
         given = frozenset(f for f, value in (("description", a.description), ("license", a.license)) if value)

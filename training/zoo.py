@@ -15,7 +15,7 @@ from rsp_zoo.architectures import VIT_SIZES
 from rsp_zoo.convert import encoder_state_dict
 from rsp_zoo.errors import CheckpointError, RspZooError
 from rsp_zoo.factory import create_encoder
-from rsp_zoo.fileio import atomic_write
+from rsp_zoo.fileio import atomic_write, check_new_output
 from rsp_zoo.lerobot import is_lerobot_root, read_dataset
 from rsp_zoo.memory import reuse_freed_memory
 from rsp_zoo.pos_embed import sincos_2d
@@ -49,6 +49,7 @@ __all__ = [
     "add_user_model",
     "atomic_write",
     "autocast",
+    "check_new_output",
     "create_encoder",
     "denormalize_to_uint8",
     "encoder_state_dict",

@@ -14,6 +14,7 @@ import json
 from typing import Any
 
 from ..cli_common import add_weights_options, device_name, format_table, image_side, positive_int
+from ..fileio import check_new_output
 from .benchmarks import BENCHMARKS, Benchmark
 from .robot.cli import add_metaworld_parser
 
@@ -143,6 +144,8 @@ def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, An
 
     if not args.out:
         raise ValueError("--out DIR is required with --model: it receives the predictions and the summary")
+    # Inside --data a prediction could land on a ground-truth file (e.g. --out DATA/Annotations/480p).
+    check_new_output(args.out, inputs=[args.data], folder=True)
     config = get_preset(
         bench.name, topk=args.topk, radius=args.radius, queue_size=args.queue, temperature=args.temperature
     )

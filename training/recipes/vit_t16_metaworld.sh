@@ -43,8 +43,8 @@ CKPT="$RUN/checkpoint-$(printf %08d "$STEPS").pth"
   --warmup_steps 200 --clip_grad 1.0 --latent_concat channel \
   --data_path "$DATA/train" --max_steps "$STEPS" --seed 0 --precision auto \
   --output_dir "$RUN" --device cpu --save_every 500 --vis_every 1000 --resume auto --no_progress "${TRAIN_FLAGS[@]}"
-# 3. Export the encoder into the package (fp16 safetensors) and the package manifest.
-"$PY" -m training.export "$CKPT" --name vit_t16_metaworld \
+# 3. Export the encoder into the package (fp16 safetensors, replacing the shipped file) and the package manifest.
+"$PY" -m training.export "$CKPT" --name vit_t16_metaworld --overwrite \
   --out rsp_zoo/weights/vit_t16_metaworld.safetensors --manifest weights_manifest.json --dtype float16
 # 4. Measure beside random init: frame prediction and label propagation, then the MetaWorld probe.
 "$PY" -m training.recipes.default_model_report "$CKPT" --held_out "$DATA/held_out" \
