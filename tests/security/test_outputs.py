@@ -1,6 +1,6 @@
 """Outputs never replace a user's file unasked (issue 30, item 1).
 
-Every command that writes a file follows ``rsp_zoo.fileio.check_new_output``: an existing output,
+Every command that writes a file follows ``rsp_zoo.data._fileio.check_new_output``: an existing output,
 or a file written beside it that the user never named (the ``.json`` beside a ``.npy``), is refused
 in one line naming it and ``--overwrite``; a folder, a path under a file and a path inside the
 inputs are refused even with ``--overwrite``; writes go to a temporary name renamed when complete.
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rsp_zoo.cli import main
+from rsp_zoo.cli._main import main
+from rsp_zoo.data._fileio import atomic_path, atomic_write, check_new_output
 from rsp_zoo.errors import OutputExistsError, OutputPathError, RspZooError
-from rsp_zoo.fileio import atomic_path, atomic_write, check_new_output
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_tiny"
 TOP = "observation.images.top"
