@@ -47,6 +47,8 @@ def _out_file(name: str, suffixes: Sequence[str], option: str = "--out") -> Path
 
 def _check_outputs(args: argparse.Namespace, files: Mapping[Path, str], inputs: Sequence[str] = ()) -> None:
     """Refuse, before the model loads, any file the command would write that must not be (``check_new_output``)."""
+    if args.name and Path(args.name).is_file():  # a weights file given as the model is read too
+        inputs = [*inputs, args.name]
     for file, role in files.items():
         check_new_output(file, overwrite=args.overwrite, inputs=inputs, role=role)
 

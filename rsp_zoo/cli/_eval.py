@@ -172,6 +172,8 @@ def _score_folder(args: argparse.Namespace, bench: Benchmark, options: dict[str,
     """Score ``--results``, write its tables (into ``--out``, else the results folder); returns the summary."""
     from rsp_zoo.eval.run import score_results
 
+    if args.out:  # checked before the minutes of scoring
+        check_new_output(args.out, inputs=[args.data], folder=True)
     scores = score_results(
         bench, args.data, args.results, sequences=args.sequences, progress=not args.no_progress, **options
     )

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from rsp_zoo.cli._common import positive_int
+from rsp_zoo.data._fileio import check_new_output
 from rsp_zoo.envs.metaworld import CAMERA, TASKS
 from rsp_zoo.eval.robot.protocol import PROTOCOLS
 
@@ -97,6 +98,7 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
 
 
 def cmd_metaworld(args: argparse.Namespace) -> int:
+    check_new_output(args.out, folder=True)  # resumed run folder: a file there is refused, before MuJoCo starts
     from rsp_zoo.eval.robot.probe import run_metaworld
     from rsp_zoo.eval.robot.report import format_table
 
@@ -154,6 +156,7 @@ def add_metaworld_state_parser(benchmarks: argparse._SubParsersAction) -> argpar
 
 
 def cmd_metaworld_state(args: argparse.Namespace) -> int:
+    check_new_output(args.out, folder=True)  # resumed run folder: a file there is refused, before MuJoCo starts
     from rsp_zoo.eval.robot.state_probe import format_state_table, run_state_probe
 
     summary = run_state_probe(
@@ -193,6 +196,7 @@ def add_metaworld_davis_parser(data: argparse._SubParsersAction) -> argparse.Arg
 
 
 def cmd_metaworld_davis(args: argparse.Namespace) -> int:
+    check_new_output(args.out, folder=True)  # resumed run folder: a file there is refused, before MuJoCo starts
     from rsp_zoo.eval.robot.davis_export import export_metaworld_davis
 
     root = export_metaworld_davis(

@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from rsp_zoo import __version__
-from rsp_zoo.data._fileio import atomic_write
+from rsp_zoo.data._fileio import atomic_write, check_new_output
+from rsp_zoo.errors import OutputExistsError
 from rsp_zoo.hub._factory import load
 from rsp_zoo.hub._hf import is_repo_id
 from rsp_zoo.hub._registry import model_info
@@ -121,21 +122,19 @@ def publish(name: str, out_dir: str | os.PathLike[str], *, repo_id: str | None =
         overwrite: replace ``FILES`` in a non-empty ``out_dir`` (each file whole; its other files stay).
 
     Raises:
-        FileExistsError: ``out_dir`` is not empty and ``overwrite`` is not set.
-        NotADirectoryError: ``out_dir`` is a file.
+        OutputExistsError: ``out_dir`` is not empty and ``overwrite`` is not set.
+        OutputPathError: ``out_dir`` is a file, or lies under one.
         ValueError: ``repo_id`` is not ``ORG/REPO``.
     """
     from timm.models._hub import save_config_for_hf
 
     if repo_id is not None and not is_repo_id(repo_id):
         raise ValueError(f"repo id {repo_id!r} is not ORG/REPO (letters, digits, '-', '_', '.'; no '..')")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file: name a folder (new or empty)")
+    out = check_new_output(out_dir, folder=True)
     present = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     if present and not overwrite:
         shown = ", ".join(present[:4]) + (", ..." if len(present) > 4 else "")
-        raise FileExistsError(
+        raise OutputExistsError(
             f"--out {out} is not empty ({shown}): name a new or empty folder, or pass --overwrite to replace "
             f"its {', '.join(FILES)}"
         )
