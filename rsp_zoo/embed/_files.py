@@ -15,7 +15,6 @@ fp32. The result records which path ran (``backend``, ``precision``), why, and t
 from __future__ import annotations
 
 import errno
-import functools
 import json
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -27,7 +26,7 @@ import numpy as np
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
-from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_write, check_new_output, read_image
+from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_path, atomic_write, check_new_output, read_image
 from rsp_zoo.data._video import VIDEO_SUFFIXES
 from rsp_zoo.runtime import _calibrate as calibrate
 from rsp_zoo.runtime._engine import AUTO, check_engine
@@ -328,7 +327,7 @@ def save_embeddings(result: Embeddings, path: str | Path, *, overwrite: bool = T
     """Write ``result`` as ``.npy`` (+ ``NAME.json`` with the header and input order) or ``.safetensors``.
 
     With ``overwrite=False`` nothing is written when either file exists (OutputExistsError); a folder
-    is always refused (see :func:`rsp_zoo.fileio.check_new_output`). Returns the files written.
+    is always refused (see :func:`rsp_zoo.data.check_new_output`). Returns the files written.
     Raises ValueError for another suffix.
     """
     path = Path(path)
@@ -340,8 +339,13 @@ def save_embeddings(result: Embeddings, path: str | Path, *, overwrite: bool = T
         check_new_output(file, overwrite=overwrite, role=role)
     header = _header(result)
     if suffix == ".npy":
-        atomic_write(path, functools.partial(np.save, arr=result.array), overwrite=overwrite)
-        atomic_write(_sidecar(path), json.dumps(header, indent=1) + "\n", overwrite=overwrite)
+        order = json.dumps(header, indent=1) + "\n"
+        # Both under temporary names, renamed once both are whole: a failure never leaves a new array
+        # beside an old input order.
+        with atomic_path(path, overwrite=overwrite) as array, atomic_path(_sidecar(path), overwrite=overwrite) as side:
+            with open(array, "wb") as handle:
+                np.save(handle, result.array)
+            side.write_text(order)
         return list(files)
     from safetensors.numpy import save
 

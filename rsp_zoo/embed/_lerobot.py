@@ -73,7 +73,7 @@ def lerobot_header(result: Embeddings) -> dict[str, Any]:
 def save_lerobot_embeddings(result: Embeddings, path: str | Path, *, overwrite: bool = True) -> Path:
     """Write :func:`embed_lerobot`'s result as ``.safetensors`` or ``.parquet`` (see the module docstring).
 
-    ``overwrite=False`` refuses an existing file (OutputExistsError), as :func:`rsp_zoo.fileio.check_new_output`.
+    ``overwrite=False`` refuses an existing file (OutputExistsError), as :func:`rsp_zoo.data.check_new_output`.
     """
     path = Path(path)
     suffix = path.suffix.lower()

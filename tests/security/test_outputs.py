@@ -1,6 +1,6 @@
 """Outputs never replace a user's file unasked (issue 30, item 1).
 
-Every command that writes a file follows ``rsp_zoo.data._fileio.check_new_output``: an existing output,
+Every command that writes a file follows ``rsp_zoo.data.check_new_output``: an existing output,
 or a file written beside it that the user never named (the ``.json`` beside a ``.npy``), is refused
 in one line naming it and ``--overwrite``; a folder, a path under a file and a path inside the
 inputs are refused even with ``--overwrite``; writes go to a temporary name renamed when complete.
@@ -8,19 +8,19 @@ inputs are refused even with ``--overwrite``; writes go to a temporary name rena
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
+from test_lerobot import FIXTURE, TOP  # the LeRobot fixture and its camera
 
 from rsp_zoo.cli._main import main
 from rsp_zoo.data._fileio import atomic_path, atomic_write, check_new_output
 from rsp_zoo.errors import OutputExistsError, OutputPathError, RspZooError
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_tiny"
-TOP = "observation.images.top"
 TINY = ["--random-init", "--img-size", "32", "--no-progress"]
 
 
@@ -99,12 +99,38 @@ def test_embed_lerobot_refuses_the_datasets_own_files_even_with_overwrite(tmp_pa
     assert _files(root) == before
 
 
-def test_embed_lerobot_refuses_an_existing_out(tmp_path, capsys):
-    out = tmp_path / "features.parquet"
+@pytest.mark.parametrize("name", ["features.parquet", "features.safetensors"])
+def test_embed_lerobot_refuses_an_existing_out_and_overwrite_replaces_it(tmp_path, capsys, name):
+    out = tmp_path / name
     out.write_bytes(b"an earlier run")
-    assert main(["embed", "--lerobot", str(FIXTURE), "--camera", TOP, "--out", str(out), *TINY]) == 1
-    _one_line_error(capsys, "features.parquet", "--overwrite")
+    argv = ["embed", "--lerobot", str(FIXTURE), "--camera", TOP, "--out", str(out), *TINY]
+    assert main(argv) == 1
+    _one_line_error(capsys, name, "exists", "--overwrite")
     assert out.read_bytes() == b"an earlier run"
+    assert main([*argv, "--overwrite"]) == 0
+    assert out.read_bytes() != b"an earlier run" and [p.name for p in tmp_path.iterdir()] == [name]
+
+
+def test_embed_safetensors_overwrite_replaces_it(tmp_path, image):
+    from rsp_zoo.embed import load_embeddings
+
+    out = tmp_path / "emb.safetensors"
+    out.write_bytes(b"old")
+    assert main(["embed", "vit_t16_metaworld", str(image), "--out", str(out), *TINY, "--overwrite"]) == 0
+    assert load_embeddings(out)[0].shape == (1, 192)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["emb.safetensors", "frame.png"]
+
+
+def test_embed_refuses_to_write_over_the_weights_file_it_reads(tmp_path, image, capsys):
+    import rsp_zoo
+    from rsp_zoo.hub import resolve_weights
+
+    weights = tmp_path / "mine.safetensors"
+    weights.write_bytes(resolve_weights(rsp_zoo.model_info("vit_t16_metaworld")).read_bytes())
+    before = weights.read_bytes()
+    assert main(["embed", str(weights), str(image), "--out", str(weights), "--no-progress", "--overwrite"]) == 1
+    _one_line_error(capsys, "is the input")
+    assert weights.read_bytes() == before
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,6 +154,40 @@ def test_export_refuses_an_existing_graph(tmp_path, capsys, existing):
     assert _files(tmp_path) == {existing: b"an earlier graph"}
 
 
+@pytest.mark.parametrize("existing", [True, False])
+def test_an_export_failing_mid_write_leaves_the_target_as_it_was(tmp_path, capsys, monkeypatch, existing):
+    from rsp_zoo.runtime import _onnx_export
+
+    out = tmp_path / "enc.onnx"
+    if existing:
+        out.write_bytes(b"an earlier graph")
+
+    def half_then_disk_full(wrapper, path, *args, **kwargs):
+        Path(path).write_bytes(b"half a graph")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(_onnx_export, "_trace_to_onnx", half_then_disk_full)
+    argv = ["export", "vit_t16_metaworld", *TINY[:3], "--onnx", str(out), "--no-verify", "--overwrite"]
+    assert main(argv) == 1
+    _one_line_error(capsys, "No space left on device")
+    assert _files(tmp_path) == ({"enc.onnx": b"an earlier graph"} if existing else {})
+
+
+def test_an_int8_quantisation_failing_mid_write_leaves_no_graph(tmp_path, capsys, monkeypatch):
+    import onnxruntime.quantization
+
+    def half_then_disk_full(source, target, **kwargs):
+        Path(target).write_bytes(b"half an int8 graph")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(onnxruntime.quantization, "quantize_dynamic", half_then_disk_full)
+    out = tmp_path / "enc.onnx"
+    argv = ["export", "vit_t16_metaworld", *TINY[:3], "--onnx", str(out), "--int8", "--no-verify"]
+    assert main(argv) == 1
+    _one_line_error(capsys, "No space left on device")
+    assert [p.name for p in tmp_path.iterdir()] == ["enc.fp32.onnx"]  # the finished fp32 graph, no int8 part
+
+
 def test_export_overwrite_replaces_the_graph_through_a_temporary_name(tmp_path, capsys):
     out = tmp_path / "enc.onnx"
     out.write_bytes(b"an earlier graph")
@@ -149,6 +209,24 @@ def test_eval_refuses_results_inside_the_dataset(tmp_path, capsys):
     (tmp_path / "run").write_text("a file")
     assert main(["eval", "davis", "--data", str(data), "--model", "m", "--out", str(tmp_path / "run")]) == 1
     _one_line_error(capsys, "is a file: name the folder")
+
+
+def test_scoring_and_the_metaworld_run_folders_refuse_a_file_or_the_dataset(tmp_path, capsys):
+    data = tmp_path / "DAVIS"
+    (data / "Annotations" / "480p").mkdir(parents=True)
+    argv = ["eval", "davis", "--data", str(data), "--results", str(tmp_path), "--out", str(data / "tables")]
+    assert main(argv) == 1
+    _one_line_error(capsys, "lies inside the input")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for argv in (
+        ["eval", "metaworld", "--model", "vit_t16_metaworld", "--out", str(notes)],
+        ["eval", "metaworld-state", "--model", "vit_t16_metaworld", "--out", str(notes)],
+        ["data", "metaworld-davis", "--out", str(notes)],
+    ):
+        assert main(argv) == 1
+        _one_line_error(capsys, "notes.txt is a file: name the folder")
+    assert notes.read_text() == "mine"
 
 
 def test_training_export_refuses_an_existing_out_and_the_checkpoint_itself(tmp_path):
@@ -215,6 +293,29 @@ def test_atomic_path_renames_when_complete_and_cleans_up_on_failure(tmp_path):
     with pytest.raises(OutputExistsError), atomic_path(target, overwrite=False) as partial:
         partial.write_bytes(b"another")
     assert target.read_bytes() == b"whole" and list(tmp_path.iterdir()) == [target]
+
+
+def test_a_failure_while_writing_the_pair_keeps_the_old_pair(tmp_path, monkeypatch):
+    from rsp_zoo.embed import Embeddings, save_embeddings
+
+    result = Embeddings(
+        array=np.ones((1, 4), np.float32), records=[{}], output="cls", precision="fp32", backend="torch", metadata={}
+    )
+    (tmp_path / "e.npy").write_bytes(b"old array")
+    (tmp_path / "e.json").write_text("old order")
+    before = _files(tmp_path)
+
+    replace = os.replace
+
+    def refused_for_the_order(src, dst):  # the input order cannot be put in place (after the array was written)
+        if str(dst).endswith(".json"):
+            raise OSError("No space left on device")
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", refused_for_the_order)
+    with pytest.raises(OSError, match="No space left"):
+        save_embeddings(result, tmp_path / "e.npy")
+    assert _files(tmp_path) == before and len(list(tmp_path.iterdir())) == 2
 
 
 def test_save_embeddings_refuses_before_writing_anything(tmp_path):
