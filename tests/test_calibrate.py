@@ -223,7 +223,7 @@ def test_concurrent_writers_lose_no_entry():
 
 def test_embed_explain_prints_the_calibrated_choice(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(calibrate, "candidates", lambda: list(EXACT_ONNX))
-    monkeypatch.setattr("rsp_zoo.embed.ONNX_MIN_IMAGES", 3)  # a big job, in miniature
+    monkeypatch.setattr("rsp_zoo.embed._files.ONNX_MIN_IMAGES", 3)  # a big job, in miniature
     folder = tmp_path / "images"
     folder.mkdir()
     rng = np.random.default_rng(0)
@@ -237,7 +237,7 @@ def test_embed_explain_prints_the_calibrated_choice(tmp_path, monkeypatch, capsy
     assert "torch fp32:" in printed and "onnxruntime fp32:" in printed and "<- chosen" in printed
     _, header = load_embeddings(out)
     assert (header["backend"], header["precision"]) in EXACT_ONNX and header["explain"][0].startswith("engine for")
-    assert main([*argv, "--fp32", "--no-progress", "--explain"]) == 0
+    assert main([*argv, "--fp32", "--no-progress", "--explain", "--overwrite"]) == 0
     assert "torch fp32: asked for" in capsys.readouterr().out
     result = embed(tiny_vit32(), [folder], precision="auto", progress=False)  # 5 >= 3 images: calibrated
     assert result.metadata["engine"].startswith("auto: 32x32 b8")
