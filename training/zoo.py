@@ -14,6 +14,7 @@ import rsp_zoo
 from rsp_zoo.data import (
     VIDEO_SUFFIXES,
     atomic_write,
+    check_new_output,
     denormalize_to_uint8,
     is_lerobot_root,
     normalize,
@@ -56,6 +57,7 @@ __all__ = [
     "add_user_model",
     "atomic_write",
     "autocast",
+    "check_new_output",
     "create_encoder",
     "denormalize_to_uint8",
     "encoder_state_dict",

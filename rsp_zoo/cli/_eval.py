@@ -15,6 +15,7 @@ from typing import Any
 
 from rsp_zoo.cli._common import add_weights_options, device_name, format_table, image_side, positive_int
 from rsp_zoo.cli._robot import add_metaworld_parser
+from rsp_zoo.data._fileio import check_new_output
 from rsp_zoo.eval.suites import BENCHMARKS, Benchmark
 
 _MODEL_HELP = "a zoo model (`rsp-zoo list`), weights file, hf-hub:ORG/REPO, or any timm ViT name"
@@ -145,6 +146,8 @@ def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, An
 
     if not args.out:
         raise ValueError("--out DIR is required with --model: it receives the predictions and the summary")
+    # Inside --data a prediction could land on a ground-truth file (e.g. --out DATA/Annotations/480p).
+    check_new_output(args.out, inputs=[args.data], folder=True)
     config = get_preset(
         bench.name, topk=args.topk, radius=args.radius, queue_size=args.queue, temperature=args.temperature
     )
@@ -169,6 +172,8 @@ def _score_folder(args: argparse.Namespace, bench: Benchmark, options: dict[str,
     """Score ``--results``, write its tables (into ``--out``, else the results folder); returns the summary."""
     from rsp_zoo.eval.run import score_results
 
+    if args.out:  # checked before the minutes of scoring
+        check_new_output(args.out, inputs=[args.data], folder=True)
     scores = score_results(
         bench, args.data, args.results, sequences=args.sequences, progress=not args.no_progress, **options
     )

@@ -14,7 +14,7 @@ from rsp_zoo import lazy_exports
 
 if TYPE_CHECKING:
     from rsp_zoo.data._features import Features, extract_features
-    from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_write, read_image, sha256_file
+    from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_write, check_new_output, read_image, sha256_file
     from rsp_zoo.data._lerobot import is_lerobot_root, read_dataset
     from rsp_zoo.data._preprocessing import Preprocess, denormalize_to_uint8, normalize, preprocess
     from rsp_zoo.data._video import (
@@ -36,6 +36,7 @@ _EXPORTS = {
     "normalize": "_preprocessing",
     "denormalize_to_uint8": "_preprocessing",
     "atomic_write": "_fileio",
+    "check_new_output": "_fileio",
     "read_image": "_fileio",
     "sha256_file": "_fileio",
     "IMAGE_SUFFIXES": "_fileio",
@@ -60,6 +61,7 @@ __all__ = [
     "VIDEO_SUFFIXES",
     "VideoInfo",
     "atomic_write",
+    "check_new_output",
     "denormalize_to_uint8",
     "extract_features",
     "is_lerobot_root",
