@@ -226,7 +226,7 @@ def test_import_rsp_zoo_is_lazy_and_keeps_its_names():
         "import sys, rsp_zoo\n"
         "assert 'torch' not in sys.modules and 'timm' not in sys.modules, 'import rsp_zoo imported torch'\n"
         "assert set(rsp_zoo.__all__) <= set(dir(rsp_zoo))\n"
-        "import rsp_zoo.preprocessing\n"  # the module is named apart from the function it defines
+        "import rsp_zoo.data._preprocessing, rsp_zoo.embed\n"  # modules named apart from the functions they define
         "assert callable(rsp_zoo.preprocess) and rsp_zoo.preprocess.__name__ == 'preprocess'\n"
         "assert all(getattr(rsp_zoo, name) is not None for name in rsp_zoo.__all__)\n"
         "from rsp_zoo import load, Features, ChecksumError\n"

@@ -104,7 +104,7 @@ def test_published_folder_loads_in_plain_timm_and_in_rsp_zoo(fake_hub, images, t
     assert cfg["mean"] == entry["mean"] and cfg["std"] == entry["std"] and cfg["crop_pct"] == entry["crop_pct"]
     assert cfg["input_size"] == entry["input_size"] and cfg["interpolation"] == entry["interpolation"]
     card = (out / "README.md").read_text()
-    assert rsp_zoo.weights.sha256_file(out / "model.safetensors") == entry["sha256"]  # the verified file, unchanged
+    assert rsp_zoo.data.sha256_file(out / "model.safetensors") == entry["sha256"]  # the verified file, unchanged
     assert entry["sha256"] in card and f"{entry['golden']['cls_norm']:.6f}" in card and "library_name: timm" in card
     for name in publish.FILES:
         fake_hub.files[(REPO, name)] = Hosted((out / name).read_bytes())
