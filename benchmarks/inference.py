@@ -5,7 +5,7 @@ softmax instead of SDPA), fp32 torch.compile (inductor, freezing), ONNX Runtime 
 engine's settings: all graph rewrites, idle threads sleep; basic rewrites only; spinning
 threads), OpenVINO fp32, ONNX Runtime int8 (dynamic, and static QDQ calibrated on real
 frames), bf16 autocast / weights / compiled (only on CPUs with bf16 units unless --bf16),
-and the engine's calibrated choice (``rsp_zoo.calibrate``, measured afresh). For each path
+and the engine's calibrated choice (``rsp_zoo.runtime._calibrate``, measured afresh). For each path
 and batch size: images/s (the median of rounds in which every path runs once, interleaved),
 the ratio to eager fp32, ms per batch (at batch 1: the latency per frame), the setup time
 (export, quantisation, compile, calibration) and the matmul limit: this machine's measured

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from rsp_zoo.data._features import extract_features
-from rsp_zoo.runtime._engine import Encoder
+from rsp_zoo.runtime._engine import Engine
 
 Path_ = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-# name -> (backend, precision, Encoder keywords) of the paths rsp_zoo.engine runs; the others are built here.
+# name -> (backend, precision, Engine keywords) of the paths rsp_zoo.runtime._engine runs; the others are built here.
 ENGINE_PATHS: dict[str, tuple[str, str, dict]] = {
     "eager fp32": ("torch", "fp32", {}),
     "bf16 weights": ("torch", "bf16", {}),
@@ -105,7 +105,7 @@ def _auto(model: torch.nn.Module, cache_dir: Path | None) -> Path_:
 
     if cache_dir is not None:
         calibrate.cache_path = lambda: cache_dir / calibrate.CACHE_FILE  # type: ignore[assignment]
-    return calibrate.CalibratedEncoder(model)
+    return calibrate.CalibratedEngine(model)
 
 
 def build_path(name: str, model: torch.nn.Module, cache_dir: Path | None = None) -> Path_:
@@ -115,7 +115,7 @@ def build_path(name: str, model: torch.nn.Module, cache_dir: Path | None = None)
     """
     if name in ENGINE_PATHS:
         backend, precision, options = ENGINE_PATHS[name]
-        return Encoder(model, backend, precision, **options)
+        return Engine(model, backend, precision, **options)
     if name == AUTOCAST:
 
         def autocast(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

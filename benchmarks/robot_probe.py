@@ -28,12 +28,12 @@ import rsp_zoo  # noqa: E402
 from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import eval_layout_seed  # noqa: E402
 from rsp_zoo.eval.robot.policy import BCPolicy  # noqa: E402
-from rsp_zoo.eval.robot.probe import evaluate, load_encoders  # noqa: E402
+from rsp_zoo.eval.robot.probe import evaluate, load_cls_features  # noqa: E402
 from rsp_zoo.eval.robot.report import cpu_name  # noqa: E402
 
 
 def measure(model: str, task: str, episodes: int, size: int, steps: int) -> list[dict[str, object]]:
-    runner = load_encoders(model, baseline=False)["pretrained"]
+    runner = load_cls_features(model, baseline=False)["pretrained"]
     torch.manual_seed(0)
     policy = BCPolicy(runner.model.num_features).eval()
     envs = [RobotEnv(task, size=size) for _ in range(episodes)]

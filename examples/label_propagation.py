@@ -48,7 +48,7 @@ def make_demo_sequence(source: str, out: Path, clip: str, frames: int, size: tup
             root = export_metaworld_davis(out / f"metaworld-davis-{frames}", tasks=["assembly"], frames=frames,
                                           progress=False)  # fmt: skip
             return root, sequence_name("assembly", 0)
-        except Exception as err:  # noqa: BLE001 - a demo goes on without rendering: no extra, no OpenGL, any failure
+        except Exception as err:  # a demo goes on without rendering: no extra, no OpenGL, any failure
             print(f"no robot sequence ({type(err).__name__}: {err}); using a synthetic one")
     return make_sequence("davis", out / "davis", sample_clip(clip), num_frames=frames, size=size), f"{clip}-0"
 

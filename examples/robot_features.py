@@ -18,7 +18,7 @@ from _common import sample_clip
 
 import rsp_zoo
 from rsp_zoo.data._video import probe, read_frames
-from rsp_zoo.runtime._engine import Encoder, fastest_engine
+from rsp_zoo.runtime._engine import Engine, fastest_engine
 
 
 def main() -> None:
@@ -35,7 +35,7 @@ def main() -> None:
     frames = read_frames(clip, indices)  # (T, H, W, 3) uint8, as a camera delivers them
 
     model = rsp_zoo.load(args.model)
-    encoder = Encoder(model, *fastest_engine(torch.device("cpu")))
+    encoder = Engine(model, *fastest_engine(torch.device("cpu")))
     cls, _ = encoder(rsp_zoo.preprocess(model)(frames))  # (T, D) float32
 
     print(f"{len(frames)} frames of {clip.name} -> features {tuple(cls.shape)} ({encoder.label})")

@@ -24,12 +24,12 @@ require("metaworld")  # registers the Meta-World/ environments
 ENV_POLICY_MAP = require("metaworld.policies").ENV_POLICY_MAP
 
 
-def make_env(task: str, size: int, steps: int, engine: str) -> gym.Env:
+def make_env(task: str, size: int, steps: int, backend: str, precision: str) -> gym.Env:
     env = gym.make(
         "Meta-World/MT1", env_name=f"{task}-v3", render_mode="rgb_array", camera_name="corner2", width=size, height=size
     )
     env = gym.wrappers.TimeLimit(gym.wrappers.AddRenderObservation(env, render_only=False), max_episode_steps=steps)
-    return EmbedObservation(env, rsp_zoo.DEFAULT_MODEL, key="pixels", history=3, engine=engine)
+    return EmbedObservation(env, rsp_zoo.DEFAULT_MODEL, key="pixels", history=3, backend=backend, precision=precision)
 
 
 def policy_input(obs: dict) -> np.ndarray:
@@ -56,15 +56,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="expert demonstrations for BC")
     parser.add_argument("--steps", type=int, default=60, help="steps per episode")
     parser.add_argument("--size", type=int, default=112, help="camera frame size")
-    parser.add_argument("--engine", default="auto", help="auto (the fastest verified path), fp32, bf16 or int8")
+    parser.add_argument("--backend", default="auto", help="auto, torch, onnxruntime or openvino")
+    parser.add_argument("--precision", default="auto", help="auto (both auto: calibrated on this CPU), fp32, bf16 or int8")
     args = parser.parse_args()
     torch.manual_seed(0)
-    env = make_env(args.task, args.size, args.steps, args.engine)
+    env = make_env(args.task, args.size, args.steps, args.backend, args.precision)
     print(f"observation space: pixels {env.observation_space['pixels']}, state {env.observation_space['state'].shape}")
 
     env.action_space.seed(0)
     _, actions, success = rollout(env, lambda obs: env.action_space.sample(), seed=0)
-    print(f"random policy: {len(actions)} steps, success {success} (engine {env.embedder.encoder.label})")
+    print(f"random policy: {len(actions)} steps, success {success} (engine {env.embedder.engine.label})")
 
     expert = ENV_POLICY_MAP[f"{args.task}-v3"]()
     demos = [rollout(env, lambda obs: expert.get_action(obs["state"]), seed=1 + i) for i in range(args.episodes)]

@@ -1,4 +1,4 @@
-"""A Google Drive stand-in on 127.0.0.1 for rsp_zoo.release_download.
+"""A Google Drive stand-in on 127.0.0.1 for rsp_zoo.hub._release_download.
 
 ``GET /uc?export=download&id=ID`` answers as Drive does for the file's ``mode``:
 

@@ -31,7 +31,7 @@ class FakeEngine:
 def fake_engines(monkeypatch: pytest.MonkeyPatch, engines, seconds, cosines=None, broken=()) -> None:
     """Calibrate over ``engines`` (FakeEngines) with ``seconds`` per call instead of a clock."""
     monkeypatch.setattr(calibrate, "candidates", lambda: list(engines))
-    monkeypatch.setattr(calibrate, "Encoder", FakeEngine)
+    monkeypatch.setattr(calibrate, "Engine", FakeEngine)
     monkeypatch.setattr(FakeEngine, "cosines", cosines or {})
     monkeypatch.setattr(FakeEngine, "broken", set(broken))
     monkeypatch.setattr(calibrate, "best_seconds", lambda built, x: {k: seconds[tuple(k.split())] for k in built})

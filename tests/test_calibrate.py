@@ -89,7 +89,7 @@ def test_never_slower_than_eager_and_broken_runtimes_are_skipped(tiny, monkeypat
 
 def test_auto_encoder_calibrates_once_per_size_and_bucket_and_matches_eager(tiny, monkeypatch):
     monkeypatch.setattr(calibrate, "candidates", lambda: list(EXACT_ONNX))
-    run = calibrate.CalibratedEncoder(tiny)
+    run = calibrate.CalibratedEngine(tiny)
     x = torch.randn(10, 3, 32, 32)
     cls, grid = run(x)
     with torch.inference_mode():
@@ -102,7 +102,7 @@ def test_auto_encoder_calibrates_once_per_size_and_bucket_and_matches_eager(tiny
     # The same size and bucket again, and a second encoder: no new measurement (the cache answers).
     monkeypatch.setattr(calibrate, "measure", lambda *a: pytest.fail("measured again"))
     run(x[:9])
-    again = calibrate.CalibratedEncoder(tiny)
+    again = calibrate.CalibratedEngine(tiny)
     again(x)
     assert again.choices[((32, 32), 32)].source == "cache"
     assert again.choices[((32, 32), 32)].engine == choice.engine

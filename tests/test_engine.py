@@ -13,7 +13,7 @@ from rsp_zoo.errors import RspZooError
 from rsp_zoo.runtime import _engine as engine_module
 from rsp_zoo.runtime import _onnx_quantize as onnx_quantize
 from rsp_zoo.runtime import _precision as runtime
-from rsp_zoo.runtime._engine import Encoder, check_engine, fastest_engine
+from rsp_zoo.runtime._engine import Engine, check_engine, fastest_engine
 from rsp_zoo.runtime._onnx_export import export_onnx
 from rsp_zoo.runtime._onnx_quantize import quantize_int8
 
@@ -57,7 +57,7 @@ def test_int8_graph_is_verified_with_reduce_range_where_needed(tiny, tmp_path, m
 def test_encoder_refuses_an_int8_graph_that_fails_its_check(tiny, monkeypatch):
     monkeypatch.setitem(onnx_quantize.INT8_MIN_COSINE, "cls", 1.01)
     with pytest.raises(RspZooError, match="int8 graph strays from fp32"):
-        Encoder(tiny, "onnxruntime", "int8")(torch.randn(2, 3, 32, 32))
+        Engine(tiny, "onnxruntime", "int8")(torch.randn(2, 3, 32, 32))
 
 
 @pytest.mark.parametrize(
@@ -67,7 +67,7 @@ def test_encoder_refuses_an_int8_graph_that_fails_its_check(tiny, monkeypatch):
 def test_encoder_paths_agree_with_eager_fp32_at_any_size(tiny, backend, precision):
     if backend == "openvino":
         pytest.importorskip("openvino", reason="the optional [openvino] extra")
-    run = Encoder(tiny, backend, precision)
+    run = Engine(tiny, backend, precision)
     for size in ((32, 32), (48, 64)):  # the ONNX paths build one verified graph per size
         x = torch.randn(3, 3, *size)
         with torch.inference_mode():
@@ -103,12 +103,12 @@ def test_export_int8_command_writes_and_checks_the_quantised_graph(tmp_path, cap
 
 @pytest.mark.parametrize("bf16_units", [True, False], ids=["amx-cpu", "avx2-cpu"])
 def test_probe_encoders_run_the_fastest_path_for_the_cpu(monkeypatch, bf16_units):
-    from rsp_zoo.eval.robot.probe import load_encoders
+    from rsp_zoo.eval.robot.probe import load_cls_features
 
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: bf16_units)
-    runners = load_encoders("vit_t16_metaworld", baseline=False)
+    runners = load_cls_features("vit_t16_metaworld", baseline=False)
     assert runners["pretrained"].engine.label == ("torch bf16" if bf16_units else "torch fp32")
-    exact = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))
+    exact = load_cls_features("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))
     assert exact["pretrained"].engine.label == "torch fp32"
 
 
@@ -118,7 +118,7 @@ def test_static_int8_graph_is_qdq_calibrated_on_real_frames_and_checked(tiny, tm
     ops = {n.op_type for n in onnx.load(str(report.path)).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops and "MatMulInteger" not in ops
     assert report.method == "static" and report.ok, report.summary()
-    run = Encoder(tiny, "onnxruntime", "int8", int8_method="static")
+    run = Engine(tiny, "onnxruntime", "int8", int8_method="static")
     x = torch.randn(2, 3, 32, 32)
     with torch.inference_mode():
         expected = extract_features(tiny, x).cls

@@ -40,7 +40,7 @@ def test_robot_features(tmp_path):
 
 
 def test_robot_gym_wraps_a_metaworld_task_and_trains_bc_on_its_features():
-    out = run_example("robot_gym.py", "--episodes", "2", "--steps", "5", "--engine", "fp32")
+    out = run_example("robot_gym.py", "--episodes", "2", "--steps", "5", "--precision", "fp32")
     assert "pixels Box(-inf, inf, (3, 192), float32), state (39,)" in out  # 3 frames of [CLS], D = 192
     assert "random policy: 5 steps" in out and "(engine torch fp32)" in out
     assert "2 expert demos: 10 steps, policy input (580,)" in out  # 3 x 192 + hand xyz and gripper

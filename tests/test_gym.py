@@ -1,4 +1,4 @@
-"""rsp_zoo.gym: the observation wrappers, on a tiny pixel environment and the tiny 32 px model."""
+"""rsp_zoo.envs.gym: the observation wrappers, on a tiny pixel environment and the tiny 32 px model."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from gymnasium import spaces
 import rsp_zoo
 from rsp_zoo.envs.gym import EmbedObservation, EmbedVectorObservation
 
-FP32 = ("torch", "fp32")  # exact: the features can be compared with extract_features'
+FP32 = {"backend": "torch", "precision": "fp32"}  # exact: the features can be compared with extract_features'
 
 
 class PixelEnv(gymnasium.Env):
@@ -56,7 +56,7 @@ def reference_cls(model, frames: list[np.ndarray]) -> np.ndarray:
         return rsp_zoo.extract_features(model, batch).cls.numpy()
 
 
-class CountingEncoder:
+class CountingEngine:
     """Stands in for the wrapper's encoder: counts the calls and the batch sizes."""
 
     def __init__(self, encoder) -> None:
@@ -67,10 +67,10 @@ class CountingEncoder:
         return self.encoder(images)
 
 
-@pytest.mark.parametrize("output,history", [("cls", 1), ("patch", 1), ("both", 1), ("cls", 3), ("both", 2)])
+@pytest.mark.parametrize("output,history", [("cls", 1), ("patch", 1), ("tokens", 1), ("cls", 3), ("tokens", 2)])
 def test_observation_space_matches_what_reset_and_step_return(model, output, history):
-    env = EmbedObservation(PixelEnv(), model, output=output, history=history, engine=FP32)
-    tokens = {"cls": (), "patch": (4,), "both": (5,)}[output]  # a 2x2 patch grid, D = 192
+    env = EmbedObservation(PixelEnv(), model, output=output, history=history, **FP32)
+    tokens = {"cls": (), "patch": (4,), "tokens": (5,)}[output]  # a 2x2 patch grid, D = 192
     assert env.observation_space.shape == ((history,) if history > 1 else ()) + tokens + (192,)
     assert env.observation_space.dtype == np.float32
     observations = [env.reset(seed=0)[0]] + [env.step(env.action_space.sample())[0] for _ in range(3)]
@@ -81,7 +81,7 @@ def test_observation_space_matches_what_reset_and_step_return(model, output, his
 
 def test_dict_keeps_its_other_keys_and_embeds_the_camera_key(model):
     inner = PixelEnv(as_dict=True)
-    env = EmbedObservation(inner, model, key="pixels", engine=FP32)
+    env = EmbedObservation(inner, model, key="pixels", **FP32)
     assert list(env.observation_space.spaces) == list(inner.observation_space.spaces)
     assert env.observation_space["state"] == inner.observation_space["state"]
     assert env.observation_space["pixels"].shape == (192,)
@@ -96,7 +96,7 @@ def test_dict_keeps_its_other_keys_and_embeds_the_camera_key(model):
 
 def test_features_equal_extract_features_and_history_stacks_the_last_frames(model):
     inner = PixelEnv(length=10)
-    env = EmbedObservation(inner, model, history=3, engine=FP32)
+    env = EmbedObservation(inner, model, history=3, **FP32)
     observations = [env.reset(seed=2)[0]] + [env.step(env.action_space.sample())[0] for _ in range(3)]
     cls = reference_cls(model, inner.frames)  # frames 0..3
     # oldest first; before the episode's first frame, the first frame stands in (as the probe's window)
@@ -107,9 +107,9 @@ def test_features_equal_extract_features_and_history_stacks_the_last_frames(mode
     np.testing.assert_allclose(restarted, reference_cls(model, inner.frames[-1:])[[0, 0, 0]], rtol=1e-5, atol=1e-5)
 
 
-def test_patch_and_both_outputs_are_the_token_grid(model):
+def test_patch_and_tokens_outputs_are_the_token_grid(model):
     inner = PixelEnv()
-    both = EmbedObservation(inner, model, output="both", engine=FP32).reset(seed=4)[0]
+    both = EmbedObservation(inner, model, output="tokens", **FP32).reset(seed=4)[0]
     with torch.inference_mode():
         batch = rsp_zoo.preprocess(model)(torch.from_numpy(inner.frames[-1][None]))
         feats = rsp_zoo.extract_features(model, batch)
@@ -119,9 +119,9 @@ def test_patch_and_both_outputs_are_the_token_grid(model):
 
 def test_vector_form_embeds_the_whole_batch_in_one_encoder_call_per_step(model):
     venv = gymnasium.vector.SyncVectorEnv([lambda: PixelEnv(as_dict=True, length=2) for _ in range(3)])
-    env = EmbedVectorObservation(venv, model, key="pixels", history=2, engine=FP32)
-    counter = CountingEncoder(env.embedder.encoder)
-    env.embedder.encoder = counter
+    env = EmbedVectorObservation(venv, model, key="pixels", history=2, **FP32)
+    counter = CountingEngine(env.embedder.engine)
+    env.embedder.engine = counter
     assert env.single_observation_space["pixels"].shape == (2, 192)
     observations = [env.reset(seed=5)[0]] + [env.step(env.action_space.sample())[0] for _ in range(4)]
     assert counter.batches == [3] * 5  # one call per reset/step, each with all three frames
@@ -136,11 +136,20 @@ def test_vector_form_embeds_the_whole_batch_in_one_encoder_call_per_step(model):
         np.testing.assert_allclose(observation["pixels"][0], expected, rtol=1e-5, atol=1e-5)
 
 
-def test_the_default_engine_is_the_fastest_verified_path(model):
-    from rsp_zoo.runtime._engine import fastest_engine
+def test_the_default_engine_is_the_calibrated_one_as_in_embed(model):
+    from rsp_zoo.runtime._calibrate import CalibratedEngine
 
     env = EmbedObservation(PixelEnv(), model)
-    assert (env.embedder.encoder.backend, env.embedder.encoder.precision) == fastest_engine(torch.device("cpu"))
+    assert isinstance(env.embedder.engine, CalibratedEngine)  # "auto" means the same as in rsp_zoo.embed
+
+
+def test_the_earlier_spellings_still_work_with_a_future_warning(model):
+    with pytest.warns(FutureWarning, match="backend= and precision="):
+        old = EmbedObservation(PixelEnv(), model, engine=("torch", "fp32"))
+    assert (old.embedder.engine.backend, old.embedder.engine.precision) == ("torch", "fp32")
+    with pytest.warns(FutureWarning, match='"both" is now "tokens"'):
+        both = EmbedObservation(PixelEnv(), model, output="both", **FP32)
+    assert both.embedder.output == "tokens" and both.observation_space.shape == (5, 192)
 
 
 @pytest.mark.parametrize(
@@ -161,7 +170,7 @@ def test_bad_observation_spaces_raise_an_error_naming_the_space(model, space, ke
     env = PixelEnv()
     env.observation_space = space
     with pytest.raises(ValueError, match="EmbedObservation") as err:
-        EmbedObservation(env, model, key=key, engine=FP32)
+        EmbedObservation(env, model, key=key, **FP32)
     assert message in str(err.value)
     if isinstance(space, spaces.Dict):  # the Box at the key, or else the keys to choose from
         named = str(space[key]) if key in space.spaces else str(list(space.spaces))
@@ -172,11 +181,11 @@ def test_bad_observation_spaces_raise_an_error_naming_the_space(model, space, ke
 
 @pytest.mark.parametrize(
     "kwargs,message",
-    [({"output": "grid"}, "output must be"), ({"history": 0}, "history must be"), ({"engine": "fast"}, "engine")],
+    [({"output": "grid"}, "output must be"), ({"history": 0}, "history must be"), ({"precision": "fast"}, "precision")],
 )
 def test_bad_options_raise(model, kwargs, message):
     with pytest.raises(ValueError, match=message):
-        EmbedObservation(PixelEnv(), model, **{"engine": FP32, **kwargs})
+        EmbedObservation(PixelEnv(), model, **{**FP32, **kwargs})
 
 
 def test_vector_partial_reset_restarts_only_the_named_windows(model):
@@ -185,7 +194,7 @@ def test_vector_partial_reset_restarts_only_the_named_windows(model):
     venv = gymnasium.vector.SyncVectorEnv(
         [lambda: PixelEnv(length=10) for _ in range(2)], autoreset_mode=AutoresetMode.DISABLED
     )
-    env = EmbedVectorObservation(venv, model, history=3, engine=FP32)
+    env = EmbedVectorObservation(venv, model, history=3, **FP32)
     env.reset(seed=6)
     before = env.step(env.action_space.sample())[0]
     after = env.reset(options={"reset_mask": np.array([True, False])})[0]

@@ -22,7 +22,7 @@ require_robot()
 
 from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402
-from rsp_zoo.eval.robot.probe import embed_demos, load_encoders, run_metaworld  # noqa: E402
+from rsp_zoo.eval.robot.probe import embed_demos, load_cls_features, run_metaworld  # noqa: E402
 from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
 from rsp_zoo.eval.robot.report import format_table  # noqa: E402
 
@@ -85,7 +85,7 @@ def test_proprio_is_hand_xyz_and_gripper_by_hand():
 
 def test_demo_inputs_match_a_hand_computation(tmp_path):
     demos = load_or_record_demos(DemoSettings("drawer-open", 0, 64, 12, 1), tmp_path, progress=False)
-    runner = load_encoders("vit_t16_metaworld", baseline=False)["pretrained"]
+    runner = load_cls_features("vit_t16_metaworld", baseline=False)["pretrained"]
     data = embed_demos(runner, demos)
     demo = demos[0]
     e = runner(demo.frames)
@@ -158,7 +158,7 @@ def test_a_folder_is_not_resumed_with_other_weights_under_the_same_name(tmp_path
 def test_the_probe_embeds_frames_through_the_gym_wrappers_embedder():
     from rsp_zoo.envs.gym import FrameEmbedder
 
-    runner = load_encoders("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))["pretrained"]
+    runner = load_cls_features("vit_t16_metaworld", baseline=False, engine=("torch", "fp32"))["pretrained"]
     assert isinstance(runner.embedder, FrameEmbedder) and runner.embedder.output == "cls"
     frames = np.random.default_rng(0).integers(0, 256, (3, 128, 128, 3), dtype=np.uint8)
     with torch.inference_mode():

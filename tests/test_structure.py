@@ -349,14 +349,14 @@ def test_checker_finds_rsp_zoo_imports_past_the_surface(tmp_path):
     files = {
         "__init__.py": "",
         "zoo.py": "from rsp_zoo.data import probe\n",
-        "loop.py": "from .zoo import probe\nimport rsp_zoo.weights\n",
+        "loop.py": "from .zoo import probe\nimport rsp_zoo.hub._sources\n",
         "recipes/__init__.py": "",
-        "recipes/a.py": "from rsp_zoo.eval.run import evaluate\nfrom rsp_zoo.weights import _cached_copy\n",
+        "recipes/a.py": "from rsp_zoo.eval.run import evaluate\nfrom rsp_zoo.hub._sources import _cached_copy\n",
     }
     pkg = write_package(tmp_path / "trainer", files)
     assert zoo_imports(pkg, "trainer.zoo") == [
-        "trainer/loop.py:2 imports rsp_zoo.weights []",
-        "trainer/recipes/a.py:2 imports rsp_zoo.weights ['_cached_copy']",
+        "trainer/loop.py:2 imports rsp_zoo.hub._sources []",
+        "trainer/recipes/a.py:2 imports rsp_zoo.hub._sources ['_cached_copy']",
     ]
     (pkg / "b.py").write_text("import sys\nif True:\n    sys.path.insert(0, '.')\n")
     assert path_edits([pkg / "b.py", pkg / "loop.py"], tmp_path) == ["trainer/b.py:3"]

@@ -35,7 +35,7 @@ def checkpoint_path(output_dir: str | Path, step: int) -> Path:
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` atomically (``rsp_zoo.fileio.atomic_write``: temporary file, fsync, rename).
+    """Write ``state`` atomically (``rsp_zoo.data.atomic_write``: temporary file, fsync, rename).
 
     A crash at any moment leaves either the previous file or the complete new one under
     ``path``, never a truncated one (the temporary name starts with a dot and ends in ``.partial``).

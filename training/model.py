@@ -5,7 +5,7 @@ Algorithm 1; the loss terms are the functions of ``objectives.py``. Shapes: B ba
 N patches, D encoder width, E decoder width, S latent variables of K classes,
 P = patch_size**2 * C pixels per patch.
 
-The encoder is the zoo's own timm ``VisionTransformer`` (``rsp_zoo.factory.create_encoder``), so
+The encoder is the zoo's own timm ``VisionTransformer`` (``rsp_zoo.hub.create_encoder``), so
 its state dict has the keys ``rsp_zoo.load`` serves. :func:`release_state_dict` renames the whole
 model to the layout of the authors' checkpoints (encoder keys at the top level, ``decoder_*``,
 ``to_posterior.*`` ...).

@@ -141,7 +141,7 @@ def _print_summary(summary: dict[str, Any]) -> None:
 def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, Any]) -> dict[str, Any]:
     """Load ``--model``, propagate over the benchmark, write ``--out``; returns the summary."""
     from rsp_zoo.eval.labelprop import get_preset
-    from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures, load_encoder
+    from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures, load_model
     from rsp_zoo.eval.run import evaluate
 
     if not args.out:
@@ -152,7 +152,7 @@ def _run_model(args: argparse.Namespace, bench: Benchmark, options: dict[str, An
         bench.name, topk=args.topk, radius=args.radius, queue_size=args.queue, temperature=args.temperature
     )
     device = _device(args.device)
-    model = load_encoder(args.model, pretrained=args.pretrained, device=device)
+    model = load_model(args.model, pretrained=args.pretrained, device=device)
     return evaluate(
         bench,
         args.data,

@@ -13,7 +13,7 @@ detail at the pixel scale. An exact port of PIL's resampler would be a second re
 
 The input range is explicit and never guessed from the values: uint8 is read as 0-255, float as
 0-1, and a float outside [0, 1] is an error unless ``input_range`` states its range. 16-bit
-greyscale PIL images (``I;16``, ``I``) are scaled to 8 bits (``rsp_zoo.fileio.pil_to_rgb``).
+greyscale PIL images (``I;16``, ``I``) are scaled to 8 bits (``rsp_zoo.data._fileio.pil_to_rgb``).
 """
 
 from __future__ import annotations

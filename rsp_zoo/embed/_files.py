@@ -5,9 +5,9 @@ the result is recorded as ``{"source": path, "frame": index or None}`` so the or
 the trip to disk: in a ``.safetensors`` file's metadata, or beside ``NAME.npy`` in
 ``NAME.json``.
 
-The fastest verified path is the default (:mod:`rsp_zoo.engine`; docs/inference.md has the
+The fastest verified path is the default (:mod:`rsp_zoo.runtime._engine`; docs/inference.md has the
 measurements): on a CPU, for jobs of ``ONNX_MIN_IMAGES`` or more, the engine measured fastest on
-the job's first batch with the accuracy gate held (:mod:`rsp_zoo.calibrate`, cached per machine);
+the job's first batch with the accuracy gate held (:mod:`rsp_zoo.runtime._calibrate`, cached per machine);
 for smaller jobs and on GPUs, bf16 weights where the hardware has bf16 matrix units, else eager
 fp32. The result records which path ran (``backend``, ``precision``), why, and the checks of its graphs.
 """
@@ -149,12 +149,12 @@ def iter_input_frames(
 
 
 def resolve_engine(backend: str, precision: str, device: torch.device, num_images: int | None) -> tuple[str, str]:
-    """The ``(backend, precision)`` a job runs with: :func:`rsp_zoo.engine.check_engine`, sized for the job.
+    """The ``(backend, precision)`` a job runs with: :func:`rsp_zoo.runtime.check_engine`, sized for the job.
 
     With both ``"auto"`` on a CPU and a job of ``ONNX_MIN_IMAGES`` or more, ``("auto", "auto")``:
-    the :class:`~rsp_zoo.calibrate.CalibratedEncoder` calibrates on the job's first batch
-    (:func:`rsp_zoo.calibrate.choose_engine`). A smaller job (or one of unknown size), and any job
-    on a GPU, runs :func:`rsp_zoo.engine.fastest_engine`'s unmeasured choice (bf16 weights where
+    the :class:`~rsp_zoo.runtime.CalibratedEngine` calibrates on the job's first batch
+    (:func:`rsp_zoo.runtime._calibrate.choose_engine`). A smaller job (or one of unknown size), and any job
+    on a GPU, runs :func:`rsp_zoo.runtime.fastest_engine`'s unmeasured choice (bf16 weights where
     the hardware has bf16 units, else eager fp32): calibrating takes seconds, more than it saves.
 
     Args:
@@ -269,7 +269,7 @@ def embed_frames(
     transform = make_preprocess(model)
     rows: list[np.ndarray] = []
     records: list[dict[str, Any]] = []
-    run = calibrate.encoder(model, backend, precision, each_bucket=False)
+    run = calibrate.make_engine(model, backend, precision, each_bucket=False)
     with tqdm(total=total, unit="img", desc=f"embed ({run.label})", disable=not progress) as bar:
         for batch in _batched(iter(frames), batch_size):
             cls, grid = run(transform([frame for _, frame in batch]))

@@ -7,15 +7,17 @@ per step). Both take the image from a ``Box`` of uint8 (H, W, 3) frames, or from
 
 - ``output="cls"``: the [CLS] embedding, shape (D,);
 - ``output="patch"``: the patch tokens in raster order, (h*w, D);
-- ``output="both"``: the final token sequence, [CLS] first, then the patch tokens: (1 + h*w, D).
+- ``output="tokens"``: the final token sequence, [CLS] first, then the patch tokens: (1 + h*w, D).
 
 With ``history=K > 1`` the features of the last K frames are stacked, oldest first: (K, ...). At
 the start of an episode the first frame stands in for the frames before it, as in the MetaWorld
 probe (``rsp_zoo.eval.robot.policy.fuse_window`` turns a K=3 window of [CLS] into its input).
 
-Frames go through :func:`rsp_zoo.preprocess`'s tensor path and :class:`rsp_zoo.engine.Encoder`
-without gradients; ``engine="auto"`` is the fastest verified path for the model's device
-(:func:`rsp_zoo.engine.fastest_engine`).
+Frames go through :func:`rsp_zoo.preprocess`'s tensor path and :class:`rsp_zoo.runtime.Engine`
+without gradients. The engine is chosen as everywhere in the zoo (``backend=``, ``precision=``,
+:func:`rsp_zoo.runtime.make_engine`): ``"auto"`` for both is the path measured fastest on this CPU
+with the accuracy gate held (calibrated on the first batch of each size, cached per machine; an
+environment runs for many steps, so the measurement is repaid), on a GPU the fastest verified one.
 """
 
 from __future__ import annotations
@@ -31,16 +33,15 @@ try:
     from gymnasium.vector.utils import batch_space
 except ModuleNotFoundError as err:  # a ModuleNotFoundError, so tools that skip optional extras still do
     raise ModuleNotFoundError(
-        f"rsp_zoo.gym needs gymnasium ({err}): pip install 'rsp-zoo[gym]'", name="gymnasium"
+        f"rsp_zoo.envs.gym needs gymnasium ({err}): pip install 'rsp-zoo[gym]'", name="gymnasium"
     ) from None
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
 from rsp_zoo import DEFAULT_MODEL  # ships inside the package: wrapping an environment works offline
 
-OUTPUTS = ("cls", "patch", "both")
-
-Engine = str | tuple[str, str]
+OUTPUTS = ("cls", "patch", "tokens")
+_RENAMED_OUTPUTS = {"both": "tokens"}  # the earlier name, still accepted with a FutureWarning
 
 
 def image_space(space: spaces.Space, key: str | None, who: str = "EmbedObservation") -> spaces.Box:
@@ -70,13 +71,24 @@ def image_space(space: spaces.Space, key: str | None, who: str = "EmbedObservati
     raise ValueError(f"{who} needs RGB frames, a Box of uint8 with shape (H, W, 3); {where} is {space}: {fix}")
 
 
-def _engine_pair(engine: Engine) -> tuple[str, str]:
+def _engine_options(output: str, backend: str, precision: str, engine: Any) -> tuple[str, str, str]:
+    """(output, backend, precision) from the arguments, the earlier spellings mapped with a FutureWarning."""
+    import warnings
+
     from rsp_zoo.runtime._engine import PRECISIONS
 
+    if output in _RENAMED_OUTPUTS:
+        warnings.warn(f'output="{output}" is now "{_RENAMED_OUTPUTS[output]}"', FutureWarning, stacklevel=4)
+        output = _RENAMED_OUTPUTS[output]
+    if output not in OUTPUTS:
+        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+    if engine is None:
+        return output, backend, precision
+    warnings.warn("engine= is now backend= and precision=, as in rsp_zoo.embed", FutureWarning, stacklevel=4)
     if isinstance(engine, tuple) and len(engine) == 2:
-        return engine
+        return output, *engine
     if engine in PRECISIONS:
-        return "auto", str(engine)
+        return output, "auto", str(engine)
     choices = f"'auto', a precision ({', '.join(PRECISIONS[1:])}) or a (backend, precision) pair"
     raise ValueError(f"engine must be {choices}, got {engine!r}")
 
@@ -89,10 +101,12 @@ class FrameEmbedder:
 
     Args:
         model: a zoo name or path (loaded with :func:`rsp_zoo.load` on ``device``) or a loaded encoder.
-        output: ``"cls"``, ``"patch"`` or ``"both"`` (see the module docstring).
+        output: ``"cls"``, ``"patch"`` or ``"tokens"`` (see the module docstring).
         history: how many frames' features to stack (1: the current frame's alone, no extra axis).
-        engine: ``"auto"`` (the fastest verified path), a precision (``"fp32"``, ``"bf16"``,
-            ``"int8"``) or a (backend, precision) pair (:func:`rsp_zoo.engine.check_engine`).
+        backend, precision: the engine, as :func:`rsp_zoo.embed.embed` takes it: ``"auto"``, ``"torch"``,
+            ``"onnxruntime"`` or ``"openvino"``; ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``
+            (:func:`rsp_zoo.runtime.check_engine`). Both ``"auto"``: calibrated (module docstring).
+        engine: the earlier spelling (a precision or a (backend, precision) pair); FutureWarning.
         device: where a named model is loaded (default: the CPU).
     """
 
@@ -102,14 +116,16 @@ class FrameEmbedder:
         *,
         output: str = "cls",
         history: int = 1,
-        engine: Engine = "auto",
+        backend: str = "auto",
+        precision: str = "auto",
+        engine: Any = None,
         device: str | torch.device | None = None,
     ) -> None:
         import rsp_zoo
-        from rsp_zoo.runtime._engine import Encoder, check_engine
+        from rsp_zoo.runtime._calibrate import make_engine
+        from rsp_zoo.runtime._engine import AUTO, check_engine
 
-        if output not in OUTPUTS:
-            raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+        output, backend, precision = _engine_options(output, backend, precision, engine)
         if not isinstance(history, int) or history < 1:
             raise ValueError(f"history must be an int >= 1 (frames stacked), got {history!r}")
         if isinstance(model, str):
@@ -119,11 +135,13 @@ class FrameEmbedder:
         self.model = model
         self.output, self.history = output, history
         self.transform = rsp_zoo.preprocess(model)
-        self.encoder = Encoder(model, *check_engine(*_engine_pair(engine), next(model.parameters()).device))
+        if (backend, precision) != AUTO:
+            backend, precision = check_engine(backend, precision, next(model.parameters()).device)
+        self.engine = make_engine(model, backend, precision)
         _, height, width = self.transform.data_config["input_size"]
         tokens = (height // self.transform.patch_size) * (width // self.transform.patch_size)
         dim = int(model.embed_dim)
-        self.feature_shape: tuple[int, ...] = {"cls": (dim,), "patch": (tokens, dim), "both": (1 + tokens, dim)}[output]
+        self.feature_shape: tuple[int, ...] = {"cls": (dim,), "patch": (tokens, dim), "tokens": (1 + tokens, dim)}[output]
         self.shape = self.feature_shape if history == 1 else (history, *self.feature_shape)
         self._window: np.ndarray | None = None  # (B, history, *feature_shape)
 
@@ -134,9 +152,9 @@ class FrameEmbedder:
     def embed(self, frames: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) uint8 frames -> (B, *feature_shape) float32 features, in one encoder call."""
         with torch.inference_mode():
-            cls, grid = self.encoder(self.transform(torch.from_numpy(np.ascontiguousarray(frames))))
+            cls, grid = self.engine(self.transform(torch.from_numpy(np.ascontiguousarray(frames))))
             tokens = grid.flatten(1, 2)
-            if self.output == "both":
+            if self.output == "tokens":
                 tokens = torch.cat([cls[:, None], tokens], 1)
             out = cls if self.output == "cls" else tokens
         return out.cpu().numpy()  # the encoder's device may be a GPU
@@ -186,14 +204,18 @@ class _FrameFeatures:
         key: str | None = None,
         output: str = "cls",
         history: int = 1,
-        engine: Engine = "auto",
+        backend: str = "auto",
+        precision: str = "auto",
+        engine: Any = None,
         device: str | torch.device | None = None,
     ) -> None:
         super().__init__(env)  # the gymnasium wrapper's
         source = self._source_space(env)
         image_space(source, key, type(self).__name__)
         self.key = key
-        self.embedder = FrameEmbedder(model, output=output, history=history, engine=engine, device=device)
+        self.embedder = FrameEmbedder(
+            model, output=output, history=history, backend=backend, precision=precision, engine=engine, device=device
+        )
         self._set_space(_feature_space(source, key, self.embedder.space()))
 
     def _source_space(self, env: Any) -> spaces.Space:
@@ -217,7 +239,7 @@ class EmbedObservation(_FrameFeatures, gymnasium.ObservationWrapper):
         env: an environment observing a uint8 (H, W, 3) ``Box``, or a ``Dict`` with one.
         model: a zoo name or path, or a loaded encoder (default: the shipped default model).
         key: the ``Dict`` key of the frames (None for a ``Box``).
-        output, history, engine, device: as :class:`FrameEmbedder`.
+        output, history, backend, precision, engine, device: as :class:`FrameEmbedder`.
 
     Raises:
         ValueError: an observation space without uint8 (H, W, 3) frames (naming it), a bad option.

@@ -110,10 +110,10 @@ class ModelFeatures:
 
 
 # A feature source: normalised (T, 3, H, W) frames -> (T, H/p, W/p, D), with a ``patch_size`` attribute.
-FeatureSource = Callable[[torch.Tensor], torch.Tensor]
+PatchFeatureFn = Callable[[torch.Tensor], torch.Tensor]
 
 
-def load_encoder(
+def load_model(
     name_or_path: str, *, pretrained: bool = True, device: str | torch.device | None = None
 ) -> torch.nn.Module:
     """A zoo model (name, alias, file, hf-hub: spec) or, failing that, any timm ViT by its timm name.
@@ -157,7 +157,7 @@ class Propagator:
         frames: frames propagated so far (frame 0 of each video is given, not counted).
     """
 
-    features: FeatureSource
+    features: PatchFeatureFn
     config: PropagationConfig
     frame_size: FrameSize
     on_frame: Callable[[int], object] = lambda count: None

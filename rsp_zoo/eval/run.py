@@ -32,7 +32,7 @@ from rsp_zoo.data._fileio import atomic_write
 from rsp_zoo.errors import DatasetError
 from rsp_zoo.eval.datasets import VideoSequence
 from rsp_zoo.eval.labelprop import PropagationConfig
-from rsp_zoo.eval.pipeline import FeatureSource, FrameSize, Propagator
+from rsp_zoo.eval.pipeline import FrameSize, PatchFeatureFn, Propagator
 from rsp_zoo.eval.results import Scores
 from rsp_zoo.eval.suites import Benchmark, get_benchmark
 
@@ -159,7 +159,7 @@ def evaluate(
     benchmark: str | Benchmark,
     data_root: str | os.PathLike,
     out_dir: str | os.PathLike,
-    features: FeatureSource,
+    features: PatchFeatureFn,
     *,
     config: PropagationConfig | None = None,
     frame_size: FrameSize | None = None,

@@ -2,7 +2,7 @@
 
 Files are content-addressed (``cache_dir()/weights/NAME/SHA256.safetensors``), so a file's name is
 its own checksum. A deletion never follows a link out of the cache it belongs to. Writes go to a
-temporary name in the target folder, renamed into place by :func:`rsp_zoo.weights.store_weights`
+temporary name in the target folder, renamed into place by :func:`rsp_zoo.hub._sources.store_weights`
 under the folder's lock, so an interrupted write never leaves a file under its final name.
 """
 
@@ -119,7 +119,7 @@ def write_incoming(
 
 
 # ----------------------------------------------------------------------------------------------
-# The authors' release files (fetched by rsp_zoo.weights).
+# The authors' release files (fetched by rsp_zoo.hub._sources).
 
 
 def check_release_file(entry: dict[str, Any], path: Path) -> str:

@@ -286,7 +286,7 @@ def load(
     Raises:
         ValueError: unknown model name (with close matches) or unsupported file.
         FileNotFoundError: a named file does not exist.
-        WeightsUnavailableError, ChecksumError, CheckpointError: see ``rsp_zoo.weights`` and ``rsp_zoo.convert``
+        WeightsUnavailableError, ChecksumError, CheckpointError: see ``hub._sources`` and ``hub._convert``
             (a weights file that sets non-architecture kwargs, holds NaN/Inf, or does not fit, is refused).
     """
     if isinstance(name_or_path, str) and name_or_path.startswith(hf_hub.HF_PREFIX):

@@ -45,7 +45,7 @@ def _golden_text(golden: dict[str, Any] | None) -> str:
         return "Not recorded for this model."
     head = ", ".join(f"{v:.6f}" for v in golden["cls_head"])
     return (
-        f"On `rsp_zoo.verify.golden_image()` ({golden['image']}), the [CLS] embedding has mean "
+        f"On `rsp_zoo.hub._verify.golden_image()` ({golden['image']}), the [CLS] embedding has mean "
         f"{golden['cls_mean']:.6f}, std {golden['cls_std']:.6f}, L2 norm {golden['cls_norm']:.6f}, first values "
         f"[{head}] (tolerance {golden['atol']}); `rsp-zoo verify` checks them."
     )

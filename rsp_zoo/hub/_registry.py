@@ -13,7 +13,7 @@ as timm's pretrained_cfg); ``source`` = {``hf_hub``: {repo_id, filename, revisio
 ``sha256`` / ``size_bytes`` of the safetensors file the zoo loads (null until someone produced
 it); ``release_sha256`` / ``release_size_bytes`` of the authors' file behind ``release_url``
 (optional, null until pinned); ``license``; ``paper`` (reported numbers); ``recipe``; ``golden`` ([CLS] statistics of
-``rsp_zoo.verify.golden_image``, see ``verify.golden_stats``, or null); optional ``aliases``.
+``rsp_zoo.hub._verify.golden_image``, see ``verify.golden_stats``, or null); optional ``aliases``.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {
 # Only in user manifest entries: the absolute path of the user's own weights file.
 USER_SOURCE_SCHEMA: dict[str, tuple[type, ...]] = {"local_file": (str, type(None))}
 HF_HUB_KEYS = ("repo_id", "filename", "revision")
-# The "golden" field: [CLS] statistics of rsp_zoo.verify's fixed synthetic image (see verify.golden_stats).
+# The "golden" field: [CLS] statistics of rsp_zoo.hub._verify's fixed synthetic image (see verify.golden_stats).
 GOLDEN_KEYS = ("image", "cls_mean", "cls_std", "cls_norm", "cls_head", "atol")
 
 # ImageNet normalisation (paper Sec. 4), the one copy: the trainer normalises with it too.

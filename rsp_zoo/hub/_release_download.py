@@ -6,7 +6,7 @@ response and the bytes it sends again before the resume point equal the kept one
 starts again. Google Drive answers a large file's link with a "can't scan for viruses" page
 holding a form (``confirm``, ``uuid``, the download host); the form is followed. A quota or
 permission page, or any other HTML where a checkpoint was expected, is a :class:`TransferError`
-saying which. What is fetched, checked and imported is ``rsp_zoo.weights``' release source.
+saying which. What is fetched, checked and imported is ``rsp_zoo.hub._sources``' release source.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ _MAX_CONFIRM_PAGES = 3
 
 
 class TransferError(RspZooError):
-    """Why a transfer failed, in words; ``rsp_zoo.weights`` adds the link and the manual route."""
+    """Why a transfer failed, in words; ``rsp_zoo.hub._sources`` adds the link and the manual route."""
 
 
 def download_url(release_url: str) -> str:

@@ -6,7 +6,7 @@ authors' release link. Each source says whether it has the weights, fetches them
 against the manifest's sha256 (and size) and says what a user can do when it has none. A cached file
 with the wrong hash is deleted (with its import record) when weights are resolved; looking at the
 cache (``cached_path``: ``rsp-zoo list``/``info``/``verify``) never deletes. Only ``resolve_weights``
-uses the network. ``store_weights`` and ``import_release`` write into the cache (``rsp_zoo.cache``):
+uses the network. ``store_weights`` and ``import_release`` write into the cache (``rsp_zoo.hub._cache``):
 of concurrent imports the last writer's file stays, with its record.
 """
 

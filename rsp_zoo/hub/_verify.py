@@ -21,7 +21,7 @@ from rsp_zoo.hub import _sources as weights
 from rsp_zoo.hub._cache import import_record
 from rsp_zoo.hub._registry import model_info
 
-GOLDEN_IMAGE_ID = "rsp_zoo.verify.golden_image/v1 240x320"
+GOLDEN_IMAGE_ID = "rsp_zoo.verify.golden_image/v1 240x320"  # a recorded id: kept across the move
 GOLDEN_HEAD = 8  # how many leading [CLS] values the record keeps
 GOLDEN_ATOL = 2e-3  # float32 differences across CPUs / BLAS builds stay far below this
 

@@ -12,17 +12,19 @@ from typing import TYPE_CHECKING
 from rsp_zoo import lazy_exports
 
 if TYPE_CHECKING:
-    from rsp_zoo.runtime._calibrate import CalibratedEncoder
-    from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS, Encoder, fastest_engine
+    from rsp_zoo.runtime._calibrate import CalibratedEngine, make_engine
+    from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS, Engine, check_engine, fastest_engine
     from rsp_zoo.runtime._onnx_export import ExportReport, export_onnx
     from rsp_zoo.runtime._onnx_quantize import QuantizeReport, quantize_int8
 
 _EXPORTS = {
     "BACKENDS": "_engine",
     "PRECISIONS": "_engine",
-    "Encoder": "_engine",
+    "Engine": "_engine",
+    "check_engine": "_engine",
     "fastest_engine": "_engine",
-    "CalibratedEncoder": "_calibrate",
+    "CalibratedEngine": "_calibrate",
+    "make_engine": "_calibrate",
     "export_onnx": "_onnx_export",
     "ExportReport": "_onnx_export",
     "quantize_int8": "_onnx_quantize",
@@ -31,12 +33,14 @@ _EXPORTS = {
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 __all__ = [
     "BACKENDS",
-    "CalibratedEncoder",
-    "Encoder",
+    "CalibratedEngine",
+    "Engine",
     "ExportReport",
     "PRECISIONS",
     "QuantizeReport",
+    "check_engine",
     "export_onnx",
     "fastest_engine",
+    "make_engine",
     "quantize_int8",
 ]

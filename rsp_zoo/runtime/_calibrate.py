@@ -16,9 +16,9 @@ code's, never the file's; and a cached choice other than eager fp32 is re-checke
 fp32 on the job's first batch before it is used (:func:`recheck`). Writers hold a lock and
 replace the file atomically, so concurrent jobs lose no entry.
 
-:class:`CalibratedEncoder` is the ``("auto", "auto")`` engine: it calibrates on the first batch of
+:class:`CalibratedEngine` is the ``("auto", "auto")`` engine: it calibrates on the first batch of
 each (input size, batch bucket) and runs the choice; :func:`encoder` builds it or a fixed
-:class:`~rsp_zoo.engine.Encoder`.
+:class:`~rsp_zoo.runtime.Engine`.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from rsp_zoo.runtime._calibration_cache import (
     key_problem,
     read_entries,
 )
-from rsp_zoo.runtime._engine import AUTO, Encoder, backend_installed, fastest_engine
+from rsp_zoo.runtime._engine import AUTO, Engine, backend_installed, fastest_engine
 
 MIN_CLS_COSINE = 0.9999
 # Another engine must beat eager fp32 by this much: two timed calls on a shared CPU vary by a few percent.
@@ -84,7 +84,7 @@ def candidates() -> list[tuple[str, str]]:
     return found
 
 
-def weights_sha256(model: nn.Module) -> str:
+def tensors_sha256(model: nn.Module) -> str:
     """sha256 over the names and bytes of ``model``'s state dict: which weights a result was measured with."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
@@ -109,7 +109,7 @@ def cache_key(model: nn.Module, size: tuple[int, int], bucket: int) -> dict[str,
         "torch": torch.__version__,
         "onnxruntime": _version("onnxruntime"),
         "openvino": _version("openvino"),
-        "weights_sha256": weights_sha256(model),
+        "tensors_sha256": tensors_sha256(model),
         "size": list(size),
         "bucket": bucket,
         "gate": MIN_CLS_COSINE,
@@ -220,7 +220,7 @@ def _min_cosine(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.nn.functional.cosine_similarity(a.double(), b.double(), dim=-1).min())
 
 
-def best_seconds(built: dict[str, Encoder], x: torch.Tensor) -> dict[str, float]:
+def best_seconds(built: dict[str, Engine], x: torch.Tensor) -> dict[str, float]:
     """Each engine's fastest call on ``x`` over :data:`TIMED_ROUNDS` rounds, interleaved: a burst of load
     on a shared CPU hits every engine alike, and the minimum is the call least disturbed by it."""
     times: dict[str, list[float]] = {label: [] for label in built}
@@ -234,7 +234,7 @@ def best_seconds(built: dict[str, Encoder], x: torch.Tensor) -> dict[str, float]
 
 def measure(
     model: nn.Module, images: torch.Tensor, key: dict[str, Any], excluded: dict[str, str] | None = None
-) -> tuple[Choice, Encoder]:
+) -> tuple[Choice, Engine]:
     """Time :func:`candidates` on ``images``, tiled to the bucket's batch: (the choice, its built engine).
 
     ``excluded``: engine label -> why it is not eligible (a cached choice that failed :func:`recheck`).
@@ -242,7 +242,7 @@ def measure(
     start = time.perf_counter()
     batch = MEASURE_BATCH[key["bucket"]]
     x = images[torch.arange(batch) % images.shape[0]].float()
-    built: dict[str, Encoder] = {}
+    built: dict[str, Engine] = {}
     cosines: dict[str, float] = {}
     rejected: dict[str, str] = {}
     reference = None
@@ -252,7 +252,7 @@ def measure(
             rejected[label] = excluded[label]  # type: ignore[index]
             continue
         try:
-            run = Encoder(model, *engine)
+            run = Engine(model, *engine)
             cls = run(x)[0]  # builds (exports, compiles) the engine; also the warm-up call
         except Exception as err:  # a runtime that cannot run this graph here: not eligible, said why
             if engine == REFERENCE:
@@ -283,7 +283,7 @@ def measure(
     return choice, built[best]
 
 
-def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = True) -> tuple[Choice, Encoder]:
+def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = True) -> tuple[Choice, Engine]:
     """The engine for ``images``' size and batch bucket: cached, else measured on ``images`` and cached.
 
     Args:
@@ -292,7 +292,7 @@ def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = T
         use_cache: read and write the calibration cache.
 
     Returns:
-        (the :class:`Choice`, an :class:`~rsp_zoo.engine.Encoder` running it).
+        (the :class:`Choice`, an :class:`~rsp_zoo.runtime.Engine` running it).
     """
     size = (int(images.shape[-2]), int(images.shape[-1]))
     key = cache_key(model, size, batch_bucket(int(images.shape[0])))
@@ -318,8 +318,8 @@ def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = T
     return choice, run
 
 
-def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> tuple[Encoder | None, str]:
-    """A cached ``engine``, checked before it runs a job: (its :class:`Encoder`, a line on the check), or
+def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> tuple[Engine | None, str]:
+    """A cached ``engine``, checked before it runs a job: (its :class:`Engine`, a line on the check), or
     (None, why it must not run).
 
     The cached record alone is no proof (the file may have been edited), so the engine's [CLS] on
@@ -329,25 +329,25 @@ def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> 
     if engine not in candidates():
         return None, "is an engine this machine does not run"
     if engine == REFERENCE:
-        return Encoder(model, *engine), ""
+        return Engine(model, *engine), ""
     x = images.float()
     try:
-        run = Encoder(model, *engine)
+        run = Engine(model, *engine)
         cls = run(x)[0]
     except Exception as err:  # the cached runtime cannot run here any more (its own graph check failed)
         return None, f"failed on this job's first batch: {_why(err)}"
-    cosine = _min_cosine(cls, Encoder(model, *REFERENCE)(x)[0])
+    cosine = _min_cosine(cls, Engine(model, *REFERENCE)(x)[0])
     if not cosine >= MIN_CLS_COSINE:  # NaN fails too
         return None, f"strays on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} < {MIN_CLS_COSINE}"
     return run, f"re-checked on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} >= {MIN_CLS_COSINE}"
 
 
-class CalibratedEncoder:
+class CalibratedEngine:
     """The ``("auto", "auto")`` engine: per input size and batch bucket, :func:`choose_engine`'s pick
-    (measured on the first batch of that kind, or read from its cache), run by an :class:`Encoder`.
+    (measured on the first batch of that kind, or read from its cache), run by an :class:`Engine`.
 
     Args:
-        model: the encoder; on a GPU the unmeasured :func:`~rsp_zoo.engine.fastest_engine` runs (the
+        model: the encoder; on a GPU the unmeasured :func:`~rsp_zoo.runtime.fastest_engine` runs (the
             calibrated runtimes are the CPU's).
         each_bucket: calibrate every new batch bucket of a size; False reuses the engine of the
             size's first bucket (a job's short last batch is not worth a calibration).
@@ -359,7 +359,7 @@ class CalibratedEncoder:
         self._model = model
         self.each_bucket = each_bucket
         self.choices: dict[tuple[tuple[int, int], int], Choice] = {}
-        self._delegates: dict[tuple[tuple[int, int], int], Encoder] = {}
+        self._delegates: dict[tuple[tuple[int, int], int], Engine] = {}
 
     @property
     def checks(self) -> list[str]:
@@ -375,7 +375,7 @@ class CalibratedEncoder:
     def __call__(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self._delegate(images)(images)
 
-    def _delegate(self, images: torch.Tensor) -> Encoder:
+    def _delegate(self, images: torch.Tensor) -> Engine:
         size = (int(images.shape[-2]), int(images.shape[-1]))
         key = (size, batch_bucket(int(images.shape[0])))
         if key in self._delegates:
@@ -385,15 +385,17 @@ class CalibratedEncoder:
             return self._delegates[same_size[0]]
         device = next(self._model.parameters()).device
         if device.type != "cpu":
-            self._delegates[key] = Encoder(self._model, *fastest_engine(device))
+            self._delegates[key] = Engine(self._model, *fastest_engine(device))
         else:
             self.choices[key], self._delegates[key] = choose_engine(self._model, images)
         return self._delegates[key]
 
 
-def encoder(model: nn.Module, backend: str, precision: str, *, each_bucket: bool = True) -> Encoder | CalibratedEncoder:
+def make_engine(
+    model: nn.Module, backend: str, precision: str, *, each_bucket: bool = True
+) -> Engine | CalibratedEngine:
     """The engine ``(backend, precision)`` for ``model``: calibrated for ``("auto", "auto")``, else fixed
-    (a resolved pair: :func:`rsp_zoo.engine.check_engine`)."""
+    (a resolved pair: :func:`rsp_zoo.runtime.check_engine`)."""
     if (backend, precision) == AUTO:
-        return CalibratedEncoder(model, each_bucket=each_bucket)
-    return Encoder(model, backend, precision)
+        return CalibratedEngine(model, each_bucket=each_bucket)
+    return Engine(model, backend, precision)

@@ -8,12 +8,12 @@ An engine is a (backend, precision) pair (docs/inference.md has the measurements
 - ``("onnxruntime", "fp32")`` and ``("openvino", "fp32")``: the exported fp32 graph (checked
   against PyTorch) in ONNX Runtime or OpenVINO (``pip install rsp-zoo[openvino]``).
 - ``("onnxruntime", "int8")``: the graph dynamically quantised to int8 and checked by cosine
-  against eager fp32 (:mod:`rsp_zoo.onnx_quantize`); on request.
+  against eager fp32 (:mod:`rsp_zoo.runtime._onnx_quantize`); on request.
 - ``("auto", "auto")``: per (input size, batch-size bucket), the path
-  :func:`rsp_zoo.calibrate.choose_engine` measured fastest on this CPU with the accuracy gate held
-  (:class:`rsp_zoo.calibrate.CalibratedEncoder`, which runs each choice through an :class:`Encoder`).
+  :func:`rsp_zoo.runtime._calibrate.choose_engine` measured fastest on this CPU with the accuracy gate held
+  (:class:`rsp_zoo.runtime.CalibratedEngine`, which runs each choice through an :class:`Engine`).
 
-:class:`Encoder` builds a graph per input size the first time it sees that size, so one encoder
+:class:`Engine` builds a graph per input size the first time it sees that size, so one encoder
 serves frames of any size (a label-propagation video, a robot camera).
 """
 
@@ -53,7 +53,7 @@ def fastest_engine(device: torch.device) -> tuple[str, str]:
     bf16 weights in PyTorch where :func:`rsp_zoo.runtime.inference_precision` finds bf16 units,
     else eager fp32: without a measurement nothing else is known to be faster on every batch size
     (int8 ONNX Runtime lost to eager at batch 32 on an AVX512 CPU without VNNI). A measured choice
-    is :func:`rsp_zoo.calibrate.choose_engine`'s.
+    is :func:`rsp_zoo.runtime._calibrate.choose_engine`'s.
     """
     return "torch", runtime.inference_precision("auto", device)
 
@@ -88,15 +88,15 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
     return backend, precision
 
 
-class Encoder:
+class Engine:
     """Normalised (B, 3, H, W) images -> ([CLS] (B, D), patch grid (B, h, w, D)), float32, through one engine.
 
     Args:
         model: an encoder from :func:`rsp_zoo.load` (left unchanged: the engine works on a copy).
         backend, precision: a resolved engine (see :func:`check_engine`); ``"auto", "auto"`` is
-            :class:`rsp_zoo.calibrate.CalibratedEncoder`'s (``calibrate.encoder`` builds either).
+            :class:`rsp_zoo.runtime.CalibratedEngine`'s (``make_engine`` builds either).
         ort_settings: ONNX Runtime session settings over :data:`ORT_SETTINGS` (benchmarks tune them).
-        int8_method: ``"dynamic"`` or ``"static"`` quantisation (:func:`rsp_zoo.onnx_quantize.quantize_int8`).
+        int8_method: ``"dynamic"`` or ``"static"`` quantisation (:func:`rsp_zoo.runtime.quantize_int8`).
     """
 
     def __init__(
@@ -176,7 +176,7 @@ class Encoder:
         """The fp32 graph compiled by OpenVINO, held to fp32 (no bf16 / int8 rewrites) and checked against PyTorch."""
         import openvino as ov
 
-        from rsp_zoo.runtime._onnx_export import ExportableEncoder, fixed_size_copy
+        from rsp_zoo.runtime._onnx_export import ExportWrapper, fixed_size_copy
 
         config = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": torch.get_num_threads()}
         compiled = ov.Core().compile_model(str(path), "CPU", config)
@@ -187,7 +187,7 @@ class Encoder:
 
         x = torch.randn(2, 3, *size, generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
-            expected = ExportableEncoder(fixed_size_copy(self._model, size))(x)
+            expected = ExportWrapper(fixed_size_copy(self._model, size))(x)
         diff = max(float(np.abs(g - e.numpy()).max()) for g, e in zip(run(x.numpy()), expected, strict=True))
         if not diff <= OPENVINO_TOLERANCE:
             raise RspZooError(f"the OpenVINO graph differs from PyTorch by {diff:.1e}; use --backend torch")

@@ -46,7 +46,7 @@ FP16_RELATIVE_TOLERANCE = 2e-2
 VERIFY_BATCH_SIZES = (1, 7)
 
 
-class ExportableEncoder(nn.Module):
+class ExportWrapper(nn.Module):
     """The encoder as ONNX sees it: (images) -> (cls, patch_tokens).
 
     Args:
@@ -270,7 +270,7 @@ def export_onnx(
         source = copy.deepcopy(model).cpu().float().eval()  # timm resamples the table per input size
     else:
         source = fixed_size_copy(model, size)
-    wrapper = ExportableEncoder(source, preprocess_in_graph=preprocess_in_graph, fp16=fp16).eval()
+    wrapper = ExportWrapper(source, preprocess_in_graph=preprocess_in_graph, fp16=fp16).eval()
     input_name = "frames" if preprocess_in_graph else "images"
     with atomic_path(path, overwrite=overwrite) as partial:
         _trace_to_onnx(wrapper, partial, size, opset=opset, dynamic_size=dynamic_size, input_name=input_name)
@@ -297,7 +297,7 @@ def export_onnx(
 
 
 def _trace_to_onnx(
-    wrapper: ExportableEncoder,
+    wrapper: ExportWrapper,
     path: Path,
     size: tuple[int, int],
     *,
@@ -360,9 +360,7 @@ def _verify(
     options = ort.SessionOptions()
     options.log_severity_level = 3  # a failing run is reported in the checks, not as runtime log noise
     session = ort.InferenceSession(str(report.path), options, providers=["CPUExecutionProvider"])
-    reference = ExportableEncoder(
-        copy.deepcopy(model).cpu().float().eval(), preprocess_in_graph=report.preprocess_in_graph
-    )
+    reference = ExportWrapper(copy.deepcopy(model).cpu().float().eval(), preprocess_in_graph=report.preprocess_in_graph)
     mean, std = model.pretrained_cfg["mean"], model.pretrained_cfg["std"]
     patch = model.patch_embed.patch_size[0]
     sizes = [size]

@@ -27,7 +27,7 @@ from rsp_zoo.data._fileio import atomic_path, check_new_output
 from rsp_zoo.data._preprocessing import denormalize_to_uint8
 from rsp_zoo.runtime import _precision as runtime
 from rsp_zoo.runtime._onnx_export import (
-    ExportableEncoder,
+    ExportWrapper,
     default_real_frames,
     fixed_size_copy,
     frames_to_input,
@@ -75,7 +75,7 @@ def quantize_int8(
     method: str = "dynamic",
     overwrite: bool = True,
 ) -> QuantizeReport:
-    """Quantise ``fp32_graph`` (from :func:`rsp_zoo.onnx_export.export_onnx`, fixed size) to int8 at ``path``.
+    """Quantise ``fp32_graph`` (from :func:`rsp_zoo.runtime.export_onnx`, fixed size) to int8 at ``path``.
 
     Args:
         model: the encoder the graph was exported from (the fp32 reference of the check).
@@ -176,7 +176,7 @@ def _verify_int8(
         report.notes.append("no real frames to check the int8 graph with: not verified")
         return
     session = ort.InferenceSession(str(report.path), providers=["CPUExecutionProvider"])
-    reference = ExportableEncoder(fixed_size_copy(copy.deepcopy(model), size), preprocess_in_graph=preprocess_in_graph)
+    reference = ExportWrapper(fixed_size_copy(copy.deepcopy(model), size), preprocess_in_graph=preprocess_in_graph)
     mean, std = model.pretrained_cfg["mean"], model.pretrained_cfg["std"]
     worst = {"cls": 1.0, "patch_tokens": 1.0}
     for batch in INT8_VERIFY_BATCH_SIZES:

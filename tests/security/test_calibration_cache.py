@@ -134,7 +134,7 @@ ENTRY_EDITS = {
     # The gate is the code's: a key edited to a lax threshold, or to other weights / another torch, is not this run's.
     "lax-gate": (_set("key.gate", 0), "field 'key.gate' is 0, not this run's 0.9999"),
     "other-torch": (_set("key.torch", "1.0.0"), "field 'key.torch' is '1.0.0'"),
-    "other-weights": (_set("key.weights_sha256", "0" * 64), "field 'key.weights_sha256'"),
+    "other-weights": (_set("key.tensors_sha256", "0" * 64), "field 'key.tensors_sha256'"),
     # A path the gate never passed (int8 measured at 0.999), named as the choice.
     "ungated-choice": (_set("engine", list(INT8)), "onnxruntime int8, which the accuracy gate never passed"),
     "ungated-timed": (

@@ -38,13 +38,13 @@ from rsp_zoo.eval.robot.protocol import PROTOCOLS, SMOKE_TASKS, Protocol
 from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
     CONTROLS,
     ENCODERS,
-    EncoderRunner,
+    CLSFeatures,
     FeatureSource,
     OracleState,
     ProprioOnly,
-    load_encoders,
+    load_cls_features,
     resize_size,
-    weights_sha256,
+    tensors_sha256,
 )
 
 AA_SUFFIX = "-aa"
@@ -74,7 +74,7 @@ def demo_features(
 ) -> dict[str, torch.Tensor | float]:
     """:func:`embed_demos` of a task's demos, cached beside them by the source's weights (an A/A copy and a
     resumed or parallel run reuse it); the demos are recorded when missing."""
-    path = root / settings.folder_name / f"features-{settings.count}-{source.weights_sha256[:24]}.pt"
+    path = root / settings.folder_name / f"features-{settings.count}-{source.tensors_sha256[:24]}.pt"
     if path.is_file():
         return torch.load(path, weights_only=True)
     demos = load_or_record_demos(settings, root, progress=progress)
@@ -226,9 +226,9 @@ def build_entries(
             raise ValueError(f"--only {','.join(only)}: name columns of {', '.join(every)}")
         columns = [c for c in columns if c in only]
     wanted = {c.removesuffix(AA_SUFFIX) for c in columns}
-    runners: dict[str, EncoderRunner] = {}
+    runners: dict[str, CLSFeatures] = {}
     if wanted & set(ENCODERS):
-        runners = load_encoders(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
+        runners = load_cls_features(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
     sources: dict[str, FeatureSource] = {**runners, "proprio-only": ProprioOnly(), "oracle-state": OracleState()}
     return {
         c: Entry(sources[c.removesuffix(AA_SUFFIX)], AA_SEED_OFFSET if c.endswith(AA_SUFFIX) else 0) for c in columns
@@ -288,8 +288,8 @@ def run_metaworld(
     out = Path(out)
     started = time.perf_counter()
     entries = build_entries(model, baseline=baseline, pretrained=pretrained, controls=controls, aa=aa, only=only)
-    first = next((e.source for e in entries.values() if isinstance(e.source, EncoderRunner)), None)
-    first = first or load_encoders(model, pretrained=False)["random-init"]  # the controls alone: its frame size
+    first = next((e.source for e in entries.values() if isinstance(e.source, CLSFeatures)), None)
+    first = first or load_cls_features(model, pretrained=False)["random-init"]  # the controls alone: its frame size
     engine = first.engine.label
     if progress:
         tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
@@ -297,7 +297,7 @@ def run_metaworld(
         protocol = replace(protocol, size=resize_size(first.model))
     settings = {"model": str(model), "protocol": asdict(protocol), "camera": camera}
     settings_of = {
-        tag: {**settings, "weights_sha256": e.source.weights_sha256, "seed_offset": e.seed_offset}
+        tag: {**settings, "tensors_sha256": e.source.tensors_sha256, "seed_offset": e.seed_offset}
         for tag, e in entries.items()
     }
     demo_root = Path(demo_cache or out / "demos")
@@ -338,9 +338,11 @@ def _done(out: Path, tag: str, task: str, seed: int, settings: dict[str, Any]) -
     found = _read_json(_result_path(out, tag, task, seed))
     if found is None:
         return False
-    if "weights_sha256" not in found or "test_success" not in found:
+    if "weights_sha256" in found:  # its earlier name: the same hash of the tensors
+        found["tensors_sha256"] = found.pop("weights_sha256")
+    if "tensors_sha256" not in found or "test_success" not in found:
         raise ValueError(f"{out} holds results of an older rsp-zoo (no per-episode results): use a new --out")
-    if found["weights_sha256"] != settings["weights_sha256"]:
+    if found["tensors_sha256"] != settings["tensors_sha256"]:
         raise ValueError(
             f"{out} holds {tag} results of other weights than {settings['model']!r} has now "
             "(retrained or replaced since): use a new --out folder"

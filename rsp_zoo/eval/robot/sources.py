@@ -1,7 +1,7 @@
 """What the policy sees besides proprioception: a frozen encoder's [CLS], or one of the two controls.
 
-- :class:`EncoderRunner`: uint8 frames -> [CLS] of a frozen model (the pretrained model or its twin),
-  embedded by :class:`rsp_zoo.gym.FrameEmbedder`, the same path as the Gymnasium wrappers.
+- :class:`CLSFeatures`: uint8 frames -> [CLS] of a frozen model (the pretrained model or its twin),
+  embedded by :class:`rsp_zoo.envs.gym.FrameEmbedder`, the same path as the Gymnasium wrappers.
 - :class:`ProprioOnly`: no features at all (the floor: how much a task needs vision). It never asks
   for a frame, so rollouts with it render nothing.
 - :class:`OracleState`: the simulator's object poses and goal position in place of the image
@@ -19,8 +19,8 @@ import torch
 from torch import nn
 
 from rsp_zoo.envs.gym import FrameEmbedder
-from rsp_zoo.runtime._calibrate import weights_sha256
-from rsp_zoo.runtime._engine import Encoder
+from rsp_zoo.runtime._calibrate import tensors_sha256
+from rsp_zoo.runtime._engine import Engine, fastest_engine
 
 ENCODERS = ("pretrained", "random-init")
 CONTROLS = ("proprio-only", "oracle-state")
@@ -34,17 +34,17 @@ class FeatureSource(Protocol):
     """Per-step features for the policy: ``features(frames or None, observations)`` -> (B, D) float32."""
 
     needs_frames: bool
-    weights_sha256: str  # what a resumed result must have been measured with
+    tensors_sha256: str  # what a resumed result must have been measured with
 
     def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor: ...
 
 
 @dataclass
-class EncoderRunner:
-    """A frozen encoder's [CLS] of uint8 frames, through the wrappers' :class:`~rsp_zoo.gym.FrameEmbedder`."""
+class CLSFeatures:
+    """A frozen encoder's [CLS] of uint8 frames, through the wrappers' :class:`~rsp_zoo.envs.gym.FrameEmbedder`."""
 
     embedder: FrameEmbedder  # output "cls", history 1: the probe stacks its own window (policy.fuse_window)
-    weights_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
+    tensors_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
     needs_frames: bool = True
 
     @property
@@ -52,8 +52,8 @@ class EncoderRunner:
         return self.embedder.model
 
     @property
-    def engine(self) -> Encoder:
-        return self.embedder.encoder
+    def engine(self) -> Engine:
+        return self.embedder.engine
 
     def __call__(self, frames: np.ndarray) -> torch.Tensor:
         """(B, H, W, 3) uint8 frames -> (B, D) float32 [CLS]."""
@@ -73,7 +73,7 @@ class ProprioOnly:
     """No image features: (B, 0). The policy's input is the proprioception alone."""
 
     needs_frames = False
-    weights_sha256 = "control:proprio-only"
+    tensors_sha256 = "control:proprio-only"
 
     def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor:
         return torch.zeros(len(obs), 0)
@@ -83,25 +83,25 @@ class OracleState:
     """The true object poses and goal position from the simulator, (B, 17), in place of the image features."""
 
     needs_frames = False
-    weights_sha256 = "control:oracle-state:" + ",".join(map(str, ORACLE_COLUMNS))
+    tensors_sha256 = "control:oracle-state:" + ",".join(map(str, ORACLE_COLUMNS))
 
     def features(self, frames: np.ndarray | None, obs: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.asarray(obs, dtype=np.float32)[:, ORACLE_COLUMNS].copy())
 
 
-def load_encoders(
+def load_cls_features(
     model: str,
     *,
     baseline: bool = True,
     pretrained: bool = True,
     init_seed: int = 0,
-    engine: tuple[str, str] = ("auto", "auto"),
-) -> dict[str, EncoderRunner]:
+    engine: tuple[str, str] | None = None,
+) -> dict[str, CLSFeatures]:
     """The model (``pretrained``) and its random-init twin (``baseline``), the same architecture with seeded weights.
 
-    ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.engine.check_engine`; the default
-    is the fastest verified path for this CPU (a rollout encodes one frame per env and step, so
-    the seconds of building it are repaid within the first episodes).
+    ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.runtime.check_engine`; the default
+    is :func:`rsp_zoo.runtime.fastest_engine`'s verified, unmeasured path, the same for both encoders
+    on every run (the protocol's; a calibrated choice could differ between the two and between runs).
     """
     import rsp_zoo
 
@@ -111,8 +111,9 @@ def load_encoders(
     for tag in [t for t, wanted in zip(ENCODERS, (pretrained, baseline), strict=True) if wanted]:
         torch.manual_seed(init_seed)  # the random twin is the same network on every run
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
-        embedder = FrameEmbedder(encoder, output="cls", engine=engine)
-        runners[tag] = EncoderRunner(embedder, weights_sha256(encoder))
+        backend, precision = engine or fastest_engine(next(encoder.parameters()).device)
+        embedder = FrameEmbedder(encoder, output="cls", backend=backend, precision=precision)
+        runners[tag] = CLSFeatures(embedder, tensors_sha256(encoder))
     return runners
 
 

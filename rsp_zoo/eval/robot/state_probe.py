@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from rsp_zoo.data._fileio import atomic_write
 from rsp_zoo.envs.metaworld import CAMERA, PROPRIO_DIM, TASKS, RobotEnv, check_camera, check_tasks, scripted_policy
 from rsp_zoo.eval.robot.report import cpu_name, pair_name, render_rows
-from rsp_zoo.eval.robot.sources import EncoderRunner, OracleState, load_encoders, resize_size
+from rsp_zoo.eval.robot.sources import CLSFeatures, OracleState, load_cls_features, resize_size
 from rsp_zoo.eval.robot.stats import BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED
 
 LAYOUT_SEED_BASE = 3_000_000  # away from the demos', the validation and the test layouts
@@ -130,7 +130,7 @@ def _interval(point: float, reps: np.ndarray) -> dict[str, Any]:
     return {"mean": point, "ci95": [float(lo), float(hi)]}
 
 
-def _features(runners: dict[str, EncoderRunner], data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def _features(runners: dict[str, CLSFeatures], data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     feats = {tag: runner.embed_all(data["frames"]).numpy() for tag, runner in runners.items()}
     feats["proprio-only"] = data["states"][:, :PROPRIO_DIM]
     feats["oracle-state"] = OracleState().features(None, data["states"]).numpy()
@@ -218,7 +218,7 @@ def run_state_probe(
         raise ValueError(f"--episodes {episodes} is too few: use at least {FOLDS} (one fold of episodes each)")
     if steps < EVERY:
         raise ValueError(f"--steps {steps} keeps no frame: use at least {EVERY}")
-    runners = load_encoders(model)
+    runners = load_cls_features(model)
     size = resize_size(next(iter(runners.values())).model)
     out = Path(out)
     results = {}
