@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60, help="steps per episode")
     parser.add_argument("--size", type=int, default=112, help="camera frame size")
     parser.add_argument("--backend", default="auto", help="auto, torch, onnxruntime or openvino")
-    parser.add_argument("--precision", default="auto", help="auto (both auto: calibrated on this CPU), fp32, bf16 or int8")
+    parser.add_argument("--precision", default="auto", help="auto (both auto: calibrated here), fp32, bf16 or int8")
     args = parser.parse_args()
     torch.manual_seed(0)
     env = make_env(args.task, args.size, args.steps, args.backend, args.precision)

@@ -141,7 +141,8 @@ class FrameEmbedder:
         _, height, width = self.transform.data_config["input_size"]
         tokens = (height // self.transform.patch_size) * (width // self.transform.patch_size)
         dim = int(model.embed_dim)
-        self.feature_shape: tuple[int, ...] = {"cls": (dim,), "patch": (tokens, dim), "tokens": (1 + tokens, dim)}[output]
+        shapes = {"cls": (dim,), "patch": (tokens, dim), "tokens": (1 + tokens, dim)}
+        self.feature_shape: tuple[int, ...] = shapes[output]
         self.shape = self.feature_shape if history == 1 else (history, *self.feature_shape)
         self._window: np.ndarray | None = None  # (B, history, *feature_shape)
 
