@@ -1,4 +1,4 @@
-"""What glibc's freed-memory reuse (``rsp_zoo.memory.reuse_freed_memory``) buys the encoder's CPU paths.
+"""What glibc's freed-memory reuse (``training.memory.reuse_freed_memory``) buys the encoder's CPU paths.
 
 By default glibc maps each large block afresh and unmaps it when it is freed, so every batch
 faults its activations' pages in again. The trainer turns reuse on (its gain is in
@@ -29,10 +29,12 @@ from pathlib import Path
 import torch
 
 import rsp_zoo
-from rsp_zoo.memory import reuse_freed_memory
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(REPO / "benchmarks")]  # the trainer's module, and a sibling script
 from inference_paths import ENGINE_PATHS, build_path  # noqa: E402 (a sibling script, found through the path set above)
+
+from training.memory import reuse_freed_memory  # noqa: E402 (the trainer's, found through the path set above)
 
 TORCH_PATHS = [name for name, (backend, _, _) in ENGINE_PATHS.items() if backend == "torch"]
 

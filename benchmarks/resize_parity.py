@@ -20,7 +20,6 @@ import torch
 from torchvision import transforms
 
 import rsp_zoo
-from rsp_zoo.runtime import autocast
 from rsp_zoo.video import iter_frames, sample_clips
 
 
@@ -58,7 +57,7 @@ def main() -> None:
             ref = rsp_zoo.extract_features(model, pil)
             variants = {"torch antialias": tv, "1-level noise": noise}
             feats = {k: rsp_zoo.extract_features(model, v) for k, v in variants.items()}
-            with autocast("bf16", torch.device("cpu")):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
                 feats["bf16 autocast"] = rsp_zoo.extract_features(model, pil)
         for name, f in feats.items():
             cls, patch = f.cls.float(), f.patch_grid.float()

@@ -9,7 +9,7 @@ is the row's own):
   attention, fp32, torch's default AdamW and glibc's default memory handling.
 * ``ours fp32``: as the trainer runs: one batched encoder call, fused SDPA attention, the prior
   decoded only on logging steps (1 in ``--log_every``), fused AdamW (``training.model.adamw``) and,
-  on a CPU, glibc keeping freed memory for reuse (``rsp_zoo.memory.reuse_freed_memory``); fp32.
+  on a CPU, glibc keeping freed memory for reuse (``training.memory.reuse_freed_memory``); fp32.
 * ``ours fp32 compiled blocks``: ``ours fp32`` with each encoder and decoder block compiled by
   inductor (``block.compile()``); the first, untimed step compiles.
 * ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
@@ -58,10 +58,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from rsp_zoo.memory import reuse_freed_memory  # noqa: E402
-from rsp_zoo.runtime import autocast  # noqa: E402
 from training.config import model_config  # noqa: E402
+from training.memory import reuse_freed_memory  # noqa: E402
 from training.model import RSP, CrossSelfBlock, Draws, adamw, fused_attention_pays  # noqa: E402
+from training.precision import autocast  # noqa: E402
 
 ROWS = {
     "release": {

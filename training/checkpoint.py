@@ -2,10 +2,16 @@
 
 A checkpoint is ``torch.save`` of plain data only (tensors, numbers, strings, lists, dicts), so
 ``torch.load(weights_only=True)`` reads it. Keys: the release's ``model`` (release key layout),
-``optimizer``, ``epoch``, ``scaler`` and ``args`` (``{"model": arch}``, where the release names
-its architecture), plus ``config`` (``asdict`` of the run's :class:`~training.config.TrainConfig`),
-``model_config`` (its model section, which ``rsp_zoo.load`` reads), ``step``, ``samples_in_pass``
-(the position in the pass, in samples over all processes), ``world_size``, ``rng`` and ``format``.
+``optimizer``, ``epoch`` (effective epochs done, as ``log.jsonl``'s), ``scaler`` and ``args``
+(``{"model": arch}``, where the release names its architecture), plus ``config`` (``asdict`` of the
+run's :class:`~training.config.TrainConfig`), ``model_config`` (its model section, which
+``rsp_zoo.load`` reads), ``precision``, the position (``step``; ``pass``, the pass over the videos in
+progress; ``samples_in_pass``, the samples of it consumed over all processes), ``total_steps``,
+``world_size``, ``rng`` and ``format``.
+
+Layout 1 (``format`` ``rsp-zoo-train-1``) stored the pass as ``epoch``, and before
+``samples_in_pass`` the micro-batches of its own batch size and world size as ``batch_in_epoch``:
+:func:`saved_position` reads both layouts. Resuming checks every field it reads and names the bad one.
 """
 
 from __future__ import annotations
@@ -13,19 +19,21 @@ from __future__ import annotations
 import logging
 import random
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from .config import TrainConfig
+from .config import FIXED, WARN, TrainConfig, resume_differences
 from .distributed import DistInfo, broadcast_from_main
+from .errors import TrainingError
 from .zoo import CheckpointError, atomic_write
 
 log = logging.getLogger(__name__)
 
-FORMAT = "rsp-zoo-train-1"
+FORMAT = "rsp-zoo-train-2"
 _NAME = re.compile(r"^checkpoint-(\d+)\.pth$")
 
 
@@ -154,6 +162,111 @@ def prune_checkpoints(output_dir: str | Path, keep_last: int) -> list[Path]:
     return doomed
 
 
+# ----------------------------------------------------------------------------------------------
+# Resuming: where the run was, checked field by field
+
+
+@dataclass
+class Position:
+    """Where a run is: optimizer steps done, the pass over the videos in progress, its micro-batches consumed."""
+
+    step: int = 0
+    pass_index: int = 0  # from 0; ``--epochs`` counts effective epochs, ``repeated_sampling`` a pass
+    micro: int = 0  # micro-batches of this pass each process consumed
+
+    def epoch(self, micro_per_pass: int, repeated_sampling: int) -> float:
+        """Effective epochs done (``log.jsonl``'s ``epoch``): passes, and the share of this one, x pairs per read."""
+        return round((self.pass_index + self.micro / micro_per_pass) * repeated_sampling, 4)
+
+
+_MISSING = object()
+
+
+def _count(path: str | Path, state: dict[str, Any], key: str, low: int, default: Any = _MISSING) -> int:
+    """``state[key]`` as a whole number ``>= low``; CheckpointError naming the field and the file otherwise."""
+    value = state.get(key, default)
+    if value is _MISSING:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} has no {key!r} entry: it was not written whole by training/pretrain.py; "
+            "resume from another checkpoint (--resume FILE) or start a new --output_dir"
+        )
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r}: {key!r} must be a whole number >= {low}, got {value!r}; the file was edited "
+            "or damaged: resume from another checkpoint (--resume FILE) or start a new --output_dir"
+        )
+    return value
+
+
+def saved_position(path: str | Path, state: dict[str, Any], saved: TrainConfig) -> tuple[int, int, int]:
+    """(step, pass, samples of the pass consumed over all processes) a checkpoint records, either layout."""
+    step = _count(path, state, "step", 0)
+    world_size = _count(path, state, "world_size", 1, default=1)
+    pass_index = _count(path, state, "pass", 0) if "pass" in state else _count(path, state, "epoch", 0)
+    if "samples_in_pass" in state:
+        samples = _count(path, state, "samples_in_pass", 0)
+    else:  # micro-batches of the checkpoint's own batch size and world size
+        samples = _count(path, state, "batch_in_epoch", 0, default=0) * saved.optim.batch_size * world_size
+    return step, pass_index, samples
+
+
+def saved_rng_states(path: str | Path, state: dict[str, Any]) -> list[dict[str, Any]]:
+    """The checkpoint's per-process generator states (``rng``), each checked by restoring it into scratch generators."""
+    rngs = state.get("rng") or []
+    if not isinstance(rngs, list):
+        raise CheckpointError(f"checkpoint {str(path)!r}: 'rng' must be a list of generator states, got {rngs!r}")
+    for rank, entry in enumerate(rngs):
+        try:
+            python, numpy_state, torch_state, cuda = _generator_states(entry)
+            random.Random().setstate(python)
+            np.random.RandomState().set_state(numpy_state)
+            torch.Generator().set_state(torch_state)
+            if not all(isinstance(t, torch.Tensor) and t.dtype == torch.uint8 for t in cuda):
+                raise TypeError("'cuda' holds something other than byte tensors")
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as err:
+            reason = " ".join(str(err).split())[:200] or type(err).__name__
+            raise CheckpointError(
+                f"checkpoint {str(path)!r}: rng[{rank}] is not a generator state ({type(err).__name__}: {reason}); "
+                "resume from another checkpoint, or delete its 'rng' entry to reseed"
+            ) from None
+    return rngs
+
+
+def check_resume(path: Path, saved: TrainConfig, cfg: TrainConfig) -> None:
+    """Refuse a checkpoint of another run (other shapes, data stream or seed), naming every differing flag;
+    warn about the loss weights and optimiser settings a resumed run takes from the flags."""
+    found = resume_differences(saved, cfg)
+    if found[FIXED]:
+        raise TrainingError(
+            f"{path} was trained with {', '.join(found[FIXED])}: pass the checkpoint's values to resume it, "
+            "or start a new --output_dir"
+        )
+    for item in found[WARN]:
+        log.warning("resuming with another setting than the checkpoint's: %s", item)
+
+
+def resume_batch(path: Path, samples: int, pass_index: int, batch_size: int, accum_iter: int, world_size: int) -> int:
+    """The micro-batches of this pass already consumed, from the checkpoint's count of samples.
+
+    The sampler deals one shuffled order of the pass to the processes in turn, so its first
+    ``samples`` are the consumed ones whatever the batch size and world size were; the run goes on
+    from there when that is a whole number of optimizer steps under the new ones.
+    """
+    per_micro = batch_size * world_size
+    micro = samples // per_micro
+    if samples % per_micro or micro % accum_iter:
+        raise TrainingError(
+            f"{path} stopped {samples} samples into pass {pass_index}, not a whole number of optimizer steps of "
+            f"--batch_size {batch_size} x --accum_iter {accum_iter} x {world_size} process(es): resume with a "
+            "batch size, accumulation and process count whose product divides it (the checkpoint's do)"
+        )
+    return micro
+
+
+# ----------------------------------------------------------------------------------------------
+# Generator states
+
+
 def rng_state() -> dict[str, Any]:
     """The Python, NumPy and torch (CPU and CUDA) generator states, as plain data."""
     np_state = np.random.get_state()
@@ -172,14 +285,19 @@ def rng_state() -> dict[str, Any]:
     return state
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore what :func:`rng_state` returned."""
+def _generator_states(state: dict[str, Any]) -> tuple[tuple, tuple, torch.Tensor, list[torch.Tensor]]:
+    """(Python, NumPy, torch, CUDA) generator states from :func:`rng_state`'s plain data."""
     version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
     n = state["numpy"]
-    np.random.set_state(
-        ("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
-    )
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    numpy_state = ("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    return (version, tuple(internal), gauss), numpy_state, state["torch"], list(state.get("cuda", []))
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned (:func:`saved_rng_states` checked it)."""
+    python, numpy_state, torch_state, cuda = _generator_states(state)
+    random.setstate(python)
+    np.random.set_state(numpy_state)
+    torch.set_rng_state(torch_state)
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)

@@ -6,21 +6,22 @@
 * :class:`DataConfig`, :class:`OptimConfig`, :class:`RunConfig`: the frame pairs, the
   optimisation and its schedule, and how the run is carried out (devices, outputs, checkpoints).
 
-Each field's metadata is its command-line flag (``training/pretrain.py`` generates the parser from
-it: spellings, the authors' included, help, choices), its valid values, and what a resumed run may
-change (:func:`resume_differences`). A checkpoint stores ``asdict(cfg)``; ``--config FILE`` reads
-the same layout, so ``--print-config`` output is a valid config file.
+Each field is declared with :func:`training.fields.option`: its default, its flag
+(``training/pretrain.py`` generates the parser from it: spellings, the authors' included, help,
+choices), its valid values, and what a resumed run may change (:func:`resume_differences`). The
+dataclass defaults are the flags' defaults: ``TrainConfig()`` is ``pretrain.py`` with no flag. A
+checkpoint stores ``asdict(cfg)``; ``--config FILE`` reads the same layout, so ``--print-config``
+output is a valid config file.
 """
 
 from __future__ import annotations
 
-import json
-import math
 from dataclasses import Field, asdict, dataclass, field, fields, replace
-from pathlib import Path
 from typing import Any
 
-from .zoo import DEFAULT_PREPROCESSING, TRAINING_PRECISIONS, VIT_SIZES
+from .fields import FIXED, WARN, check_fields, flags_of, option
+from .precision import TRAINING_PRECISIONS
+from .zoo import DEFAULT_PREPROCESSING, VIT_SIZES
 
 # Architecture name (the authors' --model) -> (timm architecture whose keys the encoder has, encoder
 # kwargs), for the sizes the authors' code defines; the widths, heads and depths are the zoo's one table.
@@ -40,67 +41,11 @@ CONCATS = ("token", "channel")
 MAE_DECODERS = ("shared", "separate")
 MAE_PROJECTIONS = ("distinct", "same")
 
-# What a resumed run may change (a field's ``resume``): FIXED fields are refused (the weights'
-# shapes, the data stream), WARN fields are taken with a warning (they weigh the loss or steer the
-# optimiser), FREE fields are how the run is carried out.
-FIXED, WARN, FREE = "fixed", "warn", "free"
-
-
-def _opt(
-    default: Any,
-    help: str,
-    *flags: str,
-    choices: tuple[str, ...] | None = None,
-    kind: type | None = None,
-    low: float | None = None,
-    above: float | None = None,
-    high: float | None = None,
-    resume: str = FREE,
-    negative: tuple[str, ...] = (),
-) -> Any:
-    """A config field and its flag: help, spellings (default ``--NAME``), choices, the value's
-    type (``kind``, for ``None`` defaults), its bounds (``low <= v``, ``above < v``, ``v <= high``),
-    what a resume may do with it, and the bare ``negative`` spellings of a boolean (``--no_pin_mem``)."""
-    meta = {"help": help, "flags": flags, "choices": choices, "kind": kind or type(default), "low": low}
-    meta.update(above=above, high=high, resume=resume, negative=negative)
-    return field(default=default, metadata=meta)
-
-
-def flags_of(f: Field) -> tuple[str, ...]:
-    """A field's command-line spellings, the first the one messages name."""
-    return f.metadata["flags"] or (f"--{f.name}",)
-
-
-def _check_fields(obj: Any, section: str) -> None:
-    """Type, finiteness, bounds and choices of every field, from its metadata; one line naming the flag."""
-    for f in fields(obj):
-        meta, value = f.metadata, getattr(obj, f.name)
-        where = f"{flags_of(f)[0]} ({section}.{f.name})"
-        if value is None and f.default is None:
-            continue
-        kind = meta["kind"]
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-            object.__setattr__(obj, f.name, value)  # a config file's 1 for 1.0
-        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ValueError(f"{where} must be of type {kind.__name__}, got {value!r}")
-        if kind is float and not math.isfinite(value):
-            raise ValueError(f"{where} must be a finite number, got {value}")
-        if meta["choices"] and value not in meta["choices"]:
-            raise ValueError(f"{where} must be one of {', '.join(meta['choices'])}; got {value!r}")
-        for bound, fails, says in (
-            ("low", float.__lt__, ">="),
-            ("above", float.__le__, ">"),
-            ("high", float.__gt__, "<="),
-        ):
-            limit = meta[bound]
-            if limit is not None and fails(float(value), float(limit)):
-                raise ValueError(f"{where} must be {says} {limit}, got {value}")
-
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Everything that shapes the RSP model and its loss. Defaults are the paper's recipe (docs/method.md).
+    """Everything that shapes the RSP model and its loss. Defaults are the paper's recipe (docs/method.md), but for
+    ``norm_pix_loss``: off, as in the authors' parser, which their recipe switches on by its flag.
 
     Ablations (paper section 4.4, Table 4): ``latent="none"`` (deterministic) or ``"gaussian"``;
     ``mae=False``; ``mae_decoder="separate"``; ``mae_projection="same"``;
@@ -111,58 +56,64 @@ class ModelConfig:
     may change the loss weights (with a warning) and the speed switches, not the shapes.
     """
 
-    arch: str = _opt("rsp_vit_small_patch16", "architecture", "--model", choices=tuple(ARCHS), resume=FIXED)
-    img_size: int = _opt(224, "image size", "--input_size", resume=FIXED)
-    patch_size: int = _opt(16, "patch size (architecture default)", resume=FIXED)
-    in_chans: int = _opt(3, "image channels", resume=FIXED)
-    embed_dim: int = _opt(384, "encoder width (architecture default)", resume=FIXED)
-    depth: int = _opt(12, "encoder blocks (architecture default)", resume=FIXED)
-    num_heads: int = _opt(6, "encoder heads (architecture default)", resume=FIXED)
-    mlp_ratio: float = _opt(4.0, "MLP hidden width / width, encoder and decoder", above=0.0, resume=FIXED)
-    decoder_embed_dim: int = _opt(512, "decoder width", resume=FIXED)
-    decoder_depth: int = _opt(8, "decoder blocks", resume=FIXED)
-    decoder_num_heads: int = _opt(16, "decoder heads", resume=FIXED)
-    latent: str = _opt(
+    arch: str = option("rsp_vit_small_patch16", "architecture", "--model", choices=tuple(ARCHS), resume=FIXED)
+    img_size: int = option(224, "image size", "--input_size", resume=FIXED)
+    patch_size: int = option(16, "patch size (architecture default)", resume=FIXED)
+    in_chans: int = option(3, "image channels", resume=FIXED)
+    embed_dim: int = option(384, "encoder width (architecture default)", resume=FIXED)
+    depth: int = option(12, "encoder blocks (architecture default)", resume=FIXED)
+    num_heads: int = option(6, "encoder heads (architecture default)", resume=FIXED)
+    mlp_ratio: float = option(4.0, "MLP hidden width / width, encoder and decoder", above=0.0, resume=FIXED)
+    decoder_embed_dim: int = option(512, "decoder width", resume=FIXED)
+    decoder_depth: int = option(8, "decoder blocks", resume=FIXED)
+    decoder_num_heads: int = option(16, "decoder heads", resume=FIXED)
+    latent: str = option(
         "categorical", "stochastic latent; 'none' = deterministic prediction", choices=LATENTS, resume=FIXED
     )
-    stoch: int = _opt(32, "latent variables (categoricals, or Gaussian dimensions)", resume=FIXED)
-    discrete: int = _opt(32, "classes per categorical latent variable", resume=FIXED)
-    kl_scale: float = _opt(0.01, "KL loss scale (the paper's beta)", "--kl_scale", "--kl-scale", resume=WARN)
+    stoch: int = option(32, "latent variables (categoricals, or Gaussian dimensions)", resume=FIXED)
+    discrete: int = option(32, "classes per categorical latent variable", resume=FIXED)
+    kl_scale: float = option(0.01, "KL loss scale (the paper's beta)", "--kl_scale", "--kl-scale", low=0.0, resume=WARN)
     # The release's kl_balance weighs the term that trains the posterior, KL(q || sg(p)); the
     # paper's alpha = 1 - kl_balance = 0.8 weighs the one that trains the prior (DreamerV2).
-    kl_balance: float = _opt(
+    kl_balance: float = option(
         0.2,
         "weight of KL(q || sg(p)), the posterior's term; the paper's alpha = 1 - this",
         "--kl_balance",
         "--kl-balance",
+        low=0.0,
+        high=1.0,
         resume=WARN,
     )
     # Free bits are in the authors' code, not in the paper: kl_loss = max(KL, kl_freebit).
-    kl_freebit: float = _opt(
-        0.1, "free-bits floor of the balanced KL (authors' code)", "--kl_freebit", "--kl-freebit", resume=WARN
+    kl_freebit: float = option(
+        0.1, "free-bits floor of the balanced KL (authors' code)", "--kl_freebit", "--kl-freebit", low=0.0, resume=WARN
     )
-    noise_scale: float = _opt(
+    noise_scale: float = option(
         0.5,
         "std of the Gaussian noise on the posterior's future frame",
         "--noise_scale",
         "--noise-scale",
+        low=0.0,
         resume=WARN,
     )
-    future_mask_ratio: float = _opt(
-        0.0, "mask the posterior's future frame by this share instead of adding noise", resume=WARN
+    future_mask_ratio: float = option(
+        0.0, "mask the posterior's future frame by this share instead of adding noise", low=0.0, below=1.0, resume=WARN
     )
-    mae: bool = _opt(True, "auxiliary MAE objective on the future frame", resume=FIXED)
-    mask_ratio: float = _opt(0.75, "MAE masking ratio", resume=WARN)
-    mae_decoder: str = _opt("shared", "decoder of the MAE branch", choices=MAE_DECODERS, resume=FIXED)
-    mae_projection: str = _opt("distinct", "input projection of the MAE branch", choices=MAE_PROJECTIONS, resume=FIXED)
-    latent_concat: str = _opt("token", "how z joins the decoder context", choices=CONCATS, resume=FIXED)
-    norm_pix_loss: bool = _opt(True, "per-patch normalised pixel targets", resume=WARN)
+    mae: bool = option(True, "auxiliary MAE objective on the future frame", resume=FIXED)
+    mask_ratio: float = option(0.75, "MAE masking ratio", low=0.0, below=1.0, resume=WARN)
+    mae_decoder: str = option("shared", "decoder of the MAE branch", choices=MAE_DECODERS, resume=FIXED)
+    mae_projection: str = option(
+        "distinct", "input projection of the MAE branch", choices=MAE_PROJECTIONS, resume=FIXED
+    )
+    latent_concat: str = option("token", "how z joins the decoder context", choices=CONCATS, resume=FIXED)
+    # The authors' parser default; their README command, and so the released checkpoints, pass --norm_pix_loss.
+    norm_pix_loss: bool = option(False, "per-patch normalised pixel targets (the release's recipe)", resume=WARN)
     # Speed switches, no effect on the maths.
-    fused_attn: bool = _opt(True, "PyTorch SDPA attention (off: the release's explicit softmax)")
-    batched_encoder: bool = _opt(True, "encode x_t and the noisy x_t+k in one encoder call")
+    fused_attn: bool = option(True, "PyTorch SDPA attention (off: the release's explicit softmax)")
+    batched_encoder: bool = option(True, "encode x_t and the noisy x_t+k in one encoder call")
 
     def __post_init__(self) -> None:
-        _check_fields(self, "model")
+        check_fields(self, "model")
         for f in fields(self):  # every count and size of the model is positive
             if f.metadata["kind"] is int and getattr(self, f.name) <= 0:
                 raise ValueError(f"{flags_of(f)[0]} (model.{f.name}) must be > 0, got {getattr(self, f.name)}")
@@ -176,13 +127,6 @@ class ModelConfig:
                 raise ValueError(f"{name}embed_dim {dim} must be divisible by {name}num_heads {heads}")
             if dim % 4:
                 raise ValueError(f"{name}embed_dim {dim} must be divisible by 4 (2-D sin-cos position table)")
-        for name in ("mask_ratio", "future_mask_ratio"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        if self.noise_scale < 0 or self.kl_scale < 0 or self.kl_freebit < 0:
-            raise ValueError("noise_scale, kl_scale and kl_freebit must be >= 0")
-        if not 0.0 <= self.kl_balance <= 1.0:
-            raise ValueError(f"kl_balance must be in [0, 1], got {self.kl_balance}")
         if self.latent == "none" and self.latent_concat == "channel":
             raise ValueError("latent_concat='channel' needs a latent (latent='categorical' or 'gaussian')")
         if self.latent_concat == "channel" and self.mae and self.mae_projection == "same":
@@ -259,26 +203,26 @@ def model_config(arch: str, **overrides: Any) -> ModelConfig:
 class DataConfig:
     """The frame pairs (paper section 4.1): where the videos are, the gaps, the crops, the loader."""
 
-    data_path: str = _opt(
+    data_path: str = option(
         "", "folder tree of videos (mp4, webm, avi, mkv, mov), or a LeRobot dataset root; required", resume=WARN
     )
-    camera: str | None = _opt(
+    camera: str | None = option(
         None,
         "a LeRobot dataset's cameras to train on, comma-separated, e.g. observation.images.top (default: all)",
         kind=str,
         resume=WARN,
     )
-    index_file: str | None = _opt(None, "JSON video index (default: OUTPUT_DIR/video_index.json)", kind=str)
-    repeated_sampling: int = _opt(2, "pairs drawn per video read", low=1, resume=FIXED)
-    min_distance: int = _opt(4, "smallest frame gap k", low=1, resume=FIXED)
-    max_distance: int = _opt(48, "largest frame gap k", low=1, resume=FIXED)
-    min_crop_scale: float = _opt(0.5, "random-resized-crop smallest area share", above=0.0, high=1.0, resume=FIXED)
-    independent_aug: bool = _opt(False, "ablation: a different crop and flip per frame", resume=FIXED)
-    num_workers: int | None = _opt(
+    index_file: str | None = option(None, "JSON video index (default: OUTPUT_DIR/video_index.json)", kind=str)
+    repeated_sampling: int = option(2, "pairs drawn per video read", low=1, resume=FIXED)
+    min_distance: int = option(4, "smallest frame gap k", low=1, resume=FIXED)
+    max_distance: int = option(48, "largest frame gap k", low=1, resume=FIXED)
+    min_crop_scale: float = option(0.5, "random-resized-crop smallest area share", above=0.0, high=1.0, resume=FIXED)
+    independent_aug: bool = option(False, "ablation: a different crop and flip per frame", resume=FIXED)
+    num_workers: int | None = option(
         None, "loader processes per training process (default: cores - 1, at most 6)", kind=int, low=0
     )
-    prefetch_factor: int = _opt(2, "batches each loader process reads ahead", low=1)
-    pin_mem: bool = _opt(True, "pin CPU memory for GPU copies", negative=("--no_pin_mem",))
+    prefetch_factor: int = option(2, "batches each loader process reads ahead", low=1)
+    pin_mem: bool = option(True, "pin CPU memory for GPU copies", negative=("--no_pin_mem",))
 
     @property
     def cameras(self) -> list[str] | None:
@@ -286,7 +230,7 @@ class DataConfig:
         return None if self.camera is None else [key.strip() for key in self.camera.split(",")]
 
     def __post_init__(self) -> None:
-        _check_fields(self, "data")
+        check_fields(self, "data")
         if self.camera is not None and not all(self.cameras or ()):
             raise ValueError(f"--camera (data.camera) names an empty camera: {self.camera!r}; give KEY[,KEY...]")
         if self.min_distance > self.max_distance:
@@ -297,70 +241,63 @@ class DataConfig:
 class OptimConfig:
     """Batch, steps and AdamW (the authors' defaults); the schedule is ``training/schedule.py``'s."""
 
-    batch_size: int = _opt(64, "videos per process per iteration", low=1, resume=WARN)
-    accum_iter: int = _opt(1, "gradient accumulation (total batch = batch x accum x GPUs)", low=1, resume=WARN)
-    epochs: int = _opt(400, "effective epochs (a pass counts repeated_sampling)", low=1, resume=WARN)
-    warmup_epochs: int = _opt(40, "effective epochs of linear warmup", low=0, resume=WARN)
-    max_steps: int | None = _opt(
+    batch_size: int = option(64, "videos per process per iteration", low=1, resume=WARN)
+    accum_iter: int = option(1, "gradient accumulation (total batch = batch x accum x GPUs)", low=1, resume=WARN)
+    epochs: int = option(400, "effective epochs (a pass counts repeated_sampling)", low=1, resume=WARN)
+    warmup_epochs: int = option(40, "effective epochs of linear warmup", low=0, resume=WARN)
+    max_steps: int | None = option(
         None, "stop after this many optimizer steps; warmup and cosine schedule are fit to this length", kind=int, low=1
     )
-    warmup_steps: int | None = _opt(None, "warmup in optimizer steps (overrides epochs)", kind=int, low=0, resume=WARN)
-    start_epoch: int = _opt(0, "first pass when not resuming", low=0)
-    weight_decay: float = _opt(0.05, "AdamW weight decay (not on biases/norms)", low=0.0, resume=WARN)
-    lr: float | None = _opt(
+    warmup_steps: int | None = option(
+        None, "warmup in optimizer steps (overrides epochs)", kind=int, low=0, resume=WARN
+    )
+    start_pass: int = option(0, "first pass over the videos when not resuming", "--start_pass", "--start_epoch", low=0)
+    weight_decay: float = option(0.05, "AdamW weight decay (not on biases/norms)", low=0.0, resume=WARN)
+    lr: float | None = option(
         None, "absolute learning rate (default: blr x total batch / 256)", kind=float, above=0.0, resume=WARN
     )
-    blr: float = _opt(1.5e-4, "base learning rate", above=0.0, resume=WARN)
-    min_lr: float = _opt(0.0, "lower bound of the cosine schedule", low=0.0, resume=WARN)
-    clip_grad: float | None = _opt(None, "clip the gradient norm to this value", kind=float, above=0.0, resume=WARN)
+    blr: float = option(1.5e-4, "base learning rate", above=0.0, resume=WARN)
+    min_lr: float = option(0.0, "lower bound of the cosine schedule", low=0.0, resume=WARN)
+    clip_grad: float | None = option(None, "clip the gradient norm to this value", kind=float, above=0.0, resume=WARN)
 
     def __post_init__(self) -> None:
-        _check_fields(self, "optim")
+        check_fields(self, "optim")
 
 
 @dataclass(frozen=True)
 class RunConfig:
     """How the run is carried out: device, precision, seed, outputs, checkpoints, logging."""
 
-    device: str = _opt("cuda", "cuda, cuda:N, cpu or auto")
-    precision: str = _opt(
+    device: str = option("cuda", "cuda, cuda:N, cpu or auto")
+    precision: str = option(
         "auto",
         "auto: bf16 (or fp16 + grad scaler) on GPU; on CPU bf16 with AMX / AVX512-BF16, else fp32",
         choices=TRAINING_PRECISIONS,
         resume=WARN,
     )
     # The data order and every draw follow the seed: another seed is another run.
-    seed: int = _opt(0, "random seed", low=0, resume=FIXED)
-    output_dir: str = _opt("./output_dir", "checkpoints, log.jsonl, vis/ (rank 0 writes)")
-    log_dir: str | None = _opt(None, "TensorBoard folder (when tensorboard is installed)", kind=str)
-    resume: str = _opt("", "checkpoint to resume from, or 'auto' for OUTPUT_DIR's newest loadable one")
-    save_every: int = _opt(1000, "checkpoint every N steps (and at the end and on Ctrl-C); 0: only then", low=0)
-    keep_last: int = _opt(3, "loadable checkpoints to keep (0 = all)", low=0)
-    log_every: int = _opt(20, "decode a prior sample and print every N steps", low=1)
-    vis_every: int = _opt(1000, "PNG prediction grid every N steps and at the end (0: never)", low=0)
-    no_progress: bool = _opt(False, "no progress bar (lines at log steps instead)")
-    dist_timeout: float = _opt(600.0, "seconds a process waits for its peers before it fails", above=0.0)
+    seed: int = option(0, "random seed", low=0, resume=FIXED)
+    output_dir: str = option("./output_dir", "checkpoints, log.jsonl, vis/ (rank 0 writes)")
+    log_dir: str | None = option(None, "TensorBoard folder (when tensorboard is installed)", kind=str)
+    resume: str = option("", "checkpoint to resume from, or 'auto' for OUTPUT_DIR's newest loadable one")
+    save_every: int = option(1000, "checkpoint every N steps (and at the end and on Ctrl-C); 0: only then", low=0)
+    keep_last: int = option(3, "loadable checkpoints to keep (0 = all)", low=0)
+    log_every: int = option(20, "decode a prior sample and print every N steps", low=1)
+    vis_every: int = option(1000, "PNG prediction grid every N steps and at the end (0: never)", low=0)
+    no_progress: bool = option(False, "no progress bar (lines at log steps instead)")
+    dist_timeout: float = option(600.0, "seconds a process waits for its peers before it fails", above=0.0)
 
     def __post_init__(self) -> None:
-        _check_fields(self, "run")
+        check_fields(self, "run")
         if not self.output_dir:
             raise ValueError("--output_dir must name a folder")
-
-
-# Where the authors' parser default differs from the paper's recipe (ModelConfig): their README
-# command passes --norm_pix_loss, the bare flag default is off.
-AUTHORS_MODEL_DEFAULTS: dict[str, Any] = {"norm_pix_loss": False}
-
-
-def _authors_model() -> ModelConfig:
-    return ModelConfig(**AUTHORS_MODEL_DEFAULTS)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """The whole run: ``TrainConfig()`` is what ``pretrain.py`` gives with no flag (the authors' defaults)."""
 
-    model: ModelConfig = field(default_factory=_authors_model)
+    model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     run: RunConfig = field(default_factory=RunConfig)
@@ -385,17 +322,18 @@ class TrainConfig:
             values = data.get(name) or {}
             if not isinstance(values, dict):
                 raise ValueError(f"config section {name!r} must be a mapping of fields, got {values!r}")
+            values = {RENAMED.get(k, k): v for k, v in values.items()}
             known = {f.name for f in fields(section)}
             extra = sorted(set(values) - known)
             if extra:
                 raise ValueError(f"unknown {name} config fields {extra}; is the file from a newer version?")
             given[name] = values
         model = dict(given["model"])
-        arch = model.pop("arch", _authors_model().arch)
+        arch = model.pop("arch", ModelConfig.arch)
         if arch not in ARCHS:
             raise ValueError(f"--model (model.arch) must be one of {', '.join(ARCHS)}; got {arch!r}")
         return cls(
-            model=model_config(arch, **{**AUTHORS_MODEL_DEFAULTS, **model}),
+            model=model_config(arch, **model),
             data=DataConfig(**given["data"]),
             optim=OptimConfig(**given["optim"]),
             run=RunConfig(**given["run"]),
@@ -408,6 +346,7 @@ class TrainConfig:
         Keys that are no field (the authors' launcher flags) are left out; ``model`` is the
         checkpoint's ``model_config`` when it has one.
         """
+        args = {RENAMED.get(k, k): v for k, v in args.items()}
         data = {
             name: {f.name: args[f.name] for f in fields(section) if f.name in args}
             for name, section in SECTIONS.items()
@@ -421,6 +360,8 @@ class TrainConfig:
         return replace(self, **{section: replace(getattr(self, section), **changes)})
 
 
+# Fields by the names older checkpoints and config files gave them.
+RENAMED = {"start_epoch": "start_pass"}
 SECTIONS: dict[str, type] = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "run": RunConfig}
 
 
@@ -440,32 +381,3 @@ def resume_differences(saved: TrainConfig, cfg: TrainConfig) -> dict[str, list[s
         if theirs != ours and f.metadata["resume"] in found:
             found[f.metadata["resume"]].append(f"{flags_of(f)[0]} {theirs} (flags: {ours})")
     return found
-
-
-def load_config_file(path: str | Path) -> dict[str, Any]:
-    """The sections of a ``--config`` file (``.json``, or ``.yaml`` / ``.yml``), as mappings to merge flags into."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ValueError(f"--config {path}: cannot read it ({err.strerror or err})") from None
-    suffix = path.suffix.lower()
-    if suffix == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"--config {path} is not valid JSON: {err}") from None
-    elif suffix in (".yaml", ".yml"):
-        import yaml
-
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as err:
-            raise ValueError(f"--config {path} is not valid YAML: {' '.join(str(err).split())}") from None
-    else:
-        raise ValueError(f"--config {path}: name a .json, .yaml or .yml file")
-    if data is None:
-        return {}
-    if not isinstance(data, dict) or not all(isinstance(v, dict) or v is None for v in data.values()):
-        raise ValueError(f"--config {path} must map the sections {', '.join(SECTIONS)} to their fields")
-    return {name: dict(values or {}) for name, values in data.items()}

@@ -7,10 +7,11 @@
   a clip of its camera's mp4 from ``start_frame``, so that no pair spans two episodes.
 * :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
   applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
-  times per video. Its randomness is a pure function of (seed, epoch, index), so a resumed run
+  times per video. Its randomness is a pure function of (seed, pass, index), so a resumed run
   sees exactly the batches an uninterrupted one would, whatever the number of workers.
-* :class:`ResumableDistributedSampler`: ``DistributedSampler`` that can skip the part of an
-  epoch a checkpoint already consumed.
+* :class:`ResumableDistributedSampler`: ``DistributedSampler`` that can skip the part of a
+  pass a checkpoint already consumed (torch's sampler calls a pass an epoch: ``set_epoch``).
+* :func:`build_loader`: the trainer's loader of them, for one process of a run.
 """
 
 from __future__ import annotations
@@ -18,15 +19,21 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import signal
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
-from torch.utils.data import Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from .config import TrainConfig
+from .distributed import DistInfo
 from .zoo import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -262,7 +269,7 @@ def crop_resize_normalize(
 class FramePairDataset(Dataset):
     """Pairs (x_t, x_tk) from indexed videos; item i is ``repeated_sampling`` pairs of video i.
 
-    An index ``epoch * len(self) + i`` draws epoch ``epoch``'s augmentation of video i.
+    An index ``p * len(self) + i`` draws pass ``p``'s augmentation of video i.
 
     ``__getitem__`` returns ``(src, tgt, failed)``: two (R, 3, S, S) tensors and the number of
     videos that could not be read and were replaced by another (reported by the trainer).
@@ -325,12 +332,12 @@ class FramePairDataset(Dataset):
         return torch.stack(src), torch.stack(tgt)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """Pairs of video ``index % len(self)`` for epoch ``index // len(self)`` (see the sampler)."""
-        epoch, index = divmod(int(index), len(self.videos))
+        """Pairs of video ``index % len(self)`` for pass ``index // len(self)`` (see the sampler)."""
+        pass_index, index = divmod(int(index), len(self.videos))
         for attempt in range(_MAX_READ_ATTEMPTS):
             # Replacement videos are a deterministic function of (index, attempt) too.
             i = index if attempt == 0 else (index + attempt * 7919) % len(self.videos)
-            rng = np.random.default_rng([self.seed, epoch, i, attempt])
+            rng = np.random.default_rng([self.seed, pass_index, i, attempt])
             entry = self.videos[i]
             try:
                 src, tgt = self._pairs(entry, rng)
@@ -341,11 +348,11 @@ class FramePairDataset(Dataset):
 
 
 class ResumableDistributedSampler(DistributedSampler):
-    """``DistributedSampler`` that tags each index with its epoch and can skip an epoch's start.
+    """``DistributedSampler`` that tags each index with its pass and can skip a pass's start.
 
-    It yields ``epoch * len(dataset) + i``: :class:`FramePairDataset` decodes the epoch from the
-    index, so persistent workers (which hold their own copy of the dataset) still draw this
-    epoch's augmentations. ``skip`` drops the first samples of this rank's epoch (on resume).
+    It yields ``pass * len(dataset) + i`` (torch's ``set_epoch`` sets the pass): :class:`FramePairDataset`
+    decodes the pass from the index, so persistent workers (which hold their own copy of the dataset)
+    still draw this pass's augmentations. ``skip`` drops the first samples of this rank's pass (on resume).
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -359,3 +366,59 @@ class ResumableDistributedSampler(DistributedSampler):
 
     def __len__(self) -> int:
         return max(0, self.num_samples - self.skip)
+
+
+# ----------------------------------------------------------------------------------------------
+# The trainer's loader
+
+
+def default_workers() -> int:
+    """Loader processes: the authors' 6, but never more than the cores left beside the training process."""
+    return max(0, min(6, (os.cpu_count() or 1) - 1))
+
+
+def _worker_init(_: int) -> None:
+    # Ctrl-C reaches the whole process group: the main process handles it, the loader workers must not die.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def build_loader(
+    cfg: TrainConfig, workers: int, info: DistInfo, out_dir: Path
+) -> tuple[DataLoader, ResumableDistributedSampler, torch.Generator, dict[str, Any]]:
+    """The frame-pair loader; rank 0 indexes the videos (and writes the JSON index), the others then read it."""
+    data, seed = cfg.data, cfg.run.seed
+    index_path = Path(data.index_file) if data.index_file else out_dir / "video_index.json"
+    if info.is_main:
+        progress = sys.stderr.isatty() and not cfg.run.no_progress
+        index = build_index(data.data_path, index_path, progress=progress, cameras=data.cameras)
+    if info.distributed:
+        dist.barrier()
+    if not info.is_main:
+        index = build_index(data.data_path, index_path, cameras=data.cameras)
+    dataset = FramePairDataset(
+        data.data_path,
+        index["videos"],
+        input_size=cfg.model.img_size,
+        repeated_sampling=data.repeated_sampling,
+        gap=(data.min_distance, data.max_distance),
+        scale=(data.min_crop_scale, 1.0),
+        independent_aug=data.independent_aug,
+        seed=seed,
+    )
+    sampler = ResumableDistributedSampler(
+        dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=seed
+    )
+    generator = torch.Generator()  # worker seeds come from here, never from the global generator
+    loader = DataLoader(
+        dataset,
+        batch_size=cfg.optim.batch_size,
+        sampler=sampler,
+        num_workers=workers,
+        pin_memory=data.pin_mem and info.device.type == "cuda",
+        drop_last=True,
+        persistent_workers=workers > 0,
+        prefetch_factor=data.prefetch_factor if workers > 0 else None,
+        worker_init_fn=_worker_init if workers > 0 else None,
+        generator=generator,
+    )
+    return loader, sampler, generator, index

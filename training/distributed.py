@@ -10,7 +10,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from .zoo import reuse_freed_memory
+from .memory import reuse_freed_memory
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def setup_cpu_process(num_workers: int) -> None:
     if "OMP_NUM_THREADS" not in os.environ:
         # The loader processes need cores too: OpenMP threads on every core would contend with them.
         torch.set_num_threads(min(torch.get_num_threads(), max(1, (os.cpu_count() or 1) - num_workers)))
-    reuse_freed_memory()  # the next step reuses them instead of faulting them in again (rsp_zoo.memory)
+    reuse_freed_memory()  # the next step reuses them instead of faulting them in again (training/memory.py)
 
 
 def restart_store(timeout: datetime.timedelta) -> dist.Store | None:

@@ -62,7 +62,7 @@ def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
 
     ``args`` is the run's settings by field name, with ``_precision`` the precision the run resolved ``auto`` to.
     """
-    defaults = ModelConfig()
+    defaults = ModelConfig(norm_pix_loss=True)  # the paper's recipe, which the authors' command sets by flag
     ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
     total = args.get("batch_size", 0) * args.get("accum_iter", 1) * args.get("_world_size", 1)
     lr = f"lr {args['lr']}" if args.get("lr") else f"blr {args.get('blr')} x batch / 256"

@@ -1,8 +1,14 @@
 """The training loop: torchrun DDP, accumulation, mixed precision, schedule, logging, checkpoints.
 
 :func:`train` builds a :class:`Trainer` and runs it: set up the process group from torchrun's
-environment, index the videos, build the model and AdamW, resume if asked, then loop over
-optimizer steps (:meth:`Trainer.run`, nanoGPT's loop split into one pass and one step).
+environment, index the videos, build the model and AdamW, resume if asked, then loop over passes
+(:meth:`Trainer.train_pass`) of micro-batches (:meth:`Trainer.micro_step`), every ``accum_iter`` of
+them one optimizer step (:meth:`Trainer.optimizer_step`), which reads top to bottom: reduce the
+step's sums over processes, check they are finite, clip, step, log, save, stop.
+
+Names: an *epoch* is an effective epoch, as the paper's and ``--epochs`` count them (``log.jsonl``'s
+and the checkpoint's ``epoch``); a *pass* is one pass of the sampler over the video list, which
+draws ``repeated_sampling`` pairs per video and so counts that many epochs.
 Rank 0 alone writes files. Ctrl-C or SIGTERM finishes the current step, writes a checkpoint and stops.
 """
 
@@ -11,12 +17,11 @@ from __future__ import annotations
 import contextlib
 import copy
 import logging
-import os
 import random
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -24,142 +29,76 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader
 
 from .checkpoint import (
     FORMAT,
+    Position,
+    check_resume,
     checkpoint_path,
     load_checkpoint,
     newest_loadable_on_every_rank,
     prune_checkpoints,
     remove_partials,
+    resume_batch,
     rng_state,
     save_checkpoint,
     saved_config,
+    saved_position,
+    saved_rng_states,
     set_rng_state,
 )
-from .config import FIXED, WARN, TrainConfig, resume_differences
-from .data import FramePairDataset, ResumableDistributedSampler, build_index
+from .config import TrainConfig
+from .data import build_loader, default_workers
 from .distributed import DistInfo, gather_objects, param_checksum, setup_cpu_process, setup_distributed
 from .errors import Interrupted, NonFiniteLossError, TrainingError
 from .model import RSP, adamw, from_release_state_dict, fused_attention_pays, release_state_dict
 from .objectives import copy_frame_mse
+from .precision import autocast, training_precision
 from .reporting import Reporter
 from .schedule import lr_at, make_schedule
 from .visualize import save_prediction_grid
-from .zoo import autocast, training_precision
 
 log = logging.getLogger("rsp.train")
 
-PARTS = ("loss", "loss_post", "kl_loss", "kl_value", "mae_loss")
-# Per-step sums all ranks reduce: the parts, the prior sample's and the copied frame's errors, two flags.
-PRIOR, COPY, NONFINITE, STOP = range(len(PARTS), len(PARTS) + 4)
+PARTS = ("loss", "loss_post", "kl_loss", "kl_value", "mae_loss")  # the fields of RSP's output that are logged
 
 
-# ----------------------------------------------------------------------------------------------
-# Set-up helpers
+@dataclass
+class StepSums:
+    """What one optimizer step adds up over its micro-batches, on one process until :meth:`all_reduce`."""
 
+    loss: float = 0.0  # the loss parts: means over the step's micro-batches
+    loss_post: float = 0.0
+    kl_loss: float = 0.0
+    kl_value: float = 0.0
+    mae_loss: float = 0.0
+    loss_prior: float = 0.0  # monitoring, on logging steps: a prior sample's frame error (0: not measured)
+    loss_copy: float = 0.0  # ... and that of copying the current frame
+    nonfinite: float = 0.0  # micro-batches whose loss was NaN or infinite
+    stop: float = 0.0  # processes asked to stop (Ctrl-C, SIGTERM)
 
-def default_workers() -> int:
-    """Loader processes: the authors' 6, but never more than the cores left beside the training process."""
-    return max(0, min(6, (os.cpu_count() or 1) - 1))
+    def all_reduce(self, info: DistInfo) -> StepSums:
+        """The sums over every process: means of the losses, totals of the two counts.
 
+        Packed into one float64 tensor for one all-reduce (on the process group's device: NCCL reduces CUDA tensors).
+        """
+        if not info.distributed:
+            return self
+        names = [f.name for f in fields(self)]
+        packed = torch.tensor([getattr(self, n) for n in names], dtype=torch.float64, device=info.device)
+        dist.all_reduce(packed)
+        total = dict(zip(names, packed.tolist(), strict=True))
+        counts = {"nonfinite", "stop"}
+        return StepSums(**{n: v if n in counts else v / info.world_size for n, v in total.items()})
 
-def check_resume(path: Path, saved: TrainConfig, cfg: TrainConfig) -> None:
-    """Refuse a checkpoint of another run (other shapes, data stream or seed), naming every differing flag;
-    warn about the loss weights and optimiser settings a resumed run takes from the flags."""
-    found = resume_differences(saved, cfg)
-    if found[FIXED]:
-        raise TrainingError(
-            f"{path} was trained with {', '.join(found[FIXED])}: pass the checkpoint's values to resume it, "
-            "or start a new --output_dir"
-        )
-    for item in found[WARN]:
-        log.warning("resuming with another setting than the checkpoint's: %s", item)
-
-
-def resume_batch(path: Path, samples: int, epoch: int, batch_size: int, accum_iter: int, world_size: int) -> int:
-    """The micro-batches of this pass already consumed, from the checkpoint's count of samples.
-
-    The sampler deals one shuffled order of the pass to the processes in turn, so its first
-    ``samples`` are the consumed ones whatever the batch size and world size were; the run goes on
-    from there when that is a whole number of optimizer steps under the new ones.
-    """
-    per_micro = batch_size * world_size
-    micro = samples // per_micro
-    if samples % per_micro or micro % accum_iter:
-        raise TrainingError(
-            f"{path} stopped {samples} samples into pass {epoch}, not a whole number of optimizer steps of "
-            f"--batch_size {batch_size} x --accum_iter {accum_iter} x {world_size} process(es): resume with a "
-            "batch size, accumulation and process count whose product divides it (the checkpoint's do)"
-        )
-    return micro
+    def parts(self) -> dict[str, float]:
+        return {n: getattr(self, n) for n in PARTS}
 
 
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
-
-
-def _worker_init(_: int) -> None:
-    # Ctrl-C reaches the whole process group: the main process handles it, the loader workers must not die.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def build_loader(
-    cfg: TrainConfig, workers: int, info: DistInfo, out_dir: Path
-) -> tuple[DataLoader, ResumableDistributedSampler, torch.Generator, dict[str, Any]]:
-    """The frame-pair loader; rank 0 indexes the videos (and writes the JSON index), the others then read it."""
-    data, seed = cfg.data, cfg.run.seed
-    index_path = Path(data.index_file) if data.index_file else out_dir / "video_index.json"
-    if info.is_main:
-        progress = sys.stderr.isatty() and not cfg.run.no_progress
-        index = build_index(data.data_path, index_path, progress=progress, cameras=data.cameras)
-    if info.distributed:
-        dist.barrier()
-    if not info.is_main:
-        index = build_index(data.data_path, index_path, cameras=data.cameras)
-    dataset = FramePairDataset(
-        data.data_path,
-        index["videos"],
-        input_size=cfg.model.img_size,
-        repeated_sampling=data.repeated_sampling,
-        gap=(data.min_distance, data.max_distance),
-        scale=(data.min_crop_scale, 1.0),
-        independent_aug=data.independent_aug,
-        seed=seed,
-    )
-    sampler = ResumableDistributedSampler(
-        dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=seed
-    )
-    generator = torch.Generator()  # worker seeds come from here, never from the global generator
-    loader = DataLoader(
-        dataset,
-        batch_size=cfg.optim.batch_size,
-        sampler=sampler,
-        num_workers=workers,
-        pin_memory=data.pin_mem and info.device.type == "cuda",
-        drop_last=True,
-        persistent_workers=workers > 0,
-        prefetch_factor=data.prefetch_factor if workers > 0 else None,
-        worker_init_fn=_worker_init if workers > 0 else None,
-        generator=generator,
-    )
-    return loader, sampler, generator, index
-
-
-@dataclass
-class Position:
-    """Where the run is: optimizer steps done, the pass, and the micro-batches of that pass consumed."""
-
-    step: int = 0
-    epoch: int = 0
-    batch: int = 0
-
-
-# ----------------------------------------------------------------------------------------------
-# The loop
 
 
 class Trainer:
@@ -190,7 +129,7 @@ class Trainer:
         self.sched = make_schedule(cfg, self.sampler.num_samples, info, len(self.index["videos"]))
         self.optimizer = adamw(self.model, self.sched.base_lr, cfg.optim.weight_decay)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.precision == "fp16")
-        self.pos = Position(epoch=cfg.optim.start_epoch)
+        self.pos = Position(pass_index=cfg.optim.start_pass)
         self.last_ckpt = self._resume()
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp = (
@@ -199,7 +138,7 @@ class Trainer:
             else self.model
         )
         self.reporter = Reporter(cfg.run, self.sched.total_steps, self.pos.step, info.is_main)
-        self.sums = torch.zeros(STOP + 1, dtype=torch.float64)
+        self.sums = StepSums()
         self.stop_signal: str | None = None  # set by SIGINT (Ctrl-C) or SIGTERM (torchrun, schedulers)
         self.skipped_reads = 0
         self.record: dict[str, Any] = {}
@@ -220,50 +159,48 @@ class Trainer:
         path, ckpt = found
         saved = saved_config(path, ckpt)
         check_resume(path, saved, self.cfg)
-        epoch, optim = int(ckpt["epoch"]), self.cfg.optim
-        # Older checkpoints count micro-batches of their own batch size and world size.
-        old_per_micro = saved.optim.batch_size * int(ckpt.get("world_size", 1))
-        samples = int(ckpt.get("samples_in_pass", int(ckpt.get("batch_in_epoch", 0)) * old_per_micro))
-        batch = resume_batch(path, samples, epoch, optim.batch_size, optim.accum_iter, info.world_size)
+        # Every field read is checked first: a damaged one is one line naming it, not a traceback.
+        step, pass_index, samples = saved_position(path, ckpt, saved)
+        rngs = saved_rng_states(path, ckpt)
+        optim = self.cfg.optim
+        micro = resume_batch(path, samples, pass_index, optim.batch_size, optim.accum_iter, info.world_size)
         self.model.load_state_dict(from_release_state_dict(self.model, ckpt["model"]))
         if "optimizer" in ckpt:
             self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
-        self.pos = Position(int(ckpt.get("step", 0)), epoch, batch)
-        rngs = ckpt.get("rng") or []
+        self.pos = Position(step, pass_index, micro)
         if len(rngs) == info.world_size:
             set_rng_state(rngs[info.rank])
         else:
             log.warning("checkpoint RNG states are for %d process(es), not %d: reseeding", len(rngs), info.world_size)
-            _seed_everything(seed + info.rank + 1000 * self.pos.step)
+            _seed_everything(seed + info.rank + 1000 * step)
         if info.is_main:
-            log.info(
-                "resumed from %s at step %d (pass %d, batch %d)", path, self.pos.step, self.pos.epoch, self.pos.batch
-            )
+            log.info("resumed from %s at step %d (pass %d, micro-batch %d)", path, step, pass_index, micro)
         return path
 
     def save(self) -> Path | None:
         """Checkpoint the current position (every rank calls it: the RNG states are gathered)."""
-        pos = copy.copy(self.pos)
-        if pos.batch >= self.sched.micro_per_pass:
-            pos.epoch, pos.batch = pos.epoch + 1, 0
+        pos, sched, cfg = copy.copy(self.pos), self.sched, self.cfg
+        if pos.micro >= sched.micro_per_pass:  # a finished pass: the start of the next
+            pos.pass_index, pos.micro = pos.pass_index + 1, 0
         rngs = gather_objects(rng_state(), self.info)
         if not self.info.is_main:
             return None
         state = {
+            # The release's keys, then the run's config and position (training/checkpoint.py).
             "model": release_state_dict(self.model),
             "optimizer": self.optimizer.state_dict(),
-            "epoch": pos.epoch,
+            "epoch": pos.epoch(sched.micro_per_pass, cfg.data.repeated_sampling),
             "scaler": self.scaler.state_dict(),
-            "args": {"model": self.cfg.model.arch},
-            "config": self.cfg.to_dict(),
-            "model_config": self.cfg.model.to_dict(),
+            "args": {"model": cfg.model.arch},
+            "config": cfg.to_dict(),
+            "model_config": cfg.model.to_dict(),
             "precision": self.precision,
             "step": pos.step,
-            "batch_in_epoch": pos.batch,
-            "samples_in_pass": pos.batch * self.cfg.optim.batch_size * self.info.world_size,
-            "total_steps": self.sched.total_steps,
+            "pass": pos.pass_index,
+            "samples_in_pass": pos.micro * cfg.optim.batch_size * self.info.world_size,
+            "total_steps": sched.total_steps,
             "world_size": self.info.world_size,
             "rng": rngs,
             "format": FORMAT,
@@ -277,51 +214,51 @@ class Trainer:
                 f"cannot write the step-{pos.step} checkpoint in {self.out_dir.resolve()}: {reason}; {previous}. "
                 "Free space there (or lower --keep_last), then rerun with --resume auto"
             ) from err
-        prune_checkpoints(self.out_dir, self.cfg.run.keep_last)
+        prune_checkpoints(self.out_dir, cfg.run.keep_last)
         self.last_ckpt = path
         return path
 
-    def micro_step(self, src: torch.Tensor, tgt: torch.Tensor, log_step: bool) -> torch.Tensor:
-        """Forward and backward of one micro-batch; the gradient is synchronised on the last of a step only."""
+    def micro_step(self, src: torch.Tensor, tgt: torch.Tensor, log_step: bool) -> None:
+        """Forward and backward of one micro-batch, added to the step's sums; the gradient is synchronised on the
+        step's last micro-batch only."""
         # (B, R, C, H, W) -> (B * R, C, H, W): the repeated samples are independent pairs.
         x_t = src.flatten(0, 1).to(self.device, non_blocking=True)
         x_tk = tgt.flatten(0, 1).to(self.device, non_blocking=True)
-        accum = self.cfg.optim.accum_iter
-        last_micro = self.pos.batch % accum == accum - 1
+        accum, sums = self.cfg.optim.accum_iter, self.sums
+        last_micro = self.pos.micro % accum == accum - 1
         sync = contextlib.nullcontext() if last_micro or not self.info.distributed else self.ddp.no_sync()
         with sync:
             with autocast(self.precision, self.device):
                 out = self.ddp(x_t, x_tk)
             self.scaler.scale(out.loss / accum).backward()
-        self.pos.batch += 1
-        parts = torch.stack([getattr(out, n).detach().float() for n in PARTS]).double().cpu()
-        self.sums[: len(PARTS)] += parts / accum
-        self.sums[NONFINITE] += float(not torch.isfinite(parts).all())
+        self.pos.micro += 1
+        parts = torch.stack([getattr(out, n).detach().float() for n in PARTS]).double().cpu()  # (len(PARTS),)
+        for name, value in zip(PARTS, (parts / accum).tolist(), strict=True):
+            setattr(sums, name, getattr(sums, name) + value)
+        sums.nonfinite += float(not torch.isfinite(parts).all())
         if log_step and last_micro:
             with autocast(self.precision, self.device):
                 prior = self.model.decode_prior(out)  # monitoring only, on logging steps
             if prior is not None:
-                self.sums[PRIOR] += float(prior[1])
-            self.sums[COPY] += float(
-                copy_frame_mse(x_t, out.target, self.cfg.model.patch_size, self.cfg.model.norm_pix_loss)
-            )
+                sums.loss_prior += float(prior[1])
+            patch, norm_pix = self.cfg.model.patch_size, self.cfg.model.norm_pix_loss
+            sums.loss_copy += float(copy_frame_mse(x_t, out.target, patch, norm_pix))
         self.vis_batch = (x_t, x_tk)
-        return parts
 
     def optimizer_step(self, lr: float, log_step: bool) -> None:
-        """Reduce the step's sums over ranks, stop on a non-finite loss, apply the update, log, save."""
-        optim, run, sums = self.cfg.optim, self.cfg.run, self.sums
-        sums[STOP] = float(self.stop_signal is not None)
-        if self.info.distributed:
-            dist.all_reduce(sums)  # every rank sees the same losses and the same stop request
-            sums[: COPY + 1] /= self.info.world_size
-        if sums[NONFINITE] > 0:
-            values = dict(zip(PARTS, sums.tolist()[: len(PARTS)], strict=True))
+        """One optimizer step, after its micro-batches: reduce, check, clip, step, log, save, stop."""
+        optim, run = self.cfg.optim, self.cfg.run
+        # Reduce: every rank sees the same losses and the same stop request (so all stop at this step).
+        self.sums.stop = float(self.stop_signal is not None)
+        sums, self.sums = self.sums.all_reduce(self.info), StepSums()
+        # Check: a non-finite loss stops the run before the update is applied.
+        if sums.nonfinite > 0:
             raise NonFiniteLossError(
-                f"the loss is not finite at step {self.pos.step} ({values}); stopped before applying it. "
+                f"the loss is not finite at step {self.pos.step} ({sums.parts()}); stopped before applying it. "
                 f"The last good checkpoint is {self.last_ckpt or 'none (none saved yet)'}. "
                 "Try a lower --blr, --clip_grad 1.0, or --precision fp32, then --resume it."
             )
+        # Clip and step (the scaler unscales fp16 gradients first; a no-op otherwise).
         if optim.clip_grad is not None:
             self.scaler.unscale_(self.optimizer)
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), optim.clip_grad)
@@ -329,63 +266,64 @@ class Trainer:
         self.scaler.update()
         self.optimizer.zero_grad(set_to_none=True)
         self.pos.step += 1
-        step, sched = self.pos.step, self.sched
+        step = self.pos.step
+        # Log: log.jsonl every step, the console on logging steps; the picture every --vis_every.
+        self.log(sums, lr, log_step)
+        if self.info.is_main and run.vis_every and step % run.vis_every == 0:
+            self._save_vis()
+        # Save: every --save_every, at the end, and before stopping.
+        if (run.save_every and step % run.save_every == 0) or step == self.sched.total_steps or sums.stop:
+            self.save()
+        # Stop when any process was asked to.
+        if sums.stop:
+            raise Interrupted(
+                f"stopped by {self.stop_signal or 'a peer'} at step {step}; checkpoint {self.last_ckpt} written. "
+                "Resume with the same command plus --resume auto"
+            )
 
-        now = time.perf_counter()
+    def log(self, sums: StepSums, lr: float, log_step: bool) -> None:
+        """The step's record: to log.jsonl (and TensorBoard), and to the console on logging steps."""
+        now, step, sched = time.perf_counter(), self.pos.step, self.sched
         rate = (step - self.start_step) * sched.pairs_per_step / max(now - self.t_start, 1e-9)
         self.record = {
             "step": step,
-            "epoch": round(
-                (self.pos.epoch + self.pos.batch / sched.micro_per_pass) * self.cfg.data.repeated_sampling, 4
-            ),
-            **{n: float(v) for n, v in zip(PARTS, sums[: len(PARTS)].tolist(), strict=True)},
+            "epoch": self.pos.epoch(sched.micro_per_pass, self.cfg.data.repeated_sampling),
+            **sums.parts(),
             "lr": lr,
             "pairs_per_s": round(rate, 3),
             "step_s": round(now - self.t_last, 4),
             "eta_s": round((sched.total_steps - step) * sched.pairs_per_step / max(rate, 1e-9), 1),
             "skipped_reads": self.skipped_reads,
         }
-        if log_step and sums[PRIOR] > 0:
-            self.record["loss_prior"] = float(sums[PRIOR])
-        if log_step and sums[COPY] > 0:
-            self.record["loss_copy"] = float(sums[COPY])
+        if log_step and sums.loss_prior > 0:
+            self.record["loss_prior"] = sums.loss_prior
+        if log_step and sums.loss_copy > 0:
+            self.record["loss_copy"] = sums.loss_copy
         self.t_last = now
         self.reporter.write(self.record, console=log_step)
-        stop = sums[STOP] > 0
-        sums.zero_()
-        if self.info.is_main and run.vis_every and step % run.vis_every == 0:
-            self._save_vis()
-        if (run.save_every and step % run.save_every == 0) or step == sched.total_steps or stop:
-            self.save()
-        if stop:
-            raise Interrupted(
-                f"stopped by {self.stop_signal or 'a peer'} at step {step}; checkpoint {self.last_ckpt} written. "
-                "Resume with the same command plus --resume auto"
-            )
 
     def train_pass(self) -> None:
-        """The rest of the current pass over the videos (from the position a checkpoint recorded)."""
+        """The rest of the pass in progress over the videos (from the position a checkpoint recorded)."""
         optim, sched, pos = self.cfg.optim, self.sched, self.pos
         accum, log_every = optim.accum_iter, self.cfg.run.log_every
-        self.sampler.set_epoch(pos.epoch)
-        self.sampler.skip = pos.batch * optim.batch_size
-        self.loader_gen.manual_seed(self.cfg.run.seed + pos.epoch)
+        self.sampler.set_epoch(pos.pass_index)  # torch's sampler calls a pass an epoch
+        self.sampler.skip = pos.micro * optim.batch_size
+        self.loader_gen.manual_seed(self.cfg.run.seed + pos.pass_index)
         lr = 0.0
         for src, tgt, failed in self.loader:
-            if pos.batch >= sched.micro_per_pass or pos.step >= sched.total_steps:
+            if pos.micro >= sched.micro_per_pass or pos.step >= sched.total_steps:
                 break
-            first_micro = pos.batch % accum == 0
             log_step = (pos.step + 1) % log_every == 0 or pos.step + 1 == sched.total_steps or pos.step == 0
-            if first_micro:
+            if pos.micro % accum == 0:  # a step's first micro-batch
                 lr = lr_at(pos.step, sched.total_steps, sched.warmup_steps, sched.base_lr, optim.min_lr)
                 for group in self.optimizer.param_groups:
                     group["lr"] = lr
             self.skipped_reads += int(failed.sum())
             self.micro_step(src, tgt, log_step)
-            if pos.batch % accum == 0:
+            if pos.micro % accum == 0:  # ... and its last
                 self.optimizer_step(lr, log_step)
-        if pos.batch >= sched.micro_per_pass:
-            pos.epoch, pos.batch = pos.epoch + 1, 0
+        if pos.micro >= sched.micro_per_pass:
+            pos.pass_index, pos.micro = pos.pass_index + 1, 0
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         self.stop_signal = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
@@ -437,12 +375,8 @@ class Trainer:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-        if (
-            self.info.is_main
-            and self.vis_batch is not None
-            and self.cfg.run.vis_every
-            and self.pos.step % self.cfg.run.vis_every
-        ):
+        vis_every = self.cfg.run.vis_every
+        if self.info.is_main and self.vis_batch is not None and vis_every and self.pos.step % vis_every:
             self._save_vis()  # the final grid (unless this step just drew one)
         final = {
             "event": "end",

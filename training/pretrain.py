@@ -31,7 +31,8 @@ from typing import Any
 if not __package__:  # `python training/pretrain.py`: the checkout is not on sys.path then
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from training.config import ARCH_FIELDS, SECTIONS, TrainConfig, config_fields, flags_of, load_config_file
+from training.config import ARCH_FIELDS, SECTIONS, TrainConfig, config_fields
+from training.fields import flags_of, load_config_file
 from training.zoo import RspZooError
 
 GROUPS = {

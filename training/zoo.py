@@ -2,7 +2,7 @@
 
 The trainer's modules import ``rsp_zoo`` only through this module (``tests/test_structure.py``
 enforces it), so what training depends on is this list: errors, file writes, the video and LeRobot readers,
-preprocessing, the encoder factory and its position table, precision, and what export needs to
+preprocessing, the encoder factory and its position table, native-bf16 detection, and what export needs to
 put an encoder into the zoo. ``rsp_zoo`` itself never imports ``training``.
 """
 
@@ -17,7 +17,6 @@ from rsp_zoo.errors import CheckpointError, RspZooError
 from rsp_zoo.factory import create_encoder
 from rsp_zoo.fileio import atomic_write
 from rsp_zoo.lerobot import is_lerobot_root, read_dataset
-from rsp_zoo.memory import reuse_freed_memory
 from rsp_zoo.pos_embed import sincos_2d
 from rsp_zoo.preprocessing import denormalize_to_uint8, normalize
 from rsp_zoo.registry import (
@@ -28,7 +27,7 @@ from rsp_zoo.registry import (
     validate_entry,
     validate_manifest,
 )
-from rsp_zoo.runtime import TRAINING_PRECISIONS, autocast, training_precision
+from rsp_zoo.runtime import cpu_has_native_bf16
 from rsp_zoo.verify import golden_stats
 from rsp_zoo.video import VIDEO_SUFFIXES, probe, read_frames
 from rsp_zoo.weights import safetensors_bytes, sha256_file
@@ -41,14 +40,13 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "PACKAGE_DIR",
-    "TRAINING_PRECISIONS",
     "VIDEO_SUFFIXES",
     "VIT_SIZES",
     "CheckpointError",
     "RspZooError",
     "add_user_model",
     "atomic_write",
-    "autocast",
+    "cpu_has_native_bf16",
     "create_encoder",
     "denormalize_to_uint8",
     "encoder_state_dict",
@@ -58,11 +56,9 @@ __all__ = [
     "probe",
     "read_dataset",
     "read_frames",
-    "reuse_freed_memory",
     "safetensors_bytes",
     "sha256_file",
     "sincos_2d",
-    "training_precision",
     "validate_entry",
     "validate_manifest",
 ]

@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-import rsp_zoo.runtime as runtime
+import training.precision as precision
 from training.config import DataConfig, ModelConfig, TrainConfig, config_fields, flags_of
 from training.pretrain import get_args_parser, parse_config
 
@@ -30,7 +30,7 @@ def test_the_authors_readme_command_gives_the_paper_recipe():
     assert data.repeated_sampling == 2 and optim.blr == 1.5e-4 and optim.weight_decay == 0.05
     assert data.data_path == "/data/kinetics400" and data.pin_mem and data.prefetch_factor == 2
     assert (cfg.run.output_dir, cfg.run.log_dir) == ("out", "out")
-    assert cfg.model == ModelConfig()  # the paper's recipe, every field
+    assert cfg.model == ModelConfig(norm_pix_loss=True)  # the paper's recipe, every field
 
 
 def test_the_authors_hyphenated_flags_and_defaults_are_accepted():
@@ -65,13 +65,13 @@ def test_every_config_field_has_a_flag_and_the_architecture_fills_the_rest():
 
 @pytest.mark.parametrize("native", [True, False], ids=["amx", "avx2-only"])
 def test_auto_precision_on_cpu_follows_native_bf16(native, monkeypatch):
-    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: native)
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: native)
     cpu = torch.device("cpu")
-    assert runtime.training_precision("auto", cpu) == ("bf16" if native else "fp32")
-    assert runtime.training_precision("fp32", cpu) == "fp32"
-    assert runtime.training_precision("bf16", cpu) == "bf16"
+    assert precision.training_precision("auto", cpu) == ("bf16" if native else "fp32")
+    assert precision.training_precision("fp32", cpu) == "fp32"
+    assert precision.training_precision("bf16", cpu) == "bf16"
     with pytest.raises(ValueError, match="fp16 needs a GPU"):
-        runtime.training_precision("fp16", cpu)
+        precision.training_precision("fp16", cpu)
 
 
 def test_a_run_records_the_precision_auto_resolved_to(small_clips, tmp_path, monkeypatch):
@@ -79,7 +79,7 @@ def test_a_run_records_the_precision_auto_resolved_to(small_clips, tmp_path, mon
 
     from training.pretrain import main
 
-    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: False)  # an AVX2 machine: never emulated bf16
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)  # an AVX2 machine: never emulated bf16
     flags = [f for f in TINY_FLAGS if f not in ("--precision", "fp32")]
     out = tmp_path / "run"
     final = main([*flags, "--data_path", str(small_clips), "--output_dir", str(out), "--batch_size", "2",

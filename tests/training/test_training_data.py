@@ -126,12 +126,12 @@ def test_one_crop_and_flip_for_both_frames_unless_independent(monkeypatch):
     assert not torch.equal(s, t)
 
 
-def test_items_are_a_function_of_seed_epoch_and_index(monkeypatch):
+def test_items_are_a_function_of_seed_pass_and_index(monkeypatch):
     _fake_reader(monkeypatch)
     videos = [{"path": f"v{i}.mp4", "num_frames": 100} for i in range(3)]
     ds = FramePairDataset("/nowhere", videos, input_size=32)
     assert torch.equal(ds[2][0], ds[2][0])
-    assert not torch.equal(ds[2][0], ds[2 + len(ds)][0])  # the next epoch's crops differ
+    assert not torch.equal(ds[2][0], ds[2 + len(ds)][0])  # the next pass's crops differ
     assert not torch.equal(ds[2][0], FramePairDataset("/nowhere", videos, input_size=32, seed=1)[2][0])
 
 

@@ -232,3 +232,74 @@ def test_export_of_a_checkpoint_missing_a_block_is_one_line(small_clips, tmp_pat
     assert result.returncode == 1 and len(err) == 1, result.stderr[-2000:]
     assert err[0].startswith("export.py: error: ") and "missing blocks.1." in err[0]
     assert not (tmp_path / "cut.safetensors").exists()
+
+
+@pytest.fixture(scope="module")
+def saved_state(small_clips, tmp_path_factory) -> dict:
+    """A whole checkpoint of a one-step run, to damage field by field."""
+    out = tmp_path_factory.mktemp("whole")
+    assert cli(_flags(small_clips, out, "--max_steps", "1")) == 0
+    return checkpoint.load_checkpoint(out / "checkpoint-00000001.pth")
+
+
+def _set(key: str, value):
+    return lambda state: state.update({key: value})
+
+
+def _drop(*keys: str):
+    return lambda state: [state.pop(k) for k in keys]
+
+
+def _old_layout(**changes):
+    """Layout 1 (the pass as "epoch", micro-batches as "batch_in_epoch"), with ``changes`` (None: left out)."""
+
+    def edit(state: dict) -> None:
+        state["epoch"] = state.pop("pass")
+        state["batch_in_epoch"] = state.pop("samples_in_pass") // 2
+        for key, value in changes.items():
+            state.pop(key) if value is None else state.update({key: value})
+
+    return edit
+
+
+def _rng(edit):
+    return lambda state: edit(state["rng"][0])
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (_set("rng", "abc"), "'rng' must be a list of generator states, got 'abc'"),
+        (_set("rng", [5]), "rng[0] is not a generator state (TypeError"),
+        (_rng(lambda r: r.update(python=[3, [1, 2], None])), "rng[0] is not a generator state (ValueError"),
+        (_rng(lambda r: r.pop("numpy")), "rng[0] is not a generator state (KeyError"),
+        (_rng(lambda r: r["numpy"].update(keys=[1, 2, 3])), "rng[0] is not a generator state"),
+        (_rng(lambda r: r.update(torch=torch.zeros(3))), "rng[0] is not a generator state"),
+        (_rng(lambda r: r.update(cuda=[1.5])), "rng[0] is not a generator state"),
+        (_set("pass", -1), "'pass' must be a whole number >= 0, got -1"),
+        (_set("pass", float("nan")), "'pass' must be a whole number >= 0, got nan"),
+        (_set("pass", 1.0), "'pass' must be a whole number >= 0, got 1.0"),
+        (_set("step", True), "'step' must be a whole number >= 0, got True"),
+        (_drop("step"), "has no 'step' entry"),
+        (_set("world_size", 2.5), "'world_size' must be a whole number >= 1, got 2.5"),
+        (_set("world_size", 0), "'world_size' must be a whole number >= 1, got 0"),
+        (_set("samples_in_pass", "2"), "'samples_in_pass' must be a whole number >= 0, got '2'"),
+        (_old_layout(epoch=-1), "'epoch' must be a whole number >= 0, got -1"),
+        (_old_layout(epoch=None), "has no 'epoch' entry"),
+        (_old_layout(batch_in_epoch=float("inf")), "'batch_in_epoch' must be a whole number >= 0, got inf"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else None,
+)
+def test_a_damaged_resume_field_is_one_line_naming_it(damage, message, saved_state, small_clips, tmp_path, capsys):
+    import copy
+
+    out = tmp_path / "run"
+    out.mkdir()
+    state = copy.deepcopy(saved_state)
+    damage(state)
+    path = checkpoint.save_checkpoint(out / "checkpoint-00000001.pth", state)
+    assert cli(_flags(small_clips, out, "--max_steps", "2", "--resume", "auto")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pretrain.py: error: "), err
+    assert message in err[0] and str(path) in err[0], err
+    assert not (out / "checkpoint-00000002.pth").exists()

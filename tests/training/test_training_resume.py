@@ -50,7 +50,7 @@ def test_a_resume_with_another_batch_size_goes_on_from_the_samples_consumed(smal
     assert cli(_flags(small_clips, cut, "--batch_size", "1", "--max_steps", "3", "--resume", "auto")) == 0
     assert reads == one_pass[2:]
     state = load_checkpoint(checkpoint_path(cut, 3))
-    assert (state["epoch"], state["samples_in_pass"]) == (1, 0)
+    assert (state["pass"], state["samples_in_pass"], state["epoch"]) == (1, 0, 2.0)  # 2 pairs a read: 2 epochs
     assert state["config"]["optim"]["batch_size"] == 1
 
 
@@ -64,14 +64,14 @@ def test_a_batch_size_that_does_not_divide_the_position_is_refused(small_clips, 
 
 
 def test_the_position_is_right_under_another_world_size():
+    from training.checkpoint import resume_batch
     from training.errors import TrainingError
-    from training.loop import resume_batch
 
     # One process of batch 4 consumed 4 samples; two processes of batch 1 go on from sample 4 of the same order.
     dataset = list(range(12))
     alone = ResumableDistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=5)
     order = list(alone)
-    micro = resume_batch(Path("c.pth"), samples=4, epoch=0, batch_size=1, accum_iter=1, world_size=2)
+    micro = resume_batch(Path("c.pth"), samples=4, pass_index=0, batch_size=1, accum_iter=1, world_size=2)
     assert micro == 2
     rest = []
     for rank in range(2):
@@ -81,9 +81,9 @@ def test_the_position_is_right_under_another_world_size():
     assert sorted(rest[0] + rest[1]) == sorted(order[4:])
     assert [rest[r][j] for j in range(4) for r in range(2)] == order[4:]  # dealt in turn, as before
     with pytest.raises(TrainingError, match=r"stopped 4 samples into pass 0, .* --batch_size 3 x --accum_iter 1 x 2"):
-        resume_batch(Path("c.pth"), samples=4, epoch=0, batch_size=3, accum_iter=1, world_size=2)
+        resume_batch(Path("c.pth"), samples=4, pass_index=0, batch_size=3, accum_iter=1, world_size=2)
     with pytest.raises(TrainingError, match="--accum_iter 2"):  # one micro-batch of 2: half a step of 2 x 2
-        resume_batch(Path("c.pth"), samples=2, epoch=0, batch_size=2, accum_iter=2, world_size=1)
+        resume_batch(Path("c.pth"), samples=2, pass_index=0, batch_size=2, accum_iter=2, world_size=1)
 
 
 def test_a_resume_of_another_run_names_every_differing_setting(small_clips, tmp_path, capsys, caplog):
@@ -114,7 +114,7 @@ def test_an_older_checkpoint_with_the_flags_as_a_dict_resumes(small_clips, tmp_p
     del state["samples_in_pass"]
     save_checkpoint(path, state)
     assert cli(_flags(small_clips, out, "--batch_size", "1", "--max_steps", "3", "--resume", str(path))) == 0
-    assert load_checkpoint(checkpoint_path(out, 3))["epoch"] == 1  # samples 2 and 3 of the pass, then pass 1
+    assert load_checkpoint(checkpoint_path(out, 3))["pass"] == 1  # samples 2 and 3 of the pass, then pass 1
     # One that records no config at all is refused in one line.
     del state["args"], state["model_config"]
     save_checkpoint(path, state)
@@ -138,5 +138,39 @@ def test_a_resume_on_two_processes_goes_on_from_one_process_position(small_clips
     assert result.returncode == 0, result.stderr[-3000:]
     # Step 3 on two processes reads samples 2 and 3: the pass ends there.
     state = load_checkpoint(checkpoint_path(out, 3))
-    assert (state["world_size"], state["epoch"], state["batch_in_epoch"]) == (2, 1, 0)
-    assert state["samples_in_pass"] == 0
+    assert (state["world_size"], state["pass"], state["samples_in_pass"]) == (2, 1, 0)
+    assert "batch_in_epoch" not in state
+
+
+def _to_layout_1(state: dict, keep_samples: bool) -> dict:
+    """A checkpoint as the trainer wrote it before "pass": the pass as "epoch", micro-batches as "batch_in_epoch"."""
+    old = dict(state, format="rsp-zoo-train-1", epoch=state.pop("pass"))
+    old["batch_in_epoch"] = state["samples_in_pass"] // (state["config"]["optim"]["batch_size"] * state["world_size"])
+    if not keep_samples:  # older still: no sample count
+        del old["samples_in_pass"]
+    optim = old["config"]["optim"]
+    optim["start_epoch"] = optim.pop("start_pass")
+    return old
+
+
+@pytest.mark.parametrize("keep_samples", [True, False], ids=["samples_in_pass", "batch_in_epoch only"])
+def test_a_checkpoint_in_the_old_layout_resumes_where_it_stopped(small_clips, tmp_path, keep_samples):
+    # Pass 0 is 4 samples, 2 steps of batch 2: the cut at step 1 is in the middle of it, the end at step 3 in pass 1.
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    assert cli(_flags(small_clips, ref, "--batch_size", "2", "--max_steps", "3")) == 0
+    assert cli(_flags(small_clips, cut, "--batch_size", "2", "--max_steps", "1")) == 0
+    path = checkpoint_path(cut, 1)
+    save_checkpoint(path, _to_layout_1(load_checkpoint(path), keep_samples))
+    assert cli(_flags(small_clips, cut, "--batch_size", "2", "--max_steps", "3", "--resume", str(path))) == 0
+    a, b = load_checkpoint(checkpoint_path(ref, 3)), load_checkpoint(checkpoint_path(cut, 3))
+    assert (b["pass"], b["samples_in_pass"], b["epoch"], b["format"]) == (1, 2, 3.0, "rsp-zoo-train-2")
+    assert "batch_in_epoch" not in b and b["config"]["optim"]["start_pass"] == 0
+    worst = max((a["model"][k] - b["model"][k]).abs().max().item() for k in a["model"])
+    assert worst <= 1e-6, f"resumed weights differ by {worst}"
+
+
+def test_the_authors_start_epoch_flag_sets_the_first_pass():
+    from training.pretrain import parse_config
+
+    assert parse_config(["--data_path", "v", "--start_epoch", "3"])[0].optim.start_pass == 3
+    assert parse_config(["--data_path", "v", "--start_pass", "2"])[0].optim.start_pass == 2

@@ -1,4 +1,4 @@
-"""rsp_zoo.memory.reuse_freed_memory: glibc keeps a training step's freed memory for the next step."""
+"""training.memory.reuse_freed_memory: glibc keeps a training step's freed memory for the next step."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from rsp_zoo import memory
+from training import memory
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 # Page faults of training steps 3-6 of a small RSP (batch 32): a step frees tens of MiB of activations at once.
 # "fresh" pins glibc's mmap threshold at its 128 KiB default, which also switches off its dynamic threshold: every
@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 # default is no stable yardstick.
 _FAULTS = """
 import ctypes, resource, sys, torch
-from rsp_zoo.memory import reuse_freed_memory
+from training.memory import reuse_freed_memory
 from training.config import model_config
 from training.model import RSP, Draws
 if sys.argv[1] == "tuned":

@@ -1,10 +1,9 @@
 """Process memory for CPU work: glibc keeps freed tensor memory for reuse.
 
-The trainer calls :func:`reuse_freed_memory` at start-up: its step no longer faults its
-activations' pages in anew (benchmarks/train_step.py compares ``ours bf16`` with ``ours bf16 no
-reuse``). The encoder's inference paths gain nothing measurable from it (benchmarks/freed_memory.py;
-docs/inference.md), so the command line leaves glibc's defaults; a library user can still call it.
-The module imports no torch.
+The trainer calls :func:`reuse_freed_memory` at start-up (``training.distributed.setup_cpu_process``):
+its step no longer faults its activations' pages in anew (benchmarks/train_step.py compares ``ours
+bf16`` with ``ours bf16 no reuse``). The encoder's inference paths gain nothing measurable from it
+(benchmarks/freed_memory.py; docs/inference.md), so only the trainer uses it. The module imports no torch.
 """
 
 from __future__ import annotations
