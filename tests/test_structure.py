@@ -1,4 +1,4 @@
-"""Structure rules of the package, read from the source: one-way imports, no cycles, modules of a readable size.
+"""Structure rules of the package and the trainer, read from the source: one-way imports, no cycles, readable sizes.
 
 ``rsp_zoo`` stands alone (``training`` imports it, never the reverse) and its modules import each
 other without cycles. The trainer reaches ``rsp_zoo`` only through the surface it declares
@@ -247,7 +247,8 @@ def test_noqa_codes_name_rules_ruff_selects():
 
 
 def test_no_module_is_over_the_size_limit():
-    sizes = {str(p.relative_to(ROOT)): len(p.read_text().splitlines()) for p in module_names(PACKAGE).values()}
+    modules = [*module_names(PACKAGE).values(), *module_names(TRAINING).values()]  # the zoo's and the trainer's
+    sizes = {str(p.relative_to(ROOT)): len(p.read_text().splitlines()) for p in modules}
     long = {path: n for path, n in sizes.items() if n > MAX_MODULE_LINES}
     assert set(long) <= KNOWN_LONG, f"modules over {MAX_MODULE_LINES} lines (split them by concern): {long}"
     fixed = sorted(KNOWN_LONG - set(long))

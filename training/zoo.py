@@ -1,9 +1,10 @@
 """The part of ``rsp_zoo`` the trainer uses, declared in one place.
 
 The trainer's modules import ``rsp_zoo`` only through this module (``tests/test_structure.py``
-enforces it), so what training depends on is this list: errors, file writes, the video and LeRobot readers,
-preprocessing, the encoder factory and its position table, native-bf16 detection, and what export needs to
-put an encoder into the zoo. ``rsp_zoo`` itself never imports ``training``.
+enforces it), so what training depends on is this list: errors, file writes, the video and LeRobot
+readers, preprocessing, the encoder factory and its position table, native-bf16 detection, MetaWorld's
+scenes (``robot_video/``; mujoco loads only when one is rendered), and what export needs to put an
+encoder into the zoo. ``rsp_zoo`` itself never imports ``training``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import rsp_zoo
 from rsp_zoo.architectures import VIT_SIZES
 from rsp_zoo.convert import encoder_state_dict
 from rsp_zoo.errors import CheckpointError, RspZooError
+from rsp_zoo.eval.robot.env import CAMERA, CAMERA_TARGET, TASKS, RobotEnv, all_tasks, scripted_policy
 from rsp_zoo.factory import create_encoder
 from rsp_zoo.fileio import atomic_write
 from rsp_zoo.lerobot import is_lerobot_root, read_dataset
@@ -36,6 +38,12 @@ from rsp_zoo.weights import safetensors_bytes, sha256_file
 PACKAGE_DIR = Path(rsp_zoo.__file__).resolve().parent
 
 __all__ = [
+    "CAMERA",
+    "CAMERA_TARGET",
+    "TASKS",
+    "RobotEnv",
+    "all_tasks",
+    "scripted_policy",
     "DEFAULT_PREPROCESSING",
     "IMAGENET_MEAN",
     "IMAGENET_STD",

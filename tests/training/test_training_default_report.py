@@ -14,7 +14,8 @@ pytest.importorskip("metaworld", reason="the robot extra is not installed: pip i
 from training.checkpoint import save_checkpoint
 from training.config import model_config
 from training.model import RSP, release_state_dict
-from training.recipes import default_model_report, metaworld_video
+from training.recipes import default_model_report
+from training.robot_video import metaworld
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +30,8 @@ def checkpoint(tmp_path_factory):
 
 def test_held_out_cameras_are_measured_at_each_short_side(tmp_path, checkpoint):
     data = tmp_path / "data"
-    job = metaworld_video.Job("reach", "held_out", 1, 64, 8, 2, 0.3, data, views=1, appearance=True)
-    metaworld_video.run_job(job)
+    job = metaworld.Job("reach", "held_out", 1, 64, 8, 2, 0.3, data, views=1, appearance=True)
+    metaworld.run_job(job)
     out = tmp_path / "report"
     report = default_model_report.main([
         str(checkpoint), "--held_out", str(data / "held_out"), "--out", str(out),
@@ -48,7 +49,7 @@ def test_held_out_cameras_are_measured_at_each_short_side(tmp_path, checkpoint):
 
 
 def test_training_layouts_are_refused_as_held_out_cameras(tmp_path, checkpoint):
-    seed = str(metaworld_video.layout_seed("train", 3))
+    seed = str(metaworld.layout_seed("train", 3))
     with pytest.raises(SystemExit):
         default_model_report.main(
             [str(checkpoint), "--held_out", str(tmp_path), "--out", str(tmp_path), "--davis_seeds", seed]
@@ -68,7 +69,7 @@ def test_random_inits_measured_while_training_are_kept_and_the_trained_encoder_r
     runs = out / "davis_runs_metaworld_davis_random_48px"
     (random_summary,) = runs.glob("random_init_seed0-*/summary.json")
     scored = random_summary.stat().st_mtime_ns
-    metaworld_video.run_job(metaworld_video.Job("reach", "held_out", 1, 64, 8, 2, 0.3, tmp_path / "data"))
+    metaworld.run_job(metaworld.Job("reach", "held_out", 1, 64, 8, 2, 0.3, tmp_path / "data"))
     final = default_model_report.main(flags)["label_propagation"]["metaworld_davis_random@48px"]
     assert final["random_init_runs"] == early["label_propagation"]["metaworld_davis_random@48px"]["random_init_runs"]
     assert random_summary.stat().st_mtime_ns == scored  # kept from disk, not even rescored

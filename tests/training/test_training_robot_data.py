@@ -12,23 +12,23 @@ pytest.importorskip("metaworld", reason="the robot extra is not installed: pip i
 from rsp_zoo.eval.robot.env import TASKS
 from rsp_zoo.video import probe, read_frames
 from training.data import build_index
-from training.recipes import metaworld_video
+from training.robot_video import metaworld
 
 
 def _job(tmp_path, **overrides):
     settings = dict(task="reach", part="train", episodes=2, size=32, frames=6, stride=2, max_noise=0.3)
     settings.update(overrides)
-    return metaworld_video.Job(out_dir=tmp_path, **settings)
+    return metaworld.Job(out_dir=tmp_path, **settings)
 
 
 def test_episodes_become_videos_the_trainer_indexes(tmp_path):
     job = _job(tmp_path)
-    assert metaworld_video.run_job(job) == 4  # 2 episodes x (top_cap2 + a corner camera)
+    assert metaworld.run_job(job) == 4  # 2 episodes x (top_cap2 + a corner camera)
     index = build_index(tmp_path / "train")
     assert len(index["videos"]) == 4
     assert all(v["num_frames"] == 6 and (v["width"], v["height"]) == (32, 32) for v in index["videos"])
     # Episodes differ (layout and noise), so do the two cameras of one episode.
-    e0, e1 = (metaworld_video.episode_paths(job, e) for e in (0, 1))
+    e0, e1 = (metaworld.episode_paths(job, e) for e in (0, 1))
     top0, top1 = read_frames(e0["top_cap2"], [5]), read_frames(e1["top_cap2"], [5])
     corner0 = read_frames(next(p for c, p in e0.items() if c != "top_cap2"), [5])
     assert np.abs(top0.astype(int) - top1).mean() > 1
@@ -40,24 +40,24 @@ def test_episodes_become_videos_the_trainer_indexes(tmp_path):
 
 def test_finished_videos_are_kept_and_a_cut_episode_is_redone(tmp_path):
     job = _job(tmp_path, episodes=1)
-    metaworld_video.run_job(job)
-    paths = metaworld_video.episode_paths(job, 0)
+    metaworld.run_job(job)
+    paths = metaworld.episode_paths(job, 0)
     kept = next(iter(paths.values()))
     mtime = kept.stat().st_mtime_ns
-    assert metaworld_video.run_job(job) == 0 and kept.stat().st_mtime_ns == mtime
+    assert metaworld.run_job(job) == 0 and kept.stat().st_mtime_ns == mtime
     for path in paths.values():  # a run cut between the episode's two files
         path.unlink()
         break
-    assert metaworld_video.run_job(job) == 2
+    assert metaworld.run_job(job) == 2
     assert all(probe(p).num_frames == 6 for p in paths.values())
     assert not list(tmp_path.rglob("*.tmp.mp4"))
 
 
 def test_the_probe_tasks_are_held_out_of_training(tmp_path, monkeypatch):
     jobs = []
-    monkeypatch.setattr(metaworld_video, "ProcessPoolExecutor", _Inline)
-    monkeypatch.setattr(metaworld_video, "run_job", lambda job: jobs.append(job) or 0)
-    metaworld_video.main([str(tmp_path), "--episodes", "1", "--workers", "1"])
+    monkeypatch.setattr(metaworld, "ProcessPoolExecutor", _Inline)
+    monkeypatch.setattr(metaworld, "run_job", lambda job: jobs.append(job) or 0)
+    metaworld.main([str(tmp_path), "--episodes", "1", "--workers", "1"])
     train = {j.task for j in jobs if j.part == "train"}
     held_out = {j.task for j in jobs if j.part == "held_out"}
     unseen = {j.task for j in jobs if j.part == "unseen_layouts"}
@@ -68,28 +68,28 @@ def test_the_probe_tasks_are_held_out_of_training(tmp_path, monkeypatch):
 
 def test_the_views_flags_reach_every_job(tmp_path, monkeypatch):
     jobs = []
-    monkeypatch.setattr(metaworld_video, "ProcessPoolExecutor", _Inline)
-    monkeypatch.setattr(metaworld_video, "run_job", lambda job: jobs.append(job) or 0)
-    metaworld_video.main([str(tmp_path), "--episodes", "1", "--workers", "1", "--views", "3", "--appearance"])
+    monkeypatch.setattr(metaworld, "ProcessPoolExecutor", _Inline)
+    monkeypatch.setattr(metaworld, "run_job", lambda job: jobs.append(job) or 0)
+    metaworld.main([str(tmp_path), "--episodes", "1", "--workers", "1", "--views", "3", "--appearance"])
     assert {(j.views, j.appearance) for j in jobs} == {(3, True)}
     assert {j.part for j in jobs} == {"train", "held_out", "unseen_layouts"}
     with pytest.raises(SystemExit):
-        metaworld_video.main([str(tmp_path), "--views", "-1"])
+        metaworld.main([str(tmp_path), "--views", "-1"])
 
 
 def test_unseen_layouts_are_not_training_layouts(tmp_path):
     train, unseen = _job(tmp_path, episodes=1), _job(tmp_path, part="unseen_layouts", episodes=1)
-    metaworld_video.run_job(train)
-    metaworld_video.run_job(unseen)
-    seen = read_frames(metaworld_video.episode_paths(train, 0)["top_cap2"], [0]).astype(int)
-    new = read_frames(metaworld_video.episode_paths(unseen, 0)["top_cap2"], [0]).astype(int)
-    assert metaworld_video.episode_paths(unseen, 0)["top_cap2"].parent.parent.name == "unseen_layouts"
+    metaworld.run_job(train)
+    metaworld.run_job(unseen)
+    seen = read_frames(metaworld.episode_paths(train, 0)["top_cap2"], [0]).astype(int)
+    new = read_frames(metaworld.episode_paths(unseen, 0)["top_cap2"], [0]).astype(int)
+    assert metaworld.episode_paths(unseen, 0)["top_cap2"].parent.parent.name == "unseen_layouts"
     assert np.abs(seen - new).mean() > 0.5  # another goal position on the table
 
 
 def test_an_episode_longer_than_metaworld_is_refused(tmp_path):
     with pytest.raises(SystemExit):
-        metaworld_video.main([str(tmp_path), "--frames", "300", "--stride", "2"])
+        metaworld.main([str(tmp_path), "--frames", "300", "--stride", "2"])
 
 
 class _Inline:

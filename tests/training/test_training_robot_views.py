@@ -1,4 +1,4 @@
-"""Random camera views and appearance in the MetaWorld training renders (metaworld_video.py --views, --appearance)."""
+"""Random camera views and appearance in the MetaWorld training renders (robot_video: --views, --appearance)."""
 
 from __future__ import annotations
 
@@ -13,22 +13,22 @@ pytest.importorskip("metaworld", reason="the robot extra is not installed: pip i
 
 from rsp_zoo.eval.robot import demos, state_probe
 from rsp_zoo.eval.robot.env import CAMERA, CAMERA_TARGET, RobotEnv, all_tasks, random_camera_offset
-from training.recipes import metaworld_video
-from training.recipes.metaworld_randomise import Appearance, aim_views, view_camera, view_pose
+from training.robot_video import metaworld
+from training.robot_video.randomise import Appearance, aim_views, view_camera, view_pose
 
 TASK = "reach"
 
 
-def _job(tmp_path: Path, **overrides) -> metaworld_video.Job:
+def _job(tmp_path: Path, **overrides) -> metaworld.Job:
     settings = dict(task=TASK, part="train", episodes=1, size=32, frames=4, stride=3, max_noise=0.3)
-    return metaworld_video.Job(out_dir=tmp_path, **{**settings, **overrides})
+    return metaworld.Job(out_dir=tmp_path, **{**settings, **overrides})
 
 
 def _env(views: int) -> RobotEnv:
     return RobotEnv(TASK, size=32, extra_cameras=[view_camera(v) for v in range(views)])
 
 
-def _recorded(env: RobotEnv, job: metaworld_video.Job, appearance: Appearance | None = None):
+def _recorded(env: RobotEnv, job: metaworld.Job, appearance: Appearance | None = None):
     """The episode's frames per camera and every observation its steps returned."""
     observations = []
     step = env.step
@@ -40,7 +40,7 @@ def _recorded(env: RobotEnv, job: metaworld_video.Job, appearance: Appearance | 
 
     env.step = recording
     try:
-        return metaworld_video.render_episode(env, job, 0, appearance), np.stack(observations)
+        return metaworld.render_episode(env, job, 0, appearance), np.stack(observations)
     finally:
         del env.step
 
@@ -48,13 +48,13 @@ def _recorded(env: RobotEnv, job: metaworld_video.Job, appearance: Appearance | 
 def test_the_defaults_keep_the_shipped_models_file_names_and_layouts(tmp_path):
     job = _job(tmp_path, episodes=3)
     assert job.views == 0 and not job.appearance
-    names = [sorted(p.name for p in metaworld_video.episode_paths(job, e).values()) for e in range(3)]
+    names = [sorted(p.name for p in metaworld.episode_paths(job, e).values()) for e in range(3)]
     assert names == [
         ["reach-e000-corner.mp4", "reach-e000-top_cap2.mp4"],
         ["reach-e001-corner2.mp4", "reach-e001-top_cap2.mp4"],
         ["reach-e002-corner3.mp4", "reach-e002-top_cap2.mp4"],
     ]
-    assert [metaworld_video.layout_seed(p, 1) for p in ("train", "held_out", "unseen_layouts")] == [
+    assert [metaworld.layout_seed(p, 1) for p in ("train", "held_out", "unseen_layouts")] == [
         2_000_001,
         2_000_001,
         2_010_001,
@@ -63,7 +63,7 @@ def test_the_defaults_keep_the_shipped_models_file_names_and_layouts(tmp_path):
 
 def test_views_are_extra_videos_that_leave_the_standard_cameras_unchanged(tmp_path):
     plain, viewed = _job(tmp_path), _job(tmp_path, views=2)
-    assert [p.name for p in metaworld_video.episode_paths(viewed, 0).values()][2:] == [
+    assert [p.name for p in metaworld.episode_paths(viewed, 0).values()][2:] == [
         "reach-e000-view0.mp4",
         "reach-e000-view1.mp4",
     ]
@@ -84,11 +84,11 @@ def test_views_are_extra_videos_that_leave_the_standard_cameras_unchanged(tmp_pa
 
 def test_a_view_is_aimed_as_asked_and_holds_for_the_episode():
     with _env(1) as env:
-        env.reset(metaworld_video.layout_seed("train", 0))
-        aim_views(env, metaworld_video.layout_seed("train", 0), 1)
+        env.reset(metaworld.layout_seed("train", 0))
+        aim_views(env, metaworld.layout_seed("train", 0), 1)
         data, cam = env.env.data, env.env.model.camera(view_camera(0)).id
         table = data.body(CAMERA_TARGET).xpos.copy()
-        position, target = view_pose(metaworld_video.layout_seed("train", 0), TASK, 0)
+        position, target = view_pose(metaworld.layout_seed("train", 0), TASK, 0)
         np.testing.assert_allclose(data.cam_xpos[cam], table + position, atol=1e-9)
         looking = -data.cam_xmat[cam].reshape(3, 3)[:, 2]  # a MuJoCo camera looks along its -z
         np.testing.assert_allclose(looking, (target - position) / np.linalg.norm(target - position), atol=1e-6)
@@ -105,7 +105,7 @@ def test_a_view_is_aimed_as_asked_and_holds_for_the_episode():
 def test_training_views_are_never_poses_the_evaluation_draws():
     # Every layout seed the evaluation's random camera can meet (demos, test and validation layouts of 3 seeds,
     # the state read-out, metaworld-davis' first seeds), and the training layouts themselves (validation's overlap).
-    train_seeds = [metaworld_video.layout_seed(part, e) for part in ("train", "unseen_layouts") for e in range(40)]
+    train_seeds = [metaworld.layout_seed(part, e) for part in ("train", "unseen_layouts") for e in range(40)]
     eval_seeds = [
         f(s, e) for f in (demos.demo_layout_seed, demos.eval_layout_seed, demos.val_layout_seed)
         for s in range(3) for e in range(25)
@@ -128,7 +128,7 @@ def test_appearance_changes_the_look_not_the_physics(tmp_path):
         appearance = Appearance(env)
         looked, obs_looked = _recorded(env, job, appearance)
         drawn = model.light_dir.copy(), model.mat_rgba.copy(), model.vis.headlight.diffuse.copy()
-        appearance.randomise(metaworld_video.layout_seed("train", 5))  # another episode, then this one again
+        appearance.randomise(metaworld.layout_seed("train", 5))  # another episode, then this one again
         again, _ = _recorded(env, job, appearance)
         for a, b in zip(drawn, (model.light_dir, model.mat_rgba, model.vis.headlight.diffuse), strict=True):
             np.testing.assert_array_equal(a, b)  # episodes do not compound

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # vit_t16_metaworld retrained for camera views it never saw (issue 21): vit_t16_metaworld.sh with every
-# episode also filmed from random camera poses (metaworld_video.py --views) under random lights and table
+# episode also filmed from random camera poses (training.robot_video.metaworld --views) under random lights and table
 # and floor colours (--appearance), and measured from held-out cameras as well: the state read-out with
 # --camera random, label propagation on metaworld-davis from the evaluation's random poses, each at DAVIS's
 # 480-px short side and at 192, and frame prediction on the held-out views' videos.
 #   bash training/recipes/vit_t16_metaworld_views.sh [OUT]
-# Like vit_t16_metaworld.sh, it exports into the package (rsp_zoo/weights, weights_manifest.json): keep the
-# result only if it beats random init on the unseen views (issue 21), else restore the files with git.
+# Like vit_t16_metaworld.sh, it writes under OUT only (the encoder in OUT/export): ship it with the command it
+# prints at the end only if it beats random init on the unseen views (issue 21).
 set -euo pipefail
 # VIEWS=3: 5 videos an episode instead of 2 (2,075 videos; rendering took 43 min on 2 processes of a 2-core
 # AVX2 EPYC, beside the random-init measurements). --min_crop_scale 0.2 (the trainer's default, the paper's, is

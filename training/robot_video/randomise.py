@@ -1,4 +1,4 @@
-"""Viewpoint and appearance randomisation of the MetaWorld training renders (``metaworld_video.py``).
+"""Viewpoint and appearance randomisation of the MetaWorld training renders (``metaworld.py``).
 
 Both are drawn per episode from its layout seed and task, each from its own generator, so the episode's
 physics (layout, action noise) is the same with or without them.
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from rsp_zoo.eval.robot.env import CAMERA_TARGET, RobotEnv
+from ..zoo import CAMERA_TARGET, RobotEnv
 
 VIEW_STREAM = 21  # the evaluation's random camera uses 20 in this place (random_camera_offset)
 APPEARANCE_STREAM = 22

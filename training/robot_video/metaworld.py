@@ -1,6 +1,6 @@
 """Render MetaWorld robot-manipulation video for pre-training, the probe's five tasks held out.
 
-    python -m training.recipes.metaworld_video OUT_DIR [--episodes 8] [--size 128] [--workers 2] \
+    python -m training.robot_video.metaworld OUT_DIR [--episodes 8] [--size 128] [--workers 2] \
         [--views 0] [--appearance]
 
 Writes ``OUT_DIR/train/<task>/<task>-e<episode>-<camera>.mp4`` for every MetaWorld v3 task except
@@ -12,7 +12,7 @@ fresh random layout with Gaussian action noise of a per-episode scale (so episod
 also wanders), every ``--stride``-th step, filmed from two cameras: the probe's ``top_cap2`` and one
 of MetaWorld's corner views. ``--views N`` films each episode also from N random camera poses, each
 fixed for its video (``<task>-e<episode>-view<i>.mp4``), and ``--appearance`` randomises its lights and
-table and floor colours, all cameras alike (``metaworld_randomise.py``: neither touches the physics,
+table and floor colours, all cameras alike (``training/robot_video/randomise.py``: neither touches the physics,
 and the poses come from a seed stream the evaluation's random cameras never use). The videos are
 ordinary H.264 files: ``training/pretrain.py --data_path`` reads them as they are. Finished files are
 kept, so a cut run resumes; ``--appearance`` changes the standard cameras' videos too, under the same
@@ -30,10 +30,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-# The package sets MUJOCO_GL=egl before mujoco loads; metaworld and mujoco load only when a task is rendered.
-from rsp_zoo.eval.robot.env import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy
-from training.preresize import encode_video
-from training.recipes.metaworld_randomise import Appearance, aim_views, view_camera
+from ..preresize import encode_video
+
+# rsp_zoo sets MUJOCO_GL=egl before mujoco loads; metaworld and mujoco load only when a task is rendered.
+from ..zoo import CAMERA, TASKS, RobotEnv, all_tasks, scripted_policy
+from .randomise import Appearance, aim_views, view_camera
 
 CORNER_CAMERAS = ("corner", "corner2", "corner3")
 LAYOUT_SEED_BASE = 2 * 10**6  # disjoint from the probe's demo (0 + ...) and evaluation (10**6 + ...) layouts
