@@ -220,8 +220,13 @@ def build_our_row(name: str, args: argparse.Namespace):  # a step function
     if row["reuse_memory"] and device.type == "cpu":
         reuse_freed_memory()
     torch.manual_seed(0)
+    # norm_pix_loss: the release's recipe (the authors' command sets it), which the recorded results measured.
     cfg = model_config(
-        args.model, img_size=args.input_size, fused_attn=row["fused_attn"], batched_encoder=row["batched_encoder"]
+        args.model,
+        img_size=args.input_size,
+        fused_attn=row["fused_attn"],
+        batched_encoder=row["batched_encoder"],
+        norm_pix_loss=True,
     )
     model = RSP(cfg).to(device).train()
     if row["fused_attn"] and not row.get("force_sdpa"):  # as the trainer decides

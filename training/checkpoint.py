@@ -17,6 +17,7 @@ Layout 1 (``format`` ``rsp-zoo-train-1``) stored the pass as ``epoch``, and befo
 from __future__ import annotations
 
 import logging
+import math
 import random
 import re
 from dataclasses import dataclass
@@ -182,17 +183,22 @@ class Position:
 _MISSING = object()
 
 
-def _count(path: str | Path, state: dict[str, Any], key: str, low: int, default: Any = _MISSING) -> int:
-    """``state[key]`` as a whole number ``>= low``; CheckpointError naming the field and the file otherwise."""
+def _count(
+    path: str | Path, state: dict[str, Any], key: str, low: int, default: Any = _MISSING, whole: bool = True
+) -> Any:
+    """``state[key]`` as a whole number (``whole=False``: a finite number) ``>= low``; CheckpointError naming the
+    field and the file otherwise."""
     value = state.get(key, default)
     if value is _MISSING:
         raise CheckpointError(
             f"checkpoint {str(path)!r} has no {key!r} entry: it was not written whole by training/pretrain.py; "
             "resume from another checkpoint (--resume FILE) or start a new --output_dir"
         )
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+    kinds = int if whole else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not (whole or math.isfinite(value)) or value < low:
+        number = "a whole number" if whole else "a number"
         raise CheckpointError(
-            f"checkpoint {str(path)!r}: {key!r} must be a whole number >= {low}, got {value!r}; the file was edited "
+            f"checkpoint {str(path)!r}: {key!r} must be {number} >= {low}, got {value!r}; the file was edited "
             "or damaged: resume from another checkpoint (--resume FILE) or start a new --output_dir"
         )
     return value
@@ -202,7 +208,11 @@ def saved_position(path: str | Path, state: dict[str, Any], saved: TrainConfig) 
     """(step, pass, samples of the pass consumed over all processes) a checkpoint records, either layout."""
     step = _count(path, state, "step", 0)
     world_size = _count(path, state, "world_size", 1, default=1)
-    pass_index = _count(path, state, "pass", 0) if "pass" in state else _count(path, state, "epoch", 0)
+    if "pass" in state:
+        pass_index = _count(path, state, "pass", 0)
+        _count(path, state, "epoch", 0, default=0.0, whole=False)  # effective epochs, only logged: a damaged one named
+    else:  # layout 1: the pass was "epoch"
+        pass_index = _count(path, state, "epoch", 0)
     if "samples_in_pass" in state:
         samples = _count(path, state, "samples_in_pass", 0)
     else:  # micro-batches of the checkpoint's own batch size and world size

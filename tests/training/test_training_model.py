@@ -32,8 +32,9 @@ from training.schedule import lr_at
 
 
 def tiny(**overrides) -> ModelConfig:
+    # The paper's recipe (per-patch normalised targets, which the authors' command turns on) at a tiny size.
     base = dict(img_size=32, patch_size=8, embed_dim=16, depth=1, num_heads=2, decoder_embed_dim=16,
-                decoder_depth=1, decoder_num_heads=2, stoch=3, discrete=4)  # fmt: skip
+                decoder_depth=1, decoder_num_heads=2, stoch=3, discrete=4, norm_pix_loss=True)  # fmt: skip
     return model_config("rsp_vit_tiny_patch16", **{**base, **overrides})
 
 

@@ -284,6 +284,7 @@ def _rng(edit):
         (_set("world_size", 2.5), "'world_size' must be a whole number >= 1, got 2.5"),
         (_set("world_size", 0), "'world_size' must be a whole number >= 1, got 0"),
         (_set("samples_in_pass", "2"), "'samples_in_pass' must be a whole number >= 0, got '2'"),
+        (_set("epoch", -2.0), "'epoch' must be a number >= 0, got -2.0"),
         (_old_layout(epoch=-1), "'epoch' must be a whole number >= 0, got -1"),
         (_old_layout(epoch=None), "has no 'epoch' entry"),
         (_old_layout(batch_in_epoch=float("inf")), "'batch_in_epoch' must be a whole number >= 0, got inf"),
