@@ -208,7 +208,7 @@ def saved_position(path: str | Path, state: dict[str, Any], saved: TrainConfig) 
     """(step, pass, samples of the pass consumed over all processes) a checkpoint records, either layout."""
     step = _count(path, state, "step", 0)
     world_size = _count(path, state, "world_size", 1, default=1)
-    if "pass" in state:
+    if "pass" in state or state.get("format") == FORMAT:  # layout 2 (a missing "pass" is named, not guessed)
         pass_index = _count(path, state, "pass", 0)
         _count(path, state, "epoch", 0, default=0.0, whole=False)  # effective epochs, only logged: a damaged one named
     else:  # layout 1: the pass was "epoch"

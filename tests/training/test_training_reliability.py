@@ -254,7 +254,7 @@ def _old_layout(**changes):
     """Layout 1 (the pass as "epoch", micro-batches as "batch_in_epoch"), with ``changes`` (None: left out)."""
 
     def edit(state: dict) -> None:
-        state["epoch"] = state.pop("pass")
+        state["format"], state["epoch"] = "rsp-zoo-train-1", state.pop("pass")
         state["batch_in_epoch"] = state.pop("samples_in_pass") // 2
         for key, value in changes.items():
             state.pop(key) if value is None else state.update({key: value})
@@ -281,6 +281,7 @@ def _rng(edit):
         (_set("pass", 1.0), "'pass' must be a whole number >= 0, got 1.0"),
         (_set("step", True), "'step' must be a whole number >= 0, got True"),
         (_drop("step"), "has no 'step' entry"),
+        (_drop("pass"), "has no 'pass' entry"),
         (_set("world_size", 2.5), "'world_size' must be a whole number >= 1, got 2.5"),
         (_set("world_size", 0), "'world_size' must be a whole number >= 1, got 0"),
         (_set("samples_in_pass", "2"), "'samples_in_pass' must be a whole number >= 0, got '2'"),

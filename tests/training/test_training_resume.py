@@ -112,6 +112,7 @@ def test_an_older_checkpoint_with_the_flags_as_a_dict_resumes(small_clips, tmp_p
     flat = {k: v for section in state.pop("config").values() for k, v in section.items()}
     state["args"] = {**flat, "world_size": 1, "local_rank": -1, "dist_url": "env://", "ratio": "1.0"}
     state["epoch"], state["batch_in_epoch"] = state.pop("pass"), state.pop("samples_in_pass") // 2
+    state["format"] = "rsp-zoo-train-1"
     save_checkpoint(path, state)
     assert cli(_flags(small_clips, out, "--batch_size", "1", "--max_steps", "3", "--resume", str(path))) == 0
     assert load_checkpoint(checkpoint_path(out, 3))["pass"] == 1  # samples 2 and 3 of the pass, then pass 1
