@@ -2,7 +2,7 @@
 
 * :class:`ModelConfig`: everything that shapes the RSP model and its loss (the paper's defaults,
   the architectures, every ablation as a field); :meth:`ModelConfig.encoder_entry` is the zoo
-  entry its encoder is built from (``rsp_zoo.factory.create_encoder``), at training time and at export.
+  entry its encoder is built from (``rsp_zoo.hub.create_encoder``), at training time and at export.
 * :class:`DataConfig`, :class:`OptimConfig`, :class:`RunConfig`: the frame pairs, the
   optimisation and its schedule, and how the run is carried out (devices, outputs, checkpoints).
 

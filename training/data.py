@@ -1,11 +1,11 @@
 """Frame pairs from a folder tree of videos (paper section 4.1; docs/method.md, Inputs).
 
-* :func:`build_index` finds the videos (``rsp_zoo.video.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
+* :func:`build_index` finds the videos (``rsp_zoo.data.VIDEO_SUFFIXES``: mp4, webm, avi, mkv, mov, ...
   in any tree, Kinetics-400's ``class/clip.mp4`` included), probes each once and keeps the result in a JSON index; files
   that cannot be read, are empty or too short are reported, counted and left out. A LeRobot dataset
   root (``meta/info.json``; :mod:`rsp_zoo.lerobot`) gives one entry per episode and camera instead:
   a clip of its camera's mp4 from ``start_frame``, so that no pair spans two episodes.
-* :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.video``),
+* :class:`FramePairDataset` reads two frames k in [4, 48] apart by seeking (``rsp_zoo.data``),
   applies one random-resized-crop and flip to both, normalises, and does so ``repeated_sampling``
   times per video. Its randomness is a pure function of (seed, pass, index), so a resumed run
   sees exactly the batches an uninterrupted one would, whatever the number of workers.

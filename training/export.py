@@ -4,7 +4,7 @@
     python -c "import rsp_zoo; rsp_zoo.load('my_model')"
 
 By default the entry goes to the user's own manifest in the zoo's cache folder
-(``rsp_zoo.registry.add_user_model``), never into the package's ``weights_manifest.json``;
+(``rsp_zoo.hub.add_user_model``), never into the package's ``weights_manifest.json``;
 ``--manifest PATH`` writes into that manifest instead (the project's own releases)::
 
     python -m training.export out/checkpoint-00004500.pth --name vit_t16_metaworld \\
@@ -12,8 +12,8 @@ By default the entry goes to the user's own manifest in the zoo's cache folder
 
 The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
 ``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only. The
-file is checked by building the entry's encoder with ``rsp_zoo.factory.create_encoder`` and
-loading it strictly; the entry follows ``rsp_zoo.registry.ENTRY_SCHEMA``.
+file is checked by building the entry's encoder with ``rsp_zoo.hub.create_encoder`` and
+loading it strictly; the entry follows ``ENTRY_SCHEMA`` (``rsp_zoo/hub/_registry.py``).
 """
 
 from __future__ import annotations
@@ -187,7 +187,7 @@ def merge_into_manifest(
 
 
 def register_user_model(name: str, entry: dict[str, Any], path: Path) -> Path:
-    """Add the entry to the user's manifest (``rsp_zoo.registry.add_user_model``); returns that manifest."""
+    """Add the entry to the user's manifest (``rsp_zoo.hub.add_user_model``); returns that manifest."""
     source = {**entry["source"], "package_file": None, "local_file": str(path.resolve()), "release_note": None}
     return add_user_model({**entry, "name": name, "source": source})
 

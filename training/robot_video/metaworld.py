@@ -4,7 +4,7 @@
         [--views 0] [--appearance]
 
 Writes ``OUT_DIR/train/<task>/<task>-e<episode>-<camera>.mp4`` for every MetaWorld v3 task except
-CortexBench's five (``rsp_zoo.eval.robot.env.TASKS``, which the MetaWorld probe and the
+CortexBench's five (``rsp_zoo.envs.metaworld.TASKS``, which the MetaWorld probe and the
 metaworld-davis sequences evaluate), ``OUT_DIR/held_out/...`` for those five, and
 ``OUT_DIR/unseen_layouts/...``: the training tasks again from layouts no training episode used. Only
 the model card's frame-prediction measurement reads the last two. Each episode is the task's scripted expert from a

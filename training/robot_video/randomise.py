@@ -5,7 +5,7 @@ physics (layout, action noise) is the same with or without them.
 
 - **Views**: camera poses around the workspace (azimuth, elevation and distance from the table, and the
   point looked at, jittered over the table and the workspace above it), each fixed for its whole video.
-  The range is broader than the evaluation's ``camera="random"`` (``rsp_zoo.eval.robot.env``) and
+  The range is broader than the evaluation's ``camera="random"`` (``rsp_zoo.envs.metaworld``) and
   drawn from another seed stream: the evaluation's generator is keyed ``[layout_seed, 20]``, this one
   ``[layout_seed, VIEW_STREAM, crc32(task), view]``, so no training pose is ever one the evaluation draws.
 - **Appearance**: the direction and intensity of the scene's lights and of the headlight, and a colour
