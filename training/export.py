@@ -13,7 +13,7 @@ By default the entry goes to the user's own manifest in the zoo's cache folder
 The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
 ``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only. The
 file is checked by building the entry's encoder with ``rsp_zoo.hub.create_encoder`` and
-loading it strictly; the entry follows ``rsp_zoo.hub._registry.ENTRY_SCHEMA``.
+loading it strictly; the entry follows ``ENTRY_SCHEMA`` (``rsp_zoo/hub/_registry.py``).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def recipe(cfg: ModelConfig, args: dict[str, Any], step: int) -> str:
 
     ``args`` is the run's settings by field name, with ``_precision`` the precision the run resolved ``auto`` to.
     """
-    defaults = ModelConfig()
+    defaults = ModelConfig(norm_pix_loss=True)  # the paper's recipe, which the authors' command sets by flag
     ablations = [f"{k}={getattr(cfg, k)}" for k in _ABLATION_FIELDS if getattr(cfg, k) != getattr(defaults, k)]
     total = args.get("batch_size", 0) * args.get("accum_iter", 1) * args.get("_world_size", 1)
     lr = f"lr {args['lr']}" if args.get("lr") else f"blr {args.get('blr')} x batch / 256"

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS, Engine, check_engine, fastest_engine
     from rsp_zoo.runtime._onnx_export import ExportReport, export_onnx
     from rsp_zoo.runtime._onnx_quantize import QuantizeReport, quantize_int8
+    from rsp_zoo.runtime._precision import cpu_has_native_bf16
 
 _EXPORTS = {
     "BACKENDS": "_engine",
@@ -29,6 +30,7 @@ _EXPORTS = {
     "ExportReport": "_onnx_export",
     "quantize_int8": "_onnx_quantize",
     "QuantizeReport": "_onnx_quantize",
+    "cpu_has_native_bf16": "_precision",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "PRECISIONS",
     "QuantizeReport",
     "check_engine",
+    "cpu_has_native_bf16",
     "export_onnx",
     "fastest_engine",
     "make_engine",
