@@ -20,7 +20,8 @@ from rsp_zoo.embed._files import (
     save_embeddings,
 )
 from rsp_zoo.runtime import _precision as runtime
-from rsp_zoo.runtime._precision import inference_precision as resolve_precision
+from rsp_zoo.runtime._engine import check_engine
+from rsp_zoo.runtime._precision import torch_precision
 
 
 @pytest.fixture(scope="module")
@@ -86,15 +87,15 @@ def test_bf16_is_close_to_fp32(tiny, image_folder):
     assert cosine.min() > 0.99
 
 
-def test_resolve_precision(monkeypatch):
+def test_auto_precision_follows_the_bf16_units(monkeypatch):  # the CPU detection faked both ways
     cpu = torch.device("cpu")
-    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: True)
-    assert resolve_precision("auto", cpu) == "bf16"
+    assert torch_precision(cpu) == "bf16" and check_engine("torch", "auto", cpu) == ("torch", "bf16")
     monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: False)
-    assert resolve_precision("auto", cpu) == "fp32"
+    assert torch_precision(cpu) == "fp32" and check_engine("torch", "auto", cpu) == ("torch", "fp32")
+    assert check_engine("torch", "bf16", cpu) == ("torch", "bf16")  # named: kept whatever the CPU
     with pytest.raises(ValueError, match="precision must be one of"):
-        resolve_precision("fp8", cpu)
+        check_engine("torch", "fp8", cpu)
 
 
 @pytest.fixture(params=[True, False], ids=["native-bf16-cpu", "fp32-only-cpu"])

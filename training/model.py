@@ -170,12 +170,6 @@ def _mlp(dim_in: int, hidden: int, dim_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(dim_in, hidden), nn.ReLU(), nn.Linear(hidden, dim_out))
 
 
-def build_encoder(cfg: ModelConfig) -> VisionTransformer:
-    """The shared encoder, from the zoo's builder (fixed, frozen MAE-layout sin-cos positions)."""
-    # dynamic_img_size off: encode() masks the (B, N, D) patch tokens between embedding and blocks.
-    return create_zoo_encoder({"name": cfg.arch, **cfg.encoder_entry()}, dynamic_img_size=False)
-
-
 class RSP(nn.Module):
     """Representation learning with stochastic frame prediction (Jang et al., ICML 2024)."""
 
@@ -183,7 +177,11 @@ class RSP(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, e = cfg.embed_dim, cfg.decoder_embed_dim
-        self.encoder = build_encoder(cfg)
+        # The shared encoder, from the zoo's builder (fixed, frozen MAE-layout sin-cos positions);
+        # dynamic_img_size off: encode() masks the (B, N, D) patch tokens between embedding and blocks.
+        self.encoder: VisionTransformer = create_zoo_encoder(
+            {"name": cfg.arch, **cfg.encoder_entry()}, dynamic_img_size=False
+        )
         if cfg.latent != "none":
             logits = cfg.latent_dim if cfg.latent == "categorical" else 2 * cfg.stoch
             self.to_posterior = _mlp(2 * d, 2 * d, logits)  # q(z | h_t, h_tk) from both [CLS]

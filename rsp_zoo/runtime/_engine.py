@@ -50,12 +50,12 @@ def backend_installed(backend: str) -> bool:
 def fastest_engine(device: torch.device) -> tuple[str, str]:
     """The (backend, precision) to use on ``device`` without measuring, decided by the detected hardware.
 
-    bf16 weights in PyTorch where :func:`rsp_zoo.runtime.inference_precision` finds bf16 units,
+    bf16 weights in PyTorch where :func:`~rsp_zoo.runtime._precision.torch_precision` finds bf16 units,
     else eager fp32: without a measurement nothing else is known to be faster on every batch size
     (int8 ONNX Runtime lost to eager at batch 32 on an AVX512 CPU without VNNI). A measured choice
     is :func:`rsp_zoo.runtime._calibrate.choose_engine`'s.
     """
-    return "torch", runtime.inference_precision("auto", device)
+    return "torch", runtime.torch_precision(device)
 
 
 def check_engine(backend: str, precision: str, device: torch.device) -> tuple[str, str]:
@@ -79,7 +79,7 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
             raise ValueError(f"int8 runs in ONNX Runtime on the CPU, the model is on {device}; use --precision bf16")
     if precision == "auto":
         if backend == "torch":
-            return backend, runtime.inference_precision("auto", device)
+            return backend, runtime.torch_precision(device)
         return backend, "int8" if backend == "onnxruntime" else "fp32"
     if precision not in BACKEND_PRECISIONS[backend]:
         other = next(b for b, allowed in BACKEND_PRECISIONS.items() if precision in allowed)

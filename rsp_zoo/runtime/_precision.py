@@ -12,7 +12,6 @@ from pathlib import Path
 
 import torch
 
-INFERENCE_PRECISIONS = ("auto", "fp32", "bf16")
 # CPU flags (Linux /proc/cpuinfo) of bf16 matrix hardware.
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 # CPU flags of int8 dot-product units (ONNX Runtime's int8 GEMMs use them without saturation).
@@ -52,12 +51,10 @@ def cpu_has_int8_dot() -> bool:
     return any(flag in _cpu_flags() for flag in INT8_DOT_CPU_FLAGS)
 
 
-def inference_precision(precision: str, device: torch.device) -> str:
-    """The precision ``"auto"`` means for inference on ``device``: bf16 with bf16 matrix hardware, else fp32."""
-    if precision not in INFERENCE_PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {precision!r}")
-    if precision != "auto":
-        return precision
+def torch_precision(device: torch.device) -> str:
+    """What precision ``"auto"`` means for PyTorch inference on ``device``: bf16 with bf16 matrix units, else fp32.
+
+    The precisions themselves are listed once, in :data:`rsp_zoo.runtime.PRECISIONS`."""
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     if device.type == "cpu":
