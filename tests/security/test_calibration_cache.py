@@ -244,7 +244,7 @@ def test_embed_explain_names_a_bad_cache_in_one_line(tmp_path, monkeypatch, caps
     monkeypatch.setattr(calibrate, "candidates", lambda: [("torch", "fp32")])  # one cheap, real engine
     monkeypatch.setattr("rsp_zoo.embed._files.ONNX_MIN_IMAGES", 3)
     argv = ["embed", "vit_t16_metaworld", str(_folder(tmp_path)), "--random-init", "--img-size", "32"]
-    argv += ["--out", str(tmp_path / "emb.npy"), "--no-progress", "--explain"]
+    argv += ["--out", str(tmp_path / "emb.npy"), "--overwrite", "--no-progress", "--explain"]
     torch.manual_seed(0)  # the same random weights every run: each looks up the entry the run before wrote
     assert main(argv) == 0
     for case, (edit, fragment) in CLI_EDITS.items():
