@@ -308,6 +308,54 @@ def test_no_module_is_over_the_size_limit():
     assert not fixed, f"{fixed} no longer exceed {MAX_MODULE_LINES} lines: remove them from KNOWN_LONG"
 
 
+# Public names one package module defines at its top level that another also defines: each pair
+# below still means one concept twice and waits for its merge; a new one is an error.
+KNOWN_TWICE: dict[str, str] = {
+    "CONTROLS": "eval.robot.report repeats eval.robot.sources'",
+    "PAIRS": "eval.robot.report's and eval.robot.state_probe's pairs of sources",
+    "evaluate": "eval.run (label propagation) and eval.robot.probe (the MetaWorld probe)",
+    "format_table": "cli._common's table of rows and eval.robot.report's of a summary",
+}
+
+
+def top_level_names(package_dir: Path) -> dict[str, list[str]]:
+    """Public name -> the package modules (not ``__init__``) defining it at their top level."""
+    found: dict[str, list[str]] = {}
+    for module, path in module_names(package_dir).items():
+        if path.name == "__init__.py":
+            continue
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                names = [node.name]
+            elif isinstance(node, ast.Assign):
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                names = [node.target.id]
+            else:
+                names = []
+            for name in names:
+                if not name.startswith("_"):
+                    found.setdefault(name, []).append(module)
+    return found
+
+
+def test_each_public_name_is_defined_once():
+    twice = {name: sorted(mods) for name, mods in top_level_names(PACKAGE).items() if len(mods) > 1}
+    assert set(twice) <= set(KNOWN_TWICE), f"one name, two definitions (name them apart or share one): {twice}"
+    gone = sorted(set(KNOWN_TWICE) - set(twice))
+    assert not gone, f"{gone} are defined once now: remove them from KNOWN_TWICE"
+
+
+@pytest.mark.parametrize(
+    "old",
+    ["Encoder", "CalibratedEncoder", "ExportableEncoder", "EncoderRunner", "load_encoder", "weights_sha256"],
+)
+def test_the_renamed_concepts_keep_one_name(old):
+    """The names issue 31 retired (CHANGELOG, "Renamed") are not defined again for another meaning."""
+    owners = top_level_names(PACKAGE).get(old, [])
+    assert owners in ([], ["rsp_zoo.embed._lerobot"] if old == "weights_sha256" else []), (old, owners)
+
+
 # ---------------------------------------------------------------------------------------------- the checker
 
 

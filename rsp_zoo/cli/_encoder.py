@@ -234,7 +234,7 @@ def _add_model_options(parser: argparse.ArgumentParser, *, name_optional: bool =
 
 
 def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
-    from rsp_zoo.embed._files import ONNX_MIN_IMAGES, OUTPUTS
+    from rsp_zoo.embed._files import EMBED_OUTPUTS, ONNX_MIN_IMAGES
     from rsp_zoo.runtime._engine import BACKENDS, PRECISIONS
 
     p = sub.add_parser(
@@ -262,7 +262,7 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
     p.add_argument("--camera", metavar="KEY", help="with --lerobot: the camera, e.g. observation.images.top")
     p.add_argument(
         "--output",
-        choices=OUTPUTS,
+        choices=EMBED_OUTPUTS,
         default="cls",
         help="[CLS] vectors (default), patch tokens, or patch grid",
     )

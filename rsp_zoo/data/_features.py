@@ -8,6 +8,15 @@ from dataclasses import dataclass, field
 import torch
 from timm.models.vision_transformer import VisionTransformer
 
+# The names of what an encoder gives, the same wherever a caller picks one (``embed --output``, the
+# Gymnasium wrappers' ``output=``); each caller offers the ones that fit it.
+OUTPUTS = {
+    "cls": "the [CLS] embedding after the final norm, (D,)",
+    "patch": "the patch tokens in raster order, (h*w, D)",
+    "grid": "the patch tokens on their grid, (h, w, D)",
+    "tokens": "the final sequence, [CLS] first, then the patch tokens, (1 + h*w, D)",
+}
+
 
 @dataclass
 class Features:

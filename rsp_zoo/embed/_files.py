@@ -31,7 +31,7 @@ from rsp_zoo.data._video import VIDEO_SUFFIXES
 from rsp_zoo.runtime import _calibrate as calibrate
 from rsp_zoo.runtime._engine import AUTO, check_engine
 
-OUTPUTS = ("cls", "patch", "grid")
+EMBED_OUTPUTS = ("cls", "patch", "grid")  # of data._features.OUTPUTS: what a file of embeddings holds
 ONNX_MIN_IMAGES = 64  # below this, the seconds of calibration (exports, checks, timing) cost more than they save
 
 
@@ -235,8 +235,8 @@ def embed(
 
 
 def _check_batching(output: str, batch_size: int) -> None:
-    if output not in OUTPUTS:
-        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+    if output not in EMBED_OUTPUTS:
+        raise ValueError(f"output must be one of {', '.join(EMBED_OUTPUTS)}, got {output!r}")
     if batch_size < 1:
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
 

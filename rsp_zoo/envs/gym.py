@@ -40,7 +40,7 @@ from timm.models.vision_transformer import VisionTransformer
 
 from rsp_zoo import DEFAULT_MODEL  # ships inside the package: wrapping an environment works offline
 
-OUTPUTS = ("cls", "patch", "tokens")
+WRAPPER_OUTPUTS = ("cls", "patch", "tokens")  # of data._features.OUTPUTS: one step's observation
 _RENAMED_OUTPUTS = {"both": "tokens"}  # the earlier name, still accepted with a FutureWarning
 
 
@@ -80,8 +80,8 @@ def _engine_options(output: str, backend: str, precision: str, engine: Any) -> t
     if output in _RENAMED_OUTPUTS:
         warnings.warn(f'output="{output}" is now "{_RENAMED_OUTPUTS[output]}"', FutureWarning, stacklevel=4)
         output = _RENAMED_OUTPUTS[output]
-    if output not in OUTPUTS:
-        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+    if output not in WRAPPER_OUTPUTS:
+        raise ValueError(f"output must be one of {', '.join(WRAPPER_OUTPUTS)}, got {output!r}")
     if engine is None:
         return output, backend, precision
     warnings.warn("engine= is now backend= and precision=, as in rsp_zoo.embed", FutureWarning, stacklevel=4)
