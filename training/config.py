@@ -280,6 +280,11 @@ class RunConfig:
     output_dir: str = option("./output_dir", "checkpoints, log.jsonl, vis/ (rank 0 writes)")
     log_dir: str | None = option(None, "TensorBoard folder (when tensorboard is installed)", kind=str)
     resume: str = option("", "checkpoint to resume from, or 'auto' for OUTPUT_DIR's newest loadable one")
+    init_from: str = option(
+        "",
+        "start a new run from these weights: a zoo model name, an authors' .pth, a checkpoint of this trainer or a "
+        "training-state asset (new optimiser, schedule and step count; see --resume to continue a run)",
+    )
     save_every: int = option(1000, "checkpoint every N steps (and at the end and on Ctrl-C); 0: only then", low=0)
     keep_last: int = option(3, "loadable checkpoints to keep (0 = all)", low=0)
     log_every: int = option(20, "decode a prior sample and print every N steps", low=1)
@@ -291,6 +296,11 @@ class RunConfig:
         check_fields(self, "run")
         if not self.output_dir:
             raise ValueError("--output_dir must name a folder")
+        if self.resume and self.init_from:
+            raise ValueError(
+                "--init_from and --resume cannot be given together: --resume continues a run (its optimiser, "
+                "schedule and step), --init_from starts a new one from weights; give one of them"
+            )
 
 
 @dataclass(frozen=True)

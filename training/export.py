@@ -10,7 +10,13 @@ By default the entry goes to the user's own manifest in the zoo's cache folder
     python -m training.export out/checkpoint-00004500.pth --name vit_t16_metaworld \\
         --out rsp_zoo/weights/vit_t16_metaworld.safetensors --manifest weights_manifest.json
 
-The file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
+``--state`` writes the model's whole training state instead (encoder, decoder, posterior, prior in
+float16; no optimiser), the asset ``--init_from`` continues from (``training/state_asset.py``)::
+
+    python -m training.export out/stage/checkpoint-00009000.pth --state \\
+        --out training/assets/vit_t16_metaworld.rsp.safetensors --overwrite --note "stage 2: 224 px"
+
+The encoder file holds the encoder alone (``patch_embed.*``, ``cls_token``, ``pos_embed``, ``blocks.*``,
 ``norm.*``): decoder, posterior, prior and ``mask_token`` are pre-training only. The
 file is checked by building the entry's encoder with ``rsp_zoo.hub.create_encoder`` and
 loading it strictly; the entry follows ``ENTRY_SCHEMA`` (``rsp_zoo/hub/_registry.py``).
@@ -28,6 +34,7 @@ import torch
 
 from .checkpoint import load_checkpoint, saved_config
 from .config import ModelConfig, config_fields
+from .state_asset import record_path, write_state_asset
 from .zoo import (
     PACKAGE_DIR,
     RspZooError,
@@ -199,8 +206,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Export a checkpoint; prints the manifest entry as JSON and returns it."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint", help="a checkpoint-*.pth written by training/pretrain.py")
-    p.add_argument("--name", required=True, help="the zoo name of the model (e.g. vit_t16_metaworld)")
+    p.add_argument("--name", default=None, help="the zoo name of the model (e.g. vit_t16_metaworld); required")
     p.add_argument("--out", default=None, help="the safetensors file (default: NAME.safetensors beside the checkpoint)")
+    p.add_argument(
+        "--state",
+        action="store_true",
+        help="write the whole training state (float16, no optimiser) to --out, for --init_from; no zoo entry",
+    )
+    p.add_argument("--note", default=None, help="with --state: a note for this stage's log record (machine, time)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.add_argument(
         "--manifest",
@@ -213,6 +226,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--dtype", choices=("float32", "float16"), default="float32", help="stored precision (float16: half the size)"
     )
     a = p.parse_args(argv)
+    if a.state:
+        if not a.out:
+            p.error("--state needs --out (e.g. training/assets/vit_t16_metaworld.rsp.safetensors)")
+        path, record = write_state_asset(a.checkpoint, a.out, overwrite=a.overwrite, note=a.note)
+        print(json.dumps({**record, "stages": len(record["stages"])}, indent=2))  # the log is in the record file
+        print(f"wrote the training state of {a.checkpoint} to {path} and {record_path(path)}", file=sys.stderr)
+        return record
+    if not a.name:
+        p.error("--name is required (the model's zoo name), unless --state")
     out = Path(a.out) if a.out else Path(a.checkpoint).with_name(f"{a.name}.safetensors")
     path, cfg, args = export_encoder(a.checkpoint, out, getattr(torch, a.dtype), overwrite=a.overwrite)
     entry = make_entry(path, cfg, args, a.description, a.license or "MIT")

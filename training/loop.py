@@ -51,6 +51,7 @@ from .config import TrainConfig
 from .data import build_loader, default_workers
 from .distributed import DistInfo, gather_objects, param_checksum, setup_cpu_process, setup_distributed
 from .errors import Interrupted, NonFiniteLossError, TrainingError
+from .init_from import init_model
 from .model import RSP, adamw, from_release_state_dict, fused_attention_pays, release_state_dict
 from .objectives import copy_frame_mse
 from .precision import autocast, training_precision
@@ -123,6 +124,8 @@ class Trainer:
             setup_cpu_process(self.workers)
         _seed_everything(cfg.run.seed)  # the same initial weights on every rank
         self.model = RSP(cfg.model).to(self.device)
+        # --init_from: the source's weights, then a new optimiser, schedule and step count.
+        self.init = init_model(self.model, cfg.run.init_from, info.is_main) if cfg.run.init_from else None
         self.fused_attn = cfg.model.fused_attn and fused_attention_pays(self.device, self.precision)  # speed only
         self.model.set_fused_attention(self.fused_attn)
         self.loader, self.sampler, self.loader_gen, self.index = build_loader(cfg, self.workers, info, self.out_dir)
@@ -170,6 +173,7 @@ class Trainer:
         if ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
         self.pos = Position(step, pass_index, micro)
+        self.init = ckpt.get("init")  # what the run started from, for its later checkpoints' stage log
         if len(rngs) == info.world_size:
             set_rng_state(rngs[info.rank])
         else:
@@ -205,6 +209,8 @@ class Trainer:
             "rng": rngs,
             "format": FORMAT,
         }
+        if self.init:
+            state["init"] = self.init
         try:
             path = save_checkpoint(checkpoint_path(self.out_dir, pos.step), state)
         except (OSError, RuntimeError) as err:  # torch.save reports a failed write as RuntimeError
@@ -358,6 +364,7 @@ class Trainer:
             "videos": len(self.index["videos"]),
             "skipped_in_index": len(self.index["skipped"]),
             "model_config": self.cfg.model.to_dict(),
+            **({"init_from": {k: self.init[k] for k in ("spec", "sha256", "parts")}} if self.init else {}),
         }
 
     def run(self) -> dict[str, Any]:

@@ -3,8 +3,9 @@
 The trainer's modules import ``rsp_zoo`` only through this module (``tests/test_structure.py``
 enforces it), so what training depends on is this list: errors, file writes, the video and LeRobot
 readers, preprocessing, the encoder factory and its position table, native-bf16 detection, MetaWorld's
-scenes (``robot_video/``; mujoco loads only when one is rendered), and what export needs to put an
-encoder into the zoo. ``rsp_zoo`` itself never imports ``training``.
+scenes (``robot_video/``; mujoco loads only when one is rendered), what export needs to put an
+encoder into the zoo, and what ``--init_from`` reads weights with (the zoo's loader and its release
+reader). ``rsp_zoo`` itself never imports ``training``.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ from rsp_zoo.hub import (
     create_encoder,
     encoder_state_dict,
     golden_stats,
+    load,
+    read_release,
     safetensors_bytes,
     sincos_2d,
     validate_entry,
@@ -69,10 +72,12 @@ __all__ = [
     "encoder_state_dict",
     "golden_stats",
     "is_lerobot_root",
+    "load",
     "normalize",
     "probe",
     "read_dataset",
     "read_frames",
+    "read_release",
     "safetensors_bytes",
     "sha256_file",
     "sincos_2d",

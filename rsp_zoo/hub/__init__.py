@@ -17,7 +17,7 @@ from rsp_zoo import lazy_exports
 if TYPE_CHECKING:
     from rsp_zoo.hub._architectures import VIT_SIZES
     from rsp_zoo.hub._cache import safetensors_bytes
-    from rsp_zoo.hub._convert import encoder_state_dict
+    from rsp_zoo.hub._convert import encoder_state_dict, read_release
     from rsp_zoo.hub._factory import create_encoder, load
     from rsp_zoo.hub._pos_embed import sincos_2d
     from rsp_zoo.hub._publish import publish, push
@@ -52,6 +52,7 @@ _EXPORTS = {
     "VIT_SIZES": "_architectures",
     "sincos_2d": "_pos_embed",
     "encoder_state_dict": "_convert",
+    "read_release": "_convert",
     "safetensors_bytes": "_cache",
     "download": "_sources",
     "import_release": "_sources",
@@ -81,6 +82,7 @@ __all__ = [
     "model_info",
     "publish",
     "push",
+    "read_release",
     "resolve_name",
     "resolve_weights",
     "safetensors_bytes",
