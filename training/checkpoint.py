@@ -7,7 +7,8 @@ A checkpoint is ``torch.save`` of plain data only (tensors, numbers, strings, li
 run's :class:`~training.config.TrainConfig`), ``model_config`` (its model section, which
 ``rsp_zoo.load`` reads), ``precision``, the position (``step``; ``pass``, the pass over the videos in
 progress; ``samples_in_pass``, the samples of it consumed over all processes), ``total_steps``,
-``world_size``, ``rng`` and ``format``.
+``world_size``, ``rng`` and ``format``, and ``init`` in a run started with ``--init_from`` (what it started
+from: ``training/init_from.py``).
 
 Layout 1 (``format`` ``rsp-zoo-train-1``) stored the pass as ``epoch``, and before
 ``samples_in_pass`` the micro-batches of its own batch size and world size as ``batch_in_epoch``:

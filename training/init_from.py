@@ -112,20 +112,17 @@ def release_fields(args: Any) -> dict[str, Any]:
 def read_source(spec: str) -> Source:
     """Read ``--init_from SPEC`` (see the module docstring) into a :class:`Source`."""
     path = Path(spec).expanduser()
-    if not path.exists() and not spec.endswith(FILE_SUFFIXES) and os.sep not in spec:  # a name, as rsp_zoo.load says
-        encoder = load_zoo_model(spec)
-        file = encoder.pretrained_cfg.get("file")
-        fixed = {**shown_fields(encoder.state_dict()), "num_heads": encoder.blocks[0].attn.num_heads}
-        return Source(spec, encoder.state_dict(), fixed, sha256_file(file) if file else None)
-    if not path.is_file():
+    named = not path.exists() and not spec.endswith(FILE_SUFFIXES) and os.sep not in spec  # as rsp_zoo.load tells
+    if not named and not path.is_file():
         raise FileNotFoundError(f"--init_from {spec}: no such file (nor a zoo model name: rsp-zoo list shows them)")
-    if path.suffix == ".safetensors" and asset_metadata(path) is not None:
+    if not named and path.suffix == ".safetensors" and asset_metadata(path) is not None:
         state, cfg, stages = read_state_asset(path)
         return Source(spec, state, model_fields(cfg), sha256_file(path), stages)
-    if path.suffix == ".safetensors":
-        encoder = load_zoo_model(path)
-        fixed = {**shown_fields(encoder.state_dict()), "num_heads": encoder.blocks[0].attn.num_heads}
-        return Source(spec, encoder.state_dict(), fixed, sha256_file(path))
+    if named or path.suffix == ".safetensors":  # an encoder, through the zoo's loader (a name: its cache rules)
+        encoder = load_zoo_model(spec if named else path)
+        state, file = encoder.state_dict(), encoder.pretrained_cfg.get("file")
+        fixed = {**shown_fields(state), "num_heads": encoder.blocks[0].attn.num_heads}  # no shape shows the heads
+        return Source(spec, state, fixed, sha256_file(file) if file else None)
     if path.suffix not in FILE_SUFFIXES:
         raise ValueError(f"--init_from {spec}: expected a zoo model name, a .pth checkpoint or a .safetensors file")
     ckpt = read_release(path)

@@ -183,6 +183,13 @@ class Trainer:
             log.info("resumed from %s at step %d (pass %d, micro-batch %d)", path, step, pass_index, micro)
         return path
 
+    @property
+    def resume_hint(self) -> str:
+        """How to go on from this run's checkpoints: a run started with --init_from resumes without it."""
+        if self.cfg.run.init_from:
+            return "the same command with --resume auto in place of --init_from"
+        return "the same command plus --resume auto"
+
     def save(self) -> Path | None:
         """Checkpoint the current position (every rank calls it: the RNG states are gathered)."""
         pos, sched, cfg = copy.copy(self.pos), self.sched, self.cfg
@@ -218,7 +225,7 @@ class Trainer:
             previous = f"the previous checkpoint {self.last_ckpt} is intact" if self.last_ckpt else "none was saved yet"
             raise TrainingError(
                 f"cannot write the step-{pos.step} checkpoint in {self.out_dir.resolve()}: {reason}; {previous}. "
-                "Free space there (or lower --keep_last), then rerun with --resume auto"
+                f"Free space there (or lower --keep_last), then rerun {self.resume_hint}"
             ) from err
         prune_checkpoints(self.out_dir, cfg.run.keep_last)
         self.last_ckpt = path
@@ -284,7 +291,7 @@ class Trainer:
         if sums.stop:
             raise Interrupted(
                 f"stopped by {self.stop_signal or 'a peer'} at step {step}; checkpoint {self.last_ckpt} written. "
-                "Resume with the same command plus --resume auto"
+                f"Resume with {self.resume_hint}"
             )
 
     def log(self, sums: StepSums, lr: float, log_step: bool) -> None:

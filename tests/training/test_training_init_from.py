@@ -99,6 +99,10 @@ def test_a_run_from_a_trainer_checkpoint_starts_at_the_loss_the_source_reached(
     assert first["loss"] == pytest.approx(reached, rel=1e-5, abs=1e-6)
     fresh = _loss_on(None, first_batch[0])
     assert abs(fresh - reached) > 1e-3 * abs(reached), (fresh, reached)  # not the fresh model's
+    # Resumed without --init_from, the run goes on and its checkpoints still say what it started from.
+    assert cli(_flags(small_clips, tmp_path / "next", "--max_steps", "2", "--seed", "1", "--resume", "auto")) == 0
+    later, earlier = (load_checkpoint(checkpoint_path(tmp_path / "next", n)) for n in (2, 1))
+    assert later["step"] == 2 and later["init"] == earlier["init"]
 
 
 def test_the_state_asset_keeps_every_part_in_float16_and_a_run_from_it_goes_on(
@@ -180,17 +184,21 @@ def test_an_authors_release_loads_every_part_at_any_image_size(tmp_path, caplog,
     assert all(torch.equal(model.state_dict()[k], fresh[k]) for k in FIXED_TABLES)  # recomputed for this size
 
 
-def test_a_zoo_name_loads_the_encoder_and_leaves_the_rest_fresh(caplog):
+SHIPPED = REPO / "rsp_zoo" / "weights" / "vit_t16_metaworld.safetensors"
+
+
+@pytest.mark.parametrize("spec", ["vit_t16_metaworld", str(SHIPPED)])
+def test_a_zoo_name_or_an_encoder_file_loads_the_encoder_and_leaves_the_rest_fresh(caplog, spec):
     from rsp_zoo import load
 
     model = RSP(model_config("rsp_vit_tiny_patch16", **{**TINY, "depth": 6}))  # the shipped model's shapes
     fresh = {k: v.clone() for k, v in model.state_dict().items()}
     with caplog.at_level(logging.INFO, logger="rsp.train"):
-        init = init_model(model, "vit_t16_metaworld")
+        init = init_model(model, spec)
     expected = {"encoder": "loaded", **dict.fromkeys(("decoder", "posterior", "prior"), "freshly initialised")}
     assert init["parts"] == expected and init["sha256"]
     messages = [r.getMessage() for r in caplog.records]
-    assert messages == [f"--init_from vit_t16_metaworld: {part} {state}" for part, state in expected.items()]
+    assert messages == [f"--init_from {spec}: {part} {state}" for part, state in expected.items()]
     shipped = load("vit_t16_metaworld").state_dict()  # at 112 px; this model is 64 px
     encoder = {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
     assert all(torch.equal(encoder[k], v) for k, v in shipped.items() if k != "pos_embed")
