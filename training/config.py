@@ -296,10 +296,11 @@ class RunConfig:
         check_fields(self, "run")
         if not self.output_dir:
             raise ValueError("--output_dir must name a folder")
-        if self.resume and self.init_from:
+        if self.init_from and self.resume not in ("", "auto"):
             raise ValueError(
-                "--init_from and --resume cannot be given together: --resume continues a run (its optimiser, "
-                "schedule and step), --init_from starts a new one from weights; give one of them"
+                "--init_from and --resume FILE cannot be given together: --resume FILE continues that run (its "
+                "optimiser, schedule and step), --init_from starts a new one from weights; give one of them "
+                "(--resume auto with --init_from continues this run's own checkpoints once it has some)"
             )
 
 

@@ -124,8 +124,10 @@ class Trainer:
             setup_cpu_process(self.workers)
         _seed_everything(cfg.run.seed)  # the same initial weights on every rank
         self.model = RSP(cfg.model).to(self.device)
-        # --init_from: the source's weights, then a new optimiser, schedule and step count.
-        self.init = init_model(self.model, cfg.run.init_from, info.is_main) if cfg.run.init_from else None
+        found = self._checkpoint_to_resume()
+        # --init_from: the source's weights, then a new optimiser, schedule and step count; a run that
+        # has its own checkpoints (restarted with --resume auto, e.g. by torchrun) continues them instead.
+        self.init = init_model(self.model, cfg.run.init_from, info.is_main) if cfg.run.init_from and not found else None
         self.fused_attn = cfg.model.fused_attn and fused_attention_pays(self.device, self.precision)  # speed only
         self.model.set_fused_attention(self.fused_attn)
         self.loader, self.sampler, self.loader_gen, self.index = build_loader(cfg, self.workers, info, self.out_dir)
@@ -133,7 +135,7 @@ class Trainer:
         self.optimizer = adamw(self.model, self.sched.base_lr, cfg.optim.weight_decay)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.precision == "fp16")
         self.pos = Position(pass_index=cfg.optim.start_pass)
-        self.last_ckpt = self._resume()
+        self.last_ckpt = self._resume(found)
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp = (
             DistributedDataParallel(self.model, device_ids=device_ids, broadcast_buffers=False)
@@ -149,13 +151,16 @@ class Trainer:
         self.t_start = self.t_last = time.perf_counter()
         self.start_step = self.pos.step
 
-    def _resume(self) -> Path | None:
-        """Model, optimizer, scaler, position and RNG from ``--resume`` (``auto``: the newest checkpoint that loads)."""
-        resume, seed, info = self.cfg.run.resume, self.cfg.run.seed, self.info
+    def _checkpoint_to_resume(self) -> tuple[Path, dict[str, Any]] | None:
+        """``--resume``'s checkpoint, loaded (``auto``: the newest one that loads), or None."""
+        resume = self.cfg.run.resume
         if resume == "auto":
-            found = newest_loadable_on_every_rank(self.out_dir, info)
-        else:
-            found = (Path(resume), load_checkpoint(resume)) if resume else None
+            return newest_loadable_on_every_rank(self.out_dir, self.info)
+        return (Path(resume), load_checkpoint(resume)) if resume else None
+
+    def _resume(self, found: tuple[Path, dict[str, Any]] | None) -> Path | None:
+        """Model, optimizer, scaler, position and RNG from the checkpoint found, if any."""
+        seed, info = self.cfg.run.seed, self.info
         if found is None:
             torch.manual_seed(seed + info.rank)  # different noise, masks and samples per rank
             return None
@@ -181,13 +186,13 @@ class Trainer:
             _seed_everything(seed + info.rank + 1000 * step)
         if info.is_main:
             log.info("resumed from %s at step %d (pass %d, micro-batch %d)", path, step, pass_index, micro)
+            if self.cfg.run.init_from:  # a restarted continuation: its start was the source's
+                log.info("--init_from %s applies to a run's start only: this run goes on", self.cfg.run.init_from)
         return path
 
     @property
     def resume_hint(self) -> str:
-        """How to go on from this run's checkpoints: a run started with --init_from resumes without it."""
-        if self.cfg.run.init_from:
-            return "the same command with --resume auto in place of --init_from"
+        """How to go on from this run's checkpoints (with --init_from too: a run's own checkpoints win)."""
         return "the same command plus --resume auto"
 
     def save(self) -> Path | None:

@@ -237,11 +237,25 @@ def test_a_source_of_other_shapes_is_one_line_naming_each_field(small_clips, tmp
     assert err[0].startswith(f"pretrain.py: error: --init_from {spec} does not fit this model")
 
 
-def test_init_from_and_resume_together_is_one_line(small_clips, tmp_path, capsys):
-    flags = _flags(small_clips, tmp_path / "run", "--init_from", "vit_t16_metaworld", "--resume", "auto")
+def test_init_from_and_resume_file_together_is_one_line(small_clips, tmp_path, capsys):
+    flags = _flags(small_clips, tmp_path / "run", "--init_from", "vit_t16_metaworld", "--resume", str(tmp_path / "c"))
     assert cli(flags) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--init_from and --resume cannot be given together" in err[0], err
+    assert len(err) == 1 and "--init_from and --resume FILE cannot be given together" in err[0], err
+
+
+def test_init_from_with_resume_auto_starts_once_then_continues(small_clips, source_run, tmp_path, caplog):
+    """One command for the start and every restart: the source's weights only while the folder has no checkpoint."""
+    run = tmp_path / "run"
+    flags = _flags(small_clips, run, "--init_from", str(source_run), "--resume", "auto", "--max_steps", "2")
+    with caplog.at_level("INFO"):
+        assert cli(flags) == 0
+    assert "encoder loaded" in caplog.text and "resumed from" not in caplog.text
+    caplog.clear()
+    with caplog.at_level("INFO"):
+        assert cli([*flags[:-1], "3"]) == 0  # --max_steps 3: one more step from the checkpoint at 2
+    assert "resumed from" in caplog.text and "at step 2" in caplog.text and "encoder loaded" not in caplog.text
+    assert "applies to a run's start only" in caplog.text
 
 
 def test_the_state_asset_stays_out_of_the_wheel():
