@@ -7,7 +7,7 @@ defaults; ``--norm_pix_loss`` is off unless given, as in their parser)::
         --model rsp_vit_small_patch16 --epochs 400 --warmup_epochs 40 --data_path K400/train \\
         --log_dir out --output_dir out --norm_pix_loss --repeated_sampling 2
 
-and a short CPU run (README.md, Training, says how long it takes)::
+and a short CPU run (docs/training.md says how long it takes)::
 
     python -m training.preresize clips clips128 --short_side 128
     python training/pretrain.py --model rsp_vit_tiny_patch16 --data_path clips128 --input_size 112 \\
