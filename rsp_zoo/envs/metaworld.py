@@ -34,6 +34,7 @@ RANDOM_ELEVATION = (0.45, 1.2)
 RANDOM_DISTANCE = (0.7, 1.2)
 PROPRIO_DIM = 4  # hand xyz and gripper opening: the first 4 entries of a MetaWorld observation
 ACTION_DIM = 4
+MAX_REWARD = 10.0  # MetaWorld v3's shaped rewards (reward_function_version "v2") lie in [0, 10]
 
 
 def all_tasks() -> list[str]:
@@ -95,6 +96,12 @@ class RobotEnv:
         fast: no multisampling, shadows or reflections (see the module docstring).
         extra_cameras: names of fixed cameras to add besides ``camera``, posed by :meth:`aim_camera`
             (several views of one simulation; a renderer reads any scene camera via ``env.camera``).
+        crop: render only the centre ``crop`` fraction of ``camera``'s field of view (its vertical
+            field narrowed so that tan(fovy/2) scales by ``crop``). An S-pixel frame then samples the
+            scene at the very pixel centres of the centre S-pixel crop of an S/crop-pixel frame: what a
+            resize-then-centre-crop preprocessing reads, rendered without the pixels it throws away.
+
+    After :meth:`step`, :attr:`reward` holds MetaWorld's shaped reward of that step (0 to :data:`MAX_REWARD`).
     """
 
     def __init__(
@@ -105,10 +112,13 @@ class RobotEnv:
         camera: str = CAMERA,
         fast: bool = True,
         extra_cameras: Sequence[str] = (),
+        crop: float = 1.0,
     ) -> None:
         mujoco = require("mujoco")
         metaworld = require("metaworld")
         (self.task,) = check_tasks([task])
+        if not 0.0 < crop <= 1.0:
+            raise ValueError(f"crop must be in (0, 1], got {crop}")
         self.height, self.width = _size(size)
         self.camera = camera
         env = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
@@ -126,6 +136,9 @@ class RobotEnv:
         # Same bodies and joints as the env's own model (a camera adds no dof), so its ids stay valid;
         # the env edits its model after loading (mocap weld, body and site positions): carry those over.
         _copy_model_arrays(env.model, model)
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        half_angle = np.radians(model.cam_fovy[cam_id] / 2)
+        model.cam_fovy[cam_id] = np.degrees(2 * np.arctan(crop * np.tan(half_angle)))
         model.opt.timestep = env.model.opt.timestep
         model.vis.global_.offwidth = max(self.width, model.vis.global_.offwidth)
         model.vis.global_.offheight = max(self.height, model.vis.global_.offheight)
@@ -140,6 +153,7 @@ class RobotEnv:
         self._renderers: dict[tuple[int, int, bool], Any] = {}
         self._fast = fast
         self.obs = np.zeros(39)
+        self.reward = 0.0
 
     def _renderer(self, height: int, width: int, segmentation: bool) -> Any:
         key = (height, width, segmentation)
@@ -204,7 +218,8 @@ class RobotEnv:
         """Apply a 4-d action (clipped to [-1, 1]); returns (observation, success now)."""
         if self.env.curr_path_length >= self.max_steps:
             raise ValueError(f"the episode has reached MetaWorld's {self.max_steps} steps: call reset()")
-        self.obs, _, _, _, info = self.env.step(np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0))
+        self.obs, reward, _, _, info = self.env.step(np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0))
+        self.reward = float(reward)
         return self.obs, bool(info["success"])
 
     @property

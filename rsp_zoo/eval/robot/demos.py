@@ -36,11 +36,13 @@ class DemoSettings:
     horizon: int
     count: int
     camera: str = CAMERA
+    crop: float = 1.0  # the centre fraction of the camera's field rendered (RobotEnv's crop)
 
     @property
     def folder_name(self) -> str:
         # "-obs": demos that also store the simulator observation (older caches lack it)
-        return f"{self.task}-seed{self.seed}-px{self.size}-h{self.horizon}-{self.camera}-obs"
+        crop = f"-crop{self.crop:.4f}" if self.crop != 1.0 else ""
+        return f"{self.task}-seed{self.seed}-px{self.size}{crop}-h{self.horizon}-{self.camera}-obs"
 
 
 @dataclass
@@ -116,7 +118,7 @@ def load_or_record_demos(
     paths = [folder / f"demo_{i:04d}.npz" for i in range(settings.count)]
     missing = [i for i, p in enumerate(paths) if not p.is_file()]
     if missing:
-        with RobotEnv(settings.task, size=settings.size, camera=settings.camera) as env:
+        with RobotEnv(settings.task, size=settings.size, camera=settings.camera, crop=settings.crop) as env:
             bar = tqdm(missing, desc=f"demos {settings.task}", unit="demo", disable=not progress, leave=False)
             for i in bar:
                 _save(paths[i], record_demo(env, demo_layout_seed(settings.seed, i), settings.horizon))

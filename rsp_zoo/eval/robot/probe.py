@@ -17,9 +17,12 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import multiprocessing
+import multiprocessing.util
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,12 +32,12 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from rsp_zoo.data._fileio import atomic_write
-from rsp_zoo.envs.metaworld import CAMERA, TASKS, RobotEnv, check_camera, check_tasks
-from rsp_zoo.eval.robot import report
+from rsp_zoo.data._fileio import atomic_write, locked
+from rsp_zoo.envs.metaworld import CAMERA, MAX_REWARD, TASKS, RobotEnv, check_camera, check_tasks
+from rsp_zoo.eval.robot import plan, report
 from rsp_zoo.eval.robot.demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos, val_layout_seed
 from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
-from rsp_zoo.eval.robot.protocol import PROTOCOLS, SMOKE_TASKS, Protocol
+from rsp_zoo.eval.robot.protocol import PROTOCOLS, ROLLOUT_SLOTS, SMOKE_TASKS, Protocol
 from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
     CONTROLS,
     ENCODERS,
@@ -42,6 +45,7 @@ from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe'
     FeatureSource,
     OracleState,
     ProprioOnly,
+    frame_settings,
     load_cls_features,
     resize_size,
     tensors_sha256,
@@ -73,14 +77,17 @@ def demo_features(
     source: FeatureSource, settings: DemoSettings, root: Path, progress: bool = True
 ) -> dict[str, torch.Tensor | float]:
     """:func:`embed_demos` of a task's demos, cached beside them by the source's weights (an A/A copy and a
-    resumed or parallel run reuse it); the demos are recorded when missing."""
-    path = root / settings.folder_name / f"features-{settings.count}-{source.tensors_sha256[:24]}.pt"
-    if path.is_file():
-        return torch.load(path, weights_only=True)
-    demos = load_or_record_demos(settings, root, progress=progress)
-    data: dict[str, torch.Tensor | float] = {**embed_demos(source, demos)}
-    data["demo_success"] = float(np.mean([d.success for d in demos]))
-    atomic_write(path, lambda handle: torch.save(data, handle))
+    resumed or parallel run reuse it); the demos are recorded when missing, by one process at a time."""
+    folder = root / settings.folder_name
+    resize = "" if getattr(source, "resize", True) else "-at-input"
+    path = folder / f"features-{settings.count}-{source.tensors_sha256[:24]}{resize}.pt"
+    with locked(root / f"{settings.folder_name}.lock"):  # parallel workers: one records, the others then read
+        if path.is_file():
+            return torch.load(path, weights_only=True)
+        demos = load_or_record_demos(settings, root, progress=progress)
+        data: dict[str, torch.Tensor | float] = {**embed_demos(source, demos)}
+        data["demo_success"] = float(np.mean([d.success for d in demos]))
+        atomic_write(path, lambda handle: torch.save(data, handle))
     return data
 
 
@@ -94,6 +101,16 @@ def embed_demos(source: FeatureSource, demos: Sequence[Demo]) -> dict[str, torch
     return {"x": torch.cat(xs), "y": torch.cat(ys)}
 
 
+@dataclass
+class Episodes:
+    """What a set of rollouts scored, one entry per episode in layout order."""
+
+    success: np.ndarray  # (N,) bool: the success flag was set at some step (the episode stopped there)
+    progress: np.ndarray  # (N,) float in [0, 1]: 1 on success, else the best reward / MAX_REWARD (PROGRESS_RULE)
+    steps: np.ndarray  # (N,) int: steps simulated
+    frames: np.ndarray | None = None  # the first episode's frames (T, H, W, 3) when recorded
+
+
 @torch.inference_mode()
 def rollout(
     source: FeatureSource,
@@ -103,30 +120,60 @@ def rollout(
     horizon: int,
     *,
     record: bool = False,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """One episode per layout side by side (on the first envs): each step renders (when the source needs
-    frames), computes the batch's features once and acts.
+    early_stop: bool = True,
+) -> Episodes:
+    """Every layout's episode, run side by side on the envs (slots): a slot whose episode ends takes the next layout.
 
-    Returns:
-        (success at the last step per episode (B,) bool, the first episode's frames (T, H, W, 3) or None).
+    Each step renders the running episodes (when the source needs frames), embeds them in one encoder call and
+    acts. An episode ends at its first successful step (``early_stop``) or at ``horizon``. The policy always
+    sees a batch of one row per slot (idle slots keep their last inputs), so an episode's actions do not depend
+    on how many others are still running: its outcome is the same with and without ``early_stop``.
     """
     policy.eval()
-    envs = list(envs[: len(layout_seeds)])
-    for env, seed in zip(envs, layout_seeds, strict=True):
-        env.reset(seed)
-    window: torch.Tensor | None = None  # (B, 3, D): features at t-2, t-1, t
-    success = np.zeros(len(envs), dtype=bool)
+    slots = list(envs[: len(layout_seeds)])
+    count = len(layout_seeds)
+    success, best = np.zeros(count, dtype=bool), np.zeros(count)
+    steps = np.zeros(count, dtype=int)
+    running = np.full(len(slots), -1)  # the episode each slot runs (-1: idle)
+    fresh = np.zeros(len(slots), dtype=bool)  # the slot's next frame is its episode's first
+    pending = iter(range(count))
+
+    def start(slot: int) -> None:
+        episode = next(pending, -1)
+        running[slot] = episode
+        if episode >= 0:
+            slots[slot].reset(layout_seeds[episode])
+            fresh[slot] = True
+
+    for slot in range(len(slots)):
+        start(slot)
+    window: torch.Tensor | None = None  # (slots, 3, D): features at t-2, t-1, t
     recorded = []
-    for _ in range(horizon):
-        frames = np.stack([env.render() for env in envs]) if source.needs_frames else None
-        if record and frames is not None:
+    while (running >= 0).any():
+        active = np.flatnonzero(running >= 0)
+        frames = np.stack([slots[i].render() for i in active]) if source.needs_frames else None
+        if record and frames is not None and running[active[0]] == 0:
             recorded.append(frames[0])
-        emb = source.features(frames, np.stack([env.obs for env in envs]))
-        window = emb[:, None].expand(-1, 3, -1) if window is None else torch.cat([window[:, 1:], emb[:, None]], 1)
-        proprio = torch.from_numpy(np.stack([env.proprio for env in envs]))
+        emb = source.features(frames, np.stack([slots[i].obs for i in active]))
+        if window is None:
+            window = torch.zeros(len(slots), 3, emb.shape[1])
+        first = torch.from_numpy(fresh[active])[:, None, None]
+        window[active] = torch.where(
+            first, emb[:, None].expand(-1, 3, -1), torch.cat([window[active, 1:], emb[:, None]], 1)
+        )
+        fresh[active] = False
+        proprio = torch.from_numpy(np.stack([env.proprio for env in slots]))
         actions = policy(policy_input(fuse_window(window), proprio)).numpy()
-        success = np.array([env.step(a)[1] for env, a in zip(envs, actions, strict=True)])
-    return success, np.stack(recorded) if recorded else None
+        for i in active:
+            episode = running[i]
+            _, succeeded = slots[i].step(actions[i])
+            steps[episode] += 1
+            best[episode] = max(best[episode], slots[i].reward)
+            success[episode] |= succeeded
+            if (succeeded and early_stop) or steps[episode] == horizon:
+                start(i)
+    progress = np.where(success, 1.0, np.clip(best / MAX_REWARD, 0.0, 1.0))
+    return Episodes(success, progress, steps, np.stack(recorded) if recorded else None)
 
 
 def evaluate(
@@ -138,15 +185,11 @@ def evaluate(
     *,
     batched: bool = True,
     record: bool = False,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Success of each episode: all envs in one :func:`rollout`, or (``batched=False``) one after another."""
-    if batched:
-        return rollout(source, policy, envs, layout_seeds, horizon, record=record)
-    results = [
-        rollout(source, policy, [e], [s], horizon, record=record and i == 0)
-        for i, (e, s) in enumerate(zip(envs, layout_seeds, strict=True))
-    ]
-    return np.concatenate([r[0] for r in results]), results[0][1]
+    early_stop: bool = True,
+) -> Episodes:
+    """:func:`rollout` on all envs side by side, or (``batched=False``) on the first env alone, one at a time."""
+    slots = envs if batched else envs[:1]
+    return rollout(source, policy, slots, layout_seeds, horizon, record=record, early_stop=early_stop)
 
 
 def train_policy(
@@ -211,10 +254,12 @@ def build_entries(
     controls: bool = True,
     aa: bool = False,
     only: Sequence[str] | None = None,
+    resize: bool = True,
 ) -> dict[str, Entry]:
     """The run's columns: the model, its twin, the controls and (``aa``) the model again with other seeds.
 
-    ``only`` keeps just the named columns (processes sharing one run folder can split its columns).
+    ``only`` keeps just the named columns (processes sharing one run folder can split its columns);
+    ``resize=False``: the encoders read frames rendered at their input size (protocol render ``"input"``).
     """
     columns = [ENCODERS[0]] * pretrained + [ENCODERS[1]] * baseline + [AA_TAG] * aa + list(CONTROLS) * controls
     columns += [AA_CONTROL_TAG] * (aa and controls)
@@ -228,7 +273,9 @@ def build_entries(
     wanted = {c.removesuffix(AA_SUFFIX) for c in columns}
     runners: dict[str, CLSFeatures] = {}
     if wanted & set(ENCODERS):
-        runners = load_cls_features(model, baseline="random-init" in wanted, pretrained="pretrained" in wanted)
+        runners = load_cls_features(
+            model, baseline="random-init" in wanted, pretrained="pretrained" in wanted, resize=resize
+        )
     sources: dict[str, FeatureSource] = {**runners, "proprio-only": ProprioOnly(), "oracle-state": OracleState()}
     return {
         c: Entry(sources[c.removesuffix(AA_SUFFIX)], AA_SEED_OFFSET if c.endswith(AA_SUFFIX) else 0) for c in columns
@@ -251,6 +298,8 @@ def run_metaworld(
     demo_cache: str | os.PathLike[str] | None = None,
     progress: bool = True,
     report_only: bool = False,
+    workers: int | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Measure ``model`` beside its random-init twin and the controls on MetaWorld behaviour cloning.
 
@@ -259,7 +308,7 @@ def run_metaworld(
         out: the run folder (results, ``summary.json``, ``summary.md``, ``results.csv``, ``paired.png``,
             rollouts). An existing folder with the same settings resumes; other settings raise.
         tasks: MetaWorld tasks (default: CortexBench's five; the ``smoke`` protocol: drawer-open).
-        protocol: ``"default"``, ``"cortexbench"``, ``"quick"``, ``"smoke"`` or a :class:`Protocol`.
+        protocol: ``"default"``, ``"precise"``, ``"cortexbench"``, ``"quick"``, ``"smoke"`` or a :class:`Protocol`.
         seeds: number of training/evaluation seeds (default: the protocol's).
         baseline: also measure the random-init twin (every published table should).
         pretrained: measure the model itself; False measures the twin alone, e.g. while the model
@@ -273,60 +322,223 @@ def run_metaworld(
         demo_cache: where demos are cached (default: ``out/demos``); share it between runs.
         progress: tqdm progress bars.
         report_only: run nothing; summarise the results the folder holds (e.g. after split or cut runs).
+        workers: processes that run the (seed, task) jobs side by side (default: one per CPU core, at most
+            one per job); 1 runs them in this process. The results do not depend on it.
+        notify: called with the projection before the run starts and the achieved half-width after
+            (the command line prints them); the summary records both either way.
 
-    Torch runs on one thread (a rollout's encoder calls are small, and more threads contend with the
-    renderer's); ``RSP_ZOO_THREADS=N`` changes it.
+    Torch runs on one thread per process and Mesa's renderer on one (``LP_NUM_THREADS=1`` unless set): a
+    rollout's encoder calls are small, and more threads contend with the other workers;
+    ``RSP_ZOO_THREADS=N`` changes torch's.
 
     Returns:
         The summary (also written as ``out/summary.json``).
     """
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # before the first GL context, inherited by the workers
     torch.set_num_threads(int(os.environ.get("RSP_ZOO_THREADS", "1")))  # one thread: see the docstring
     protocol = resolve_protocol(protocol, seeds)
     camera = check_camera(camera)
     default_tasks = SMOKE_TASKS if protocol.name == "smoke" else TASKS
     tasks = check_tasks(list(tasks) if tasks is not None else list(default_tasks))
     out = Path(out)
-    started = time.perf_counter()
-    entries = build_entries(model, baseline=baseline, pretrained=pretrained, controls=controls, aa=aa, only=only)
+    started, cpu_started = time.perf_counter(), _cpu_seconds()
+    entries = build_entries(
+        model,
+        baseline=baseline,
+        pretrained=pretrained,
+        controls=controls,
+        aa=aa,
+        only=only,
+        resize=protocol.render != "input",
+    )
     first = next((e.source for e in entries.values() if isinstance(e.source, CLSFeatures)), None)
     first = first or load_cls_features(model, pretrained=False)["random-init"]  # the controls alone: its frame size
     engine = first.engine.label
     if progress:
         tqdm.write(f"encoder path: {engine} (the fastest verified one for this CPU; docs/inference.md)")
-    if protocol.size is None:
-        protocol = replace(protocol, size=resize_size(first.model))
+    protocol = replace(protocol, size=frame_settings(protocol.render, protocol.size, first.model)[0])
     settings = {"model": str(model), "protocol": asdict(protocol), "camera": camera}
     settings_of = {
         tag: {**settings, "tensors_sha256": e.source.tensors_sha256, "seed_offset": e.seed_offset}
         for tag, e in entries.items()
     }
-    demo_root = Path(demo_cache or out / "demos")
-    for seed in range(0 if report_only else protocol.seeds):  # seed-major: a cut run has all tasks of its first seeds
-        for task in tqdm(tasks, desc=f"seed {seed}", unit="task", disable=not progress):
-            todo = [tag for tag in entries if not _done(out, tag, task, seed, settings_of[tag])]
-            if not todo:
-                continue
-            demo_settings = DemoSettings(
-                task, protocol.demo_seed, protocol.size, protocol.horizon, protocol.demos, camera=camera
-            )
-            count = max(protocol.episodes, protocol.val_episodes)
-            envs = [RobotEnv(task, size=protocol.size, camera=camera) for _ in range(count)]
-            try:
-                for tag in todo:
-                    data = demo_features(entries[tag].source, demo_settings, demo_root, progress)
-                    result = _SeedRun(entries[tag], data, envs, task, tag, seed, protocol)(out, progress)
-                    result["demo_success"] = data["demo_success"]
-                    record = {**settings_of[tag], **result}
-                    atomic_write(_result_path(out, tag, task, seed), json.dumps(record, indent=2))
-            finally:
-                for env in envs:
-                    env.close()
+    job = _Job(
+        model=str(model),
+        protocol=protocol,
+        crop=frame_settings(protocol.render, protocol.size, first.model)[1],
+        camera=camera,
+        out=out,
+        demo_root=Path(demo_cache or out / "demos"),
+        columns=tuple(entries),
+        settings_of=settings_of,
+    )
+    # Seed-major: a cut run has all tasks of its first seeds.
+    todo = [] if report_only else [(seed, task) for seed in range(protocol.seeds) for task in tasks]
+    todo = [
+        (s, t, tags) for s, t in todo if (tags := tuple(c for c in entries if not _done(out, c, t, s, settings_of[c])))
+    ]
+    workers = max(1, min(workers or _cpu_count(), len(todo)))
+    previous = _read_json(out / "summary.json")
+    projection = None
+    if todo:
+        projection = _plan(job, entries, first, tasks, workers, previous)
+        if notify is not None:
+            notify(plan.describe(projection, protocol, tasks))
+    _run_jobs(job, entries, todo, workers, progress)
     summary = report.summarize(out, model=str(model), tasks=tasks, protocol=protocol, encoders=list(entries))
     summary["protocol"]["camera"] = camera
     summary["wall_s_this_invocation"] = round(time.perf_counter() - started, 1)
+    summary["cpu_s_this_invocation"] = round(_cpu_seconds() - cpu_started, 1)
+    summary["workers"] = workers
     summary["engine"] = engine
+    summary["plan"] = projection if projection is not None else (previous or {}).get("plan")
+    summary["achieved"] = report.achieved(summary)
+    if notify is not None and summary["achieved"] is not None:
+        notify(report.describe_achieved(summary["achieved"], summary))
     report.write_report(out, summary)
     return summary
+
+
+def _cpu_count() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS
+        return os.cpu_count() or 1
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and of its finished children (the workers)."""
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def _plan(
+    job: _Job,
+    entries: dict[str, Entry],
+    encoder: CLSFeatures,
+    tasks: Sequence[str],
+    workers: int,
+    previous: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The run's projection: costs from the folder's last summary, or a short calibration; the folder's variance
+    components, or the reference ones for CortexBench's five tasks."""
+    costs = plan.costs_from_summary(previous) if previous else None
+    costs = costs or plan.calibrate(encoder, job.protocol, tasks[0], job.camera, ROLLOUT_SLOTS)
+    components = ((previous or {}).get("power", {}).get("projection") or {}).get("variance_components")
+    if components and set(components) == set(tasks):
+        variance = (sum(c["seed"] for c in components.values()), sum(c["episode"] for c in components.values()))
+        source = "this folder's last run"
+    elif sorted(tasks) == sorted(TASKS):
+        variance, source = plan.REFERENCE_VARIANCE, "the default model's run (plan.REFERENCE_VARIANCE)"
+    else:
+        variance, source = None, "none for these tasks yet"
+    image = sum(e.source.needs_frames for e in entries.values())
+    settings = DemoSettings(tasks[0], job.protocol.demo_seed, job.protocol.size, job.protocol.horizon, 1)
+    cached = (job.demo_root / replace(settings, camera=job.camera, crop=job.crop).folder_name).is_dir()
+    return plan.project(
+        job.protocol,
+        costs,
+        tasks=tasks,
+        image_columns=image,
+        control_columns=len(entries) - image,
+        workers=workers,
+        variance=variance,
+        variance_source=source,
+        demos_cached=cached,
+    )
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What every (seed, task) job of a run shares; picklable, for the worker processes."""
+
+    model: str
+    protocol: Protocol
+    crop: float
+    camera: str
+    out: Path
+    demo_root: Path
+    columns: tuple[str, ...]
+    settings_of: dict[str, dict[str, Any]]
+
+
+# A worker's encoders and envs, built on its first job and reused by the next ones (building 8 envs and their
+# renderers costs about 6 CPU-s).
+_WORKER: dict[str, Any] = {}
+
+
+def _run_jobs(
+    job: _Job, entries: dict[str, Entry], todo: list[tuple[int, str, tuple[str, ...]]], workers: int, progress: bool
+) -> None:
+    """Run the (seed, task, columns) jobs here (one worker) or on ``workers`` processes, writing each result file."""
+    bar = tqdm(total=len(todo), desc="seeds x tasks", unit="job", disable=not progress)
+    envs: dict[str, list[RobotEnv]] = {}
+    try:
+        if workers == 1:
+            for seed, task, tags in todo:
+                _run_job(job, entries, envs, seed, task, tags, progress)
+                bar.update()
+            return
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked GL or OpenMP state
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            futures = [pool.submit(_worker_job, job, seed, task, tags) for seed, task, tags in todo]
+            try:
+                for future in as_completed(futures):
+                    future.result()
+                    bar.update()
+            except BaseException:
+                pool.shutdown(cancel_futures=True)
+                raise
+    finally:
+        bar.close()
+        _close_envs(envs)
+
+
+def _worker_job(job: _Job, seed: int, task: str, tags: tuple[str, ...]) -> None:
+    """One job in a worker process: the run's encoders and envs built once per worker."""
+    if _WORKER.get("key") != (job.model, job.columns, job.protocol.render):
+        torch.set_num_threads(int(os.environ.get("RSP_ZOO_THREADS", "1")))
+        resize = job.protocol.render != "input"
+        _WORKER["entries"] = build_entries(job.model, aa=True, only=list(job.columns), resize=resize)
+        _WORKER["key"] = (job.model, job.columns, job.protocol.render)
+        _WORKER["envs"] = {}
+        multiprocessing.util.Finalize(None, _close_envs, args=(_WORKER["envs"],), exitpriority=10)
+    _run_job(job, _WORKER["entries"], _WORKER["envs"], seed, task, tags, progress=False)
+
+
+def _close_envs(envs: dict[str, list[RobotEnv]]) -> None:
+    for group in envs.values():
+        for env in group:
+            env.close()
+    envs.clear()
+
+
+def _run_job(
+    job: _Job,
+    entries: dict[str, Entry],
+    envs: dict[str, list[RobotEnv]],
+    seed: int,
+    task: str,
+    tags: tuple[str, ...],
+    progress: bool,
+) -> None:
+    """Train and evaluate each column of ``tags`` on (seed, task), writing its result file."""
+    protocol = job.protocol
+    if task not in envs:
+        count = min(ROLLOUT_SLOTS, max(protocol.episodes, protocol.val_episodes))
+        envs[task] = [RobotEnv(task, size=protocol.size, camera=job.camera, crop=job.crop) for _ in range(count)]
+    demo_settings = DemoSettings(
+        task, protocol.demo_seed, protocol.size, protocol.horizon, protocol.demos, camera=job.camera, crop=job.crop
+    )
+    for tag in tags:
+        data = demo_features(entries[tag].source, demo_settings, job.demo_root, progress)
+        result = _SeedRun(entries[tag], data, envs[task], task, tag, seed, protocol)(job.out, progress)
+        result["demo_success"] = data["demo_success"]
+        record = {**job.settings_of[tag], **result}
+        atomic_write(_result_path(job.out, tag, task, seed), json.dumps(record, indent=2))
 
 
 def _result_path(out: Path, tag: str, task: str, seed: int) -> Path:
@@ -364,22 +576,23 @@ class _SeedRun:
     seed: int
     protocol: Protocol
 
-    def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> np.ndarray:
+    def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> Episodes:
         started, cpu_started = time.perf_counter(), time.process_time()
-        source = self.entry.source
-        success, frames = evaluate(source, policy, self.envs, seeds, self.protocol.horizon, record=record)
+        episodes = evaluate(self.entry.source, policy, self.envs, seeds, self.protocol.horizon, record=record)
         self.rollout_s += time.perf_counter() - started
         self.rollout_cpu_s += time.process_time() - cpu_started
         self.episodes += len(seeds)
-        if frames is not None:
-            report.save_rollout(self.out / "rollouts" / f"{self.tag}_{self.task}", frames, bool(success[0]))
-        return success
+        self.steps += int(episodes.steps.sum())
+        if episodes.frames is not None:
+            stem = self.out / "rollouts" / f"{self.tag}_{self.task}"
+            report.save_rollout(stem, episodes.frames, bool(episodes.success[0]))
+        return episodes
 
     def __call__(self, out: Path, progress: bool) -> dict[str, Any]:
-        self.out, self.rollout_s, self.rollout_cpu_s, self.episodes = out, 0.0, 0.0, 0
+        self.out, self.rollout_s, self.rollout_cpu_s, self.episodes, self.steps = out, 0.0, 0.0, 0, 0
         protocol, plan = self.protocol, layouts(self.protocol, self.seed)
         val: dict[str, list[bool]] = {}
-        test: dict[str, list[bool]] = {}
+        test: dict[str, Episodes] = {}
         states: dict[str, dict[str, torch.Tensor]] = {}
         best_rule = protocol.selection == "best"
         record_at = self.seed == 0 and best_rule
@@ -387,22 +600,23 @@ class _SeedRun:
         def on_eval(policy: nn.Module, epoch: int) -> None:
             if best_rule:
                 record = record_at and epoch == protocol.eval_epochs[-1]
-                test[str(epoch)] = self._evaluate(policy, plan["test"], record).tolist()
+                test[str(epoch)] = self._evaluate(policy, plan["test"], record)
                 return
             states[str(epoch)] = copy.deepcopy(policy.state_dict())
             if plan["val"]:
-                val[str(epoch)] = self._evaluate(policy, plan["val"]).tolist()
+                val[str(epoch)] = self._evaluate(policy, plan["val"]).success.tolist()
 
         started, cpu_started = time.perf_counter(), time.process_time()
         policy_seed = self.seed + self.entry.seed_offset
         desc = f"{self.tag} {self.task} seed {self.seed}"
         with tqdm(total=protocol.epochs, desc=desc, unit="epoch", disable=not progress, leave=False) as bar:
             policy, order_sha = train_policy(self.data, protocol, policy_seed, on_eval, lambda _: bar.update())
-        scored = test if best_rule else (val or {e: [] for e in states})
+        scored = {e: r.success.tolist() for e, r in test.items()} if best_rule else (val or {e: [] for e in states})
         chosen = max(scored, key=lambda e: (np.mean(scored[e]) if scored[e] else 0.0, -int(e)))
         if not best_rule:
             policy.load_state_dict(states[chosen])
-            test[chosen] = self._evaluate(policy, plan["test"], record=self.seed == 0).tolist()
+            test[chosen] = self._evaluate(policy, plan["test"], record=self.seed == 0)
+        report_of = test[chosen]
         return {
             "encoder": self.tag,
             "engine": getattr(getattr(self.entry.source, "engine", None), "label", "none"),
@@ -412,14 +626,18 @@ class _SeedRun:
             "minibatch_order_sha256": order_sha,
             "layouts": plan,
             "val_success_by_epoch": val,
-            "test_success_by_epoch": test,
+            "test_success_by_epoch": {e: r.success.tolist() for e, r in test.items()},
             "selected_epoch": int(chosen),
-            "test_success": test[chosen],
-            "success": float(np.mean(test[chosen])),
+            "test_success": report_of.success.tolist(),
+            "test_progress": [round(float(v), 6) for v in report_of.progress],
+            "test_steps": report_of.steps.tolist(),
+            "success": float(np.mean(report_of.success)),
+            "progress": float(np.mean(report_of.progress)),
             "wall_s": round(time.perf_counter() - started, 1),
             "rollout_s": round(self.rollout_s, 2),
             # CPU seconds of this process (all its threads): the cost on a machine shared with other jobs.
             "cpu_s": round(time.process_time() - cpu_started, 1),
             "rollout_cpu_s": round(self.rollout_cpu_s, 2),
             "episodes_run": self.episodes,
+            "steps_run": self.steps,
         }

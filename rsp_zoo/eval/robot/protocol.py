@@ -1,5 +1,10 @@
-"""The probe's protocols (paper Sec. 5, robot learning; CortexBench's MetaWorld setting), their checkpoint rules
-and where they deviate from CortexBench."""
+"""The probe's protocols (paper Sec. 5, robot learning; CortexBench's MetaWorld setting), their checkpoint rules,
+the episode's scores and where they deviate from CortexBench.
+
+A protocol's ``version`` changes whenever what the encoder sees or what an episode scores changes; it is
+part of every result's settings, so a run folder never mixes versions (a resumed run with other settings
+raises).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,29 @@ SELECTION_RULES: dict[str, str] = {
     "and that is the reported score (not inflated by selection)",
     "best": "every evaluation checkpoint is rolled out on the test layouts and the best one is reported, as "
     "CortexBench reports (the maximum over checkpoints of noisy scores: biased upwards)",
+}
+
+# What an episode scores (recorded in summary.json). Success as MetaWorld v3's own evaluation counts it
+# (metaworld.evaluation toggles terminate_on_success): the episode stops at its first successful step.
+SUCCESS_RULE = (
+    "success: the task's success flag was set at some step; the episode stops at that step, as MetaWorld v3's "
+    "own evaluation does (terminate_on_success), so the rest of the horizon is not simulated"
+)
+PROGRESS_RULE = (
+    "progress: 1 for a successful episode, else the best shaped reward of its steps divided by MetaWorld's "
+    "maximum (10): MetaWorld's own staged reward (reach, grasp, move to the goal) of the furthest stage the "
+    "policy reached, on one 0-1 scale for every task; in points, x 100"
+)
+# Episodes rolled out side by side, sharing one encoder call per step. Not a protocol setting: an episode's
+# outcome does not depend on it (probe.rollout); more slots buy little once the encoder's batch is 8.
+ROLLOUT_SLOTS = 8
+# How frames reach the encoder (Protocol.render).
+RENDER_MODES: dict[str, str] = {
+    "resize": "frames rendered at the protocol's size, then the model's preprocessing (resize the short side to "
+    "input / crop_pct, centre crop)",
+    "input": "frames rendered at exactly the encoder's input size with the camera's field narrowed to the centre "
+    "crop the preprocessing would keep (the same pixel centres as rendering at input / crop_pct and cropping), "
+    "then only normalised: no pixel is rendered that the encoder does not read",
 }
 
 
@@ -32,28 +60,54 @@ class Protocol:
     demo_seed: int = 0
     selection: str = "validation"  # a key of SELECTION_RULES
     val_episodes: int = 0  # validation episodes per checkpoint ("validation" rule)
+    render: str = "resize"  # a key of RENDER_MODES; "input" ignores size (the encoder's input size)
+    version: int = 2  # 1: success at the last step, episodes ran to the horizon; 2: SUCCESS_RULE, PROGRESS_RULE
 
     def __post_init__(self) -> None:
+        if self.render not in RENDER_MODES:
+            raise ValueError(f"unknown render mode {self.render!r}: choose from {', '.join(RENDER_MODES)}")
         if self.selection not in SELECTION_RULES:
             raise ValueError(f"unknown checkpoint rule {self.selection!r}: choose from {', '.join(SELECTION_RULES)}")
         if self.selection == "validation" and self.val_episodes < 1 and len(self.eval_epochs) > 1:
             raise ValueError("the validation rule needs val_episodes >= 1 to choose between checkpoints")
 
 
+# The default's split of seeds x test episodes: the episodes per seed that minimise the half-width per CPU-second,
+# sqrt(var_episode x cost_seed / (var_seed x cost_episode)) (stats.best_episodes_per_seed), from the default
+# model's variance components (plan.REFERENCE_VARIANCE) and the costs measured on a 2-core AMD EPYC
+# (docs/robot-learning.md, "Protocols and cost"); then as many seeds as fit 30 minutes there.
+DEFAULT_EPISODES = 20
+DEFAULT_SEEDS = 3
+
 PROTOCOLS: dict[str, Protocol] = {
-    # The default, sized for a small CPU (its measured cost: README, Robot learning): frames at the model's resize
-    # size, half CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training,
-    # and the checkpoint chosen on validation layouts apart from the test layouts.
+    # The default, sized for 30 minutes on 2 cores: frames rendered at the encoder's input size, half
+    # CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training, the checkpoint
+    # chosen on validation layouts apart from the test layouts, and the cost-optimal seeds x episodes split.
     "default": Protocol(
         "default",
         size=None,
         demos=25,
         horizon=250,
-        episodes=8,
+        episodes=DEFAULT_EPISODES,
         epochs=100,
         eval_epochs=(50, 100),
-        seeds=3,
+        seeds=DEFAULT_SEEDS,
         val_episodes=2,
+        render="input",
+    ),
+    # The default's design with enough seeds for a projected half-width of at most 2.5 points on the 5-task mean
+    # success (plan.REFERENCE_VARIANCE): hours, not minutes (rsp-zoo prints the projection before it starts).
+    "precise": Protocol(
+        "precise",
+        size=None,
+        demos=25,
+        horizon=250,
+        episodes=DEFAULT_EPISODES,
+        epochs=100,
+        eval_epochs=(50, 100),
+        seeds=28,
+        val_episodes=2,
+        render="input",
     ),
     # CortexBench's MetaWorld setting (eai-vc cortexbench/mujoco_vc), on MetaWorld v3: the best checkpoint.
     "cortexbench": Protocol(
@@ -100,6 +154,6 @@ DEVIATIONS: tuple[str, ...] = (
     "Demos regenerated with MetaWorld v3's scripted policies, not CortexBench's released demo files.",
     "top_cap2 added to the v3 scene with mujoco.MjSpec at (0, 0.9, 0.6) aimed at the table body.",
     "Fast rendering: no multisampling, shadows or reflections (Mesa software renderer).",
-    "Frames are rendered at the protocol's size, then the model's own preprocessing "
-    "(resize to input/crop_pct, centre crop) instead of a fixed 256 -> 224 pipeline.",
+    "Frames reach the encoder through the model's own preprocessing (resize to input/crop_pct, centre crop; "
+    "or rendered at the input size with the field narrowed to that crop) instead of a fixed 256 -> 224 pipeline.",
 )

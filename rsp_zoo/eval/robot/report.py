@@ -21,7 +21,7 @@ from PIL import Image, ImageDraw
 from rsp_zoo.data._fileio import atomic_write
 from rsp_zoo.eval.results import write_csv
 from rsp_zoo.eval.robot import stats
-from rsp_zoo.eval.robot.protocol import DEVIATIONS, SELECTION_RULES, Protocol
+from rsp_zoo.eval.robot.protocol import DEVIATIONS, PROGRESS_RULE, RENDER_MODES, SELECTION_RULES, SUCCESS_RULE, Protocol
 
 HEADLINE = ("pretrained", "random-init")
 # (a, b): "a - b" is reported when both ran. The A/A pairs measure the noise; the last flags tasks without vision.
@@ -69,23 +69,26 @@ def load_results(out: Path, encoders: Sequence[str], tasks: Sequence[str], seeds
     return found
 
 
-def _matrix(by_seed: dict[int, dict], seeds: Sequence[int]) -> np.ndarray:
-    """(S, E) test success in percentage points of the given seeds."""
-    return 100.0 * np.array([by_seed[s]["test_success"] for s in seeds], dtype=float)
+SUCCESS, PROGRESS = "test_success", "test_progress"  # the per-episode scores of a result file
 
 
-def _task_stats(results: dict[str, dict], task: str) -> dict[str, Any]:
+def _matrix(by_seed: dict[int, dict], seeds: Sequence[int], score: str = SUCCESS) -> np.ndarray:
+    """(S, E) test ``score`` (success or progress) in percentage points of the given seeds."""
+    return 100.0 * np.array([by_seed[s][score] for s in seeds], dtype=float)
+
+
+def _task_stats(results: dict[str, dict], task: str, score: str = SUCCESS) -> dict[str, Any]:
     encoders = {}
     for tag, per_task in results.items():
         if task in per_task:
             seeds = sorted(per_task[task])
-            x = _matrix(per_task[task], seeds)
+            x = _matrix(per_task[task], seeds, score)
             encoders[tag] = {**stats.bootstrap_mean(x), "seeds": len(seeds), "episodes": int(x.size)}
     paired = {}
     for a, b in PAIRS:
         common = sorted(set(results.get(a, {}).get(task, {})) & set(results.get(b, {}).get(task, {})))
         if common:
-            xa, xb = _matrix(results[a][task], common), _matrix(results[b][task], common)
+            xa, xb = _matrix(results[a][task], common, score), _matrix(results[b][task], common, score)
             paired[pair_name(a, b)] = {**stats.paired_difference(xa, xb), "seeds": len(common)}
     out: dict[str, Any] = {"encoders": encoders, "paired": paired}
     if VISION_PAIR in paired:
@@ -93,45 +96,93 @@ def _task_stats(results: dict[str, dict], task: str) -> dict[str, Any]:
     return out
 
 
-def _pair_differences(results: dict[str, dict], tasks: Sequence[str], a: str, b: str) -> dict[str, np.ndarray]:
+def _pair_differences(
+    results: dict[str, dict], tasks: Sequence[str], a: str, b: str, score: str = SUCCESS
+) -> dict[str, np.ndarray]:
     """Each task's (S, E) differences ``a - b`` on the seeds both ran (a task neither shares is left out)."""
     diffs = {}
     for t in tasks:
         common = sorted(set(results.get(a, {}).get(t, {})) & set(results.get(b, {}).get(t, {})))
         if common:
-            diffs[t] = _matrix(results[a][t], common) - _matrix(results[b][t], common)
+            diffs[t] = _matrix(results[a][t], common, score) - _matrix(results[b][t], common, score)
     return diffs
 
 
-def _over_tasks(results: dict[str, dict], tasks: Sequence[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+def _over_tasks(
+    results: dict[str, dict], tasks: Sequence[str], score: str = SUCCESS
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """The mean over tasks of each source and pair that has every task (on the seeds shared by all)."""
     encoders, paired = {}, {}
     for tag, per_task in results.items():
         if all(t in per_task for t in tasks):
-            encoders[tag] = stats.mean_over_tasks({t: _matrix(per_task[t], sorted(per_task[t])) for t in tasks})
+            by_task = {t: _matrix(per_task[t], sorted(per_task[t]), score) for t in tasks}
+            encoders[tag] = stats.mean_over_tasks(by_task)
     for a, b in PAIRS:
-        diffs = _pair_differences(results, tasks, a, b)
+        diffs = _pair_differences(results, tasks, a, b, score)
         if len(diffs) == len(tasks):
             paired[pair_name(a, b)] = stats.mean_over_tasks(diffs)
     return encoders, paired
 
 
+def _power(paired: dict[str, Any]) -> dict[str, Any]:
+    """The headline's half-width and each A/A pair's half-width and whether its interval holds 0."""
+    power: dict[str, Any] = {}
+    if pair_name(*HEADLINE) in paired:
+        power["min_detectable_difference"] = stats.half_width(paired[pair_name(*HEADLINE)])
+    for a, b in AA_PAIRS:
+        if pair_name(a, b) in paired:
+            aa = paired[pair_name(a, b)]
+            power[f"aa_{a}"] = {"half_width": stats.half_width(aa), "contains_zero": stats.contains_zero(aa)}
+    return power
+
+
 def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
+    """What the results cost, in CPU seconds (``cpu_s``, ``rollout_cpu_s``: sharing the cores does not inflate
+    them), per episode and per unit of work (:class:`~rsp_zoo.eval.robot.plan.Costs`, which a later run's
+    projection reads)."""
+    from rsp_zoo.eval.robot.plan import train_steps
+
     rows = [r for per_task in results.values() for by_seed in per_task.values() for r in by_seed.values()]
-    by_kind: dict[str, list[float]] = {"frames": [0.0, 0.0], "state": [0.0, 0.0]}
-    for r in rows:
-        kind = "frames" if r["engine"] != "none" else "state"
-        by_kind[kind][0] += r["rollout_s"]
-        by_kind[kind][1] += r["episodes_run"]
-    per_episode = {k: round(s / n, 2) if n else None for k, (s, n) in by_kind.items()}
+    kinds = {k: [r for r in rows if (r["engine"] != "none") == (k == "frames")] for k in ("frames", "state")}
+    measured = bool(rows) and all("rollout_cpu_s" in r and "steps_run" in r for r in rows)
+
+    def total(kind: str, key: str) -> float:
+        return float(sum(r[key] for r in kinds[kind]))
+
+    def ratio(kind: str, key: str, per: str) -> float | None:
+        return total(kind, key) / total(kind, per) if measured and total(kind, per) else None
+
+    def train_step(kind: str) -> float | None:
+        if not measured or not kinds[kind]:
+            return None
+        return (total(kind, "cpu_s") - total(kind, "rollout_cpu_s")) / len(kinds[kind]) / train_steps(protocol)
+
+    episodes = sum(r["episodes_run"] for r in rows)
+    fraction = sum(r["steps_run"] for r in rows) / (episodes * protocol.horizon) if measured and episodes else None
+    per_step = ratio("frames", "rollout_cpu_s", "steps_run")
     return {
         "train_and_eval_wall_s": round(sum(r["wall_s"] for r in rows), 1),
-        "train_and_eval_cpu_s": round(sum(r["cpu_s"] for r in rows), 1) if all("cpu_s" in r for r in rows) else None,
-        "episodes_run": int(sum(r["episodes_run"] for r in rows)),
-        "s_per_episode_with_encoder": per_episode["frames"],
-        "s_per_episode_controls": per_episode["state"],
+        "train_and_eval_cpu_s": round(sum(r.get("cpu_s", 0.0) for r in rows), 1),
+        "episodes_run": int(episodes),
+        "cpu_s_per_episode_with_encoder": _rounded(ratio("frames", "rollout_cpu_s", "episodes_run"), 3),
+        "cpu_s_per_episode_controls": _rounded(ratio("state", "rollout_cpu_s", "episodes_run"), 3),
         "steps_per_episode": protocol.horizon,
+        "mean_steps_per_episode": _rounded(fraction * protocol.horizon if fraction is not None else None, 1),
+        # The demos' recording and embedding are not in the results: their units are estimated by the rollout step.
+        "per_unit": {
+            "image_step": per_step,
+            "control_step": ratio("state", "rollout_cpu_s", "steps_run"),
+            "train_step_image": train_step("frames"),
+            "train_step_control": train_step("state"),
+            "demo_step": per_step,
+            "embed_frame": per_step,
+            "steps_fraction": fraction,
+        },
     }
+
+
+def _rounded(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 def _projection(results: dict[str, dict], tasks: Sequence[str], protocol: Protocol) -> dict[str, Any] | None:
@@ -195,19 +246,18 @@ def summarize(out: Path, *, model: str, tasks: Sequence[str], protocol: Protocol
     per_task = {t: _task_stats(results, t) for t in tasks}
     enc_mean, paired = _over_tasks(results, tasks)
     level = [t for t in tasks if per_task[t].get("random_init_level_with_proprio_only")]
-    power = {}
-    if pair_name(*HEADLINE) in paired:
-        power["min_detectable_difference"] = stats.half_width(paired[pair_name(*HEADLINE)])
-    for a, b in AA_PAIRS:
-        if pair_name(a, b) in paired:
-            aa = paired[pair_name(a, b)]
-            power[f"aa_{a}"] = {"half_width": stats.half_width(aa), "contains_zero": stats.contains_zero(aa)}
+    power = _power(paired)
     projection = _projection(results, tasks, protocol)
     if projection is not None:
         power["projection"] = projection
-    return {
+    summary = {
         "model": model,
-        "protocol": {**asdict(protocol), "selection_rule": SELECTION_RULES[protocol.selection]},
+        "protocol": {
+            **asdict(protocol),
+            "selection_rule": SELECTION_RULES[protocol.selection],
+            "success_rule": SUCCESS_RULE,
+            "render_rule": RENDER_MODES[protocol.render],
+        },
         "tasks": list(tasks),
         "units": "success, percentage points",
         "estimator": ESTIMATOR,
@@ -220,6 +270,47 @@ def summarize(out: Path, *, model: str, tasks: Sequence[str], protocol: Protocol
         "machine": {"cpu": cpu_name(), "python": platform.python_version()},
         "deviations_from_cortexbench": list(DEVIATIONS),
     }
+    rows = [r for per in results.values() for by_seed in per.values() for r in by_seed.values()]
+    if all(PROGRESS in r for r in rows):  # results of protocol version 2 and later
+        progress_mean, progress_paired = _over_tasks(results, tasks, PROGRESS)
+        summary["progress"] = {
+            "definition": PROGRESS_RULE,
+            "units": "progress, percentage points",
+            "paired": progress_paired,
+            "encoders": progress_mean,
+            "per_task": {t: _task_stats(results, t, PROGRESS) for t in tasks},
+            "power": _power(progress_paired),
+        }
+    return summary
+
+
+def achieved(summary: dict[str, Any]) -> dict[str, Any] | None:
+    """The headline's half-width and the run's wall and CPU time, beside what the plan projected (None: no headline)."""
+    power = summary.get("power", {})
+    if "min_detectable_difference" not in power:
+        return None
+    plan = summary.get("plan") or {}
+    return {
+        "half_width": round(power["min_detectable_difference"], 2),
+        "projected_half_width": plan.get("half_width"),
+        "wall_s_this_invocation": summary.get("wall_s_this_invocation"),
+        "projected_wall_s": plan.get("wall_s"),
+        "cpu_s_this_invocation": summary.get("cpu_s_this_invocation"),
+        "projected_cpu_s": plan.get("cpu_s"),
+    }
+
+
+def describe_achieved(result: dict[str, Any], summary: dict[str, Any]) -> str:
+    """One line for the terminal: the achieved half-width and time beside the projection."""
+    projected = result["projected_half_width"]
+    versus = f" (projected +-{projected:.1f})" if projected is not None else ""
+    wall = result["wall_s_this_invocation"] or 0.0
+    planned = result["projected_wall_s"]
+    wall_versus = f" (projected {planned / 60:.0f} min)" if planned is not None else ""
+    return (
+        f"achieved: +-{result['half_width']:.1f} points (95%) on the mean success over {len(summary['tasks'])} "
+        f"task(s){versus}; {wall / 60:.1f} min wall{wall_versus}, {result['cpu_s_this_invocation']:,.0f} CPU-s"
+    )
 
 
 def _cell(stat: dict[str, Any] | None, signed: bool = False) -> str:
@@ -255,29 +346,47 @@ def render_rows(rows: list[list[str]], *, markdown: bool = False, text_columns: 
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows)
 
 
+def progress_view(summary: dict[str, Any]) -> dict[str, Any] | None:
+    """The summary's progress scores in the shape :func:`table_rows` reads (None: results without them)."""
+    if "progress" not in summary:
+        return None
+    return {**summary["progress"], "tasks_without_vision_signal": summary["tasks_without_vision_signal"]}
+
+
 def format_table(summary: dict[str, Any]) -> str:
-    """The table as aligned text."""
-    return render_rows(table_rows(summary))
+    """The success table as aligned text, then the progress table when the results have it."""
+    text = render_rows(table_rows(summary))
+    view = progress_view(summary)
+    return text if view is None else f"{text}\n\nprogress (%), the continuous score:\n{render_rows(table_rows(view))}"
 
 
 def format_markdown(summary: dict[str, Any]) -> str:
-    """The table as Markdown, with the rules under it."""
+    """The tables as Markdown (success, then progress), with the rules under them."""
     notes = [
         f"Success (%), mean [95% interval]: {summary['estimator']}.",
         f"Checkpoint: {summary['protocol']['selection_rule']}.",
+        f"Success: {summary['protocol'].get('success_rule', 'the success flag at the last step')}.",
         "(no vision signal): random init is level with proprioception only (their paired interval contains 0).",
     ]
-    return render_rows(table_rows(summary), markdown=True) + "\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+    text = render_rows(table_rows(summary), markdown=True)
+    view = progress_view(summary)
+    if view is not None:
+        text += "\nProgress (%), beside success:\n\n" + render_rows(table_rows(view), markdown=True)
+        notes.append(f"Progress: {view['definition']}.")
+    return text + "\n" + "\n".join(f"- {n}" for n in notes) + "\n"
 
 
 def write_results_csv(path: Path, summary: dict[str, Any]) -> Path:
+    """One row per (score, kind, name, task): success and, where the results have it, progress."""
     rows = []
-    for task, data in [*summary["per_task"].items(), ("mean", None)]:
-        src = data or {"encoders": summary["encoders"], "paired": summary["paired"]}
-        for kind in ("encoders", "paired"):
-            for name, st in src[kind].items():
-                rows.append([kind.rstrip("s"), name, task, st["mean"], st["ci95"][0], st["ci95"][1]])
-    return write_csv(path, ["kind", "name", "task", "mean_pp", "ci95_lo", "ci95_hi"], rows)
+    views = [("success", summary), ("progress", progress_view(summary))]
+    for score, view in [(name, v) for name, v in views if v is not None]:
+        for task, data in [*view["per_task"].items(), ("mean", None)]:
+            src = data or {"encoders": view["encoders"], "paired": view["paired"]}
+            for kind in ("encoders", "paired"):
+                for name, st in src[kind].items():
+                    rows.append([kind.rstrip("s"), name, task, st["mean"], st["ci95"][0], st["ci95"][1], score])
+    return write_csv(path, ["kind", "name", "task", "mean_pp", "ci95_lo", "ci95_hi", "score"], rows)
 
 
 def paired_plot(summary: dict[str, Any], size: tuple[int, int] = (900, 420)) -> Image.Image:

@@ -46,6 +46,7 @@ class CLSFeatures:
     embedder: FrameEmbedder  # output "cls", history 1: the probe stacks its own window (policy.fuse_window)
     tensors_sha256: str  # of the encoder's weights: a resumed folder must hold results of the same weights
     needs_frames: bool = True
+    resize: bool = True  # False: frames come at the input size (protocol render "input") and are only normalised
 
     @property
     def model(self) -> nn.Module:
@@ -96,12 +97,14 @@ def load_cls_features(
     pretrained: bool = True,
     init_seed: int = 0,
     engine: tuple[str, str] | None = None,
+    resize: bool = True,
 ) -> dict[str, CLSFeatures]:
     """The model (``pretrained``) and its random-init twin (``baseline``), the same architecture with seeded weights.
 
     ``engine`` is a (backend, precision) pair for :func:`rsp_zoo.runtime.check_engine`; the default
     is :func:`rsp_zoo.runtime.fastest_engine`'s verified, unmeasured path, the same for both encoders
     on every run (the protocol's; a calibrated choice could differ between the two and between runs).
+    ``resize=False``: frames arrive at the model's input size (:func:`input_size`) and are only normalised.
     """
     import rsp_zoo
 
@@ -113,8 +116,28 @@ def load_cls_features(
         encoder = rsp_zoo.load(model, pretrained=tag == "pretrained")
         backend, precision = engine or fastest_engine(next(encoder.parameters()).device)
         embedder = FrameEmbedder(encoder, output="cls", backend=backend, precision=precision)
-        runners[tag] = CLSFeatures(embedder, tensors_sha256(encoder))
+        if not resize:
+            embedder.transform = rsp_zoo.preprocess(encoder, resize=False)
+        runners[tag] = CLSFeatures(embedder, tensors_sha256(encoder), resize=resize)
     return runners
+
+
+def frame_settings(render: str, size: int | None, model: nn.Module) -> tuple[int, float]:
+    """(frame side, camera crop) of a protocol's ``render`` mode and ``size`` for ``model`` (RobotEnv's size, crop).
+
+    ``"input"``: the encoder's input side, the field narrowed to the centre crop of its resize size;
+    ``"resize"``: ``size`` (None: the resize size) and the whole field.
+    """
+    if render == "input":
+        return input_size(model), input_size(model) / resize_size(model)
+    return (size if size is not None else resize_size(model)), 1.0
+
+
+def input_size(model: nn.Module) -> int:
+    """The side of the square the encoder reads (after timm's centre crop)."""
+    import timm
+
+    return int(timm.data.resolve_model_data_config(model)["input_size"][-1])
 
 
 def resize_size(model: nn.Module) -> int:

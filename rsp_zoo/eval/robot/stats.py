@@ -93,13 +93,21 @@ def variance_components(values: np.ndarray) -> tuple[float, float]:
     return max(0.0, spread - (within / e if e > 1 else 0.0)), within
 
 
+def summed_components(per_task: Mapping[str, np.ndarray]) -> tuple[float, float]:
+    """(between-seed, within-seed) variance summed over the tasks: all a projection of the mean over tasks needs."""
+    components = [variance_components(v) for v in per_task.values()]
+    return sum(c[0] for c in components), sum(c[1] for c in components)
+
+
+def half_width_of_design(between: float, within: float, tasks: int, seeds: int, episodes: int) -> float:
+    """Normal-approximation 95% half-width of the mean over ``tasks`` tasks whose variance components sum to
+    ``between`` and ``within``, at ``seeds`` x ``episodes`` per task."""
+    return Z95 * float(np.sqrt(between / seeds + within / (seeds * episodes))) / tasks
+
+
 def projected_half_width(per_task: Mapping[str, np.ndarray], seeds: int, episodes: int) -> float:
     """Normal-approximation 95% half-width of the mean over tasks at ``seeds`` x ``episodes`` per task."""
-    variance = 0.0
-    for values in per_task.values():
-        between, within = variance_components(values)
-        variance += between / seeds + within / (seeds * episodes)
-    return Z95 * float(np.sqrt(variance)) / len(per_task)
+    return half_width_of_design(*summed_components(per_task), len(per_task), seeds, episodes)
 
 
 def seeds_for_half_width(per_task: Mapping[str, np.ndarray], target: float, episodes: int) -> int:
@@ -110,14 +118,18 @@ def seeds_for_half_width(per_task: Mapping[str, np.ndarray], target: float, epis
     return max(1, int(np.ceil((one_seed / target) ** 2 - 1e-9)))
 
 
-def best_episodes_per_seed(per_task: Mapping[str, np.ndarray], seed_cost: float, episode_cost: float) -> float:
-    """Test episodes per seed that minimise the cost of a given precision: sqrt(var_ep c_seed / (var_seed c_ep)).
+def best_episodes_for_costs(between: float, within: float, seed_cost: float, episode_cost: float) -> float:
+    """Test episodes per seed that minimise the cost of a given precision: sqrt(within c_seed / (between c_ep)).
 
-    ``seed_cost`` is what a seed costs apart from its test episodes (demos, training, validation);
-    infinite when the seeds do not differ beyond the episodes' noise.
+    ``between`` and ``within`` are the variance components summed over the tasks; ``seed_cost`` is what a
+    seed costs apart from its test episodes (demos, training, validation); infinite when the seeds do not
+    differ beyond the episodes' noise.
     """
-    components = [variance_components(v) for v in per_task.values()]
-    between, within = sum(c[0] for c in components), sum(c[1] for c in components)
     if between <= 0:
         return float("inf")
     return float(np.sqrt(within * seed_cost / (between * episode_cost)))
+
+
+def best_episodes_per_seed(per_task: Mapping[str, np.ndarray], seed_cost: float, episode_cost: float) -> float:
+    """:func:`best_episodes_for_costs` of the variance components of each task's (S, E) array."""
+    return best_episodes_for_costs(*summed_components(per_task), seed_cost, episode_cost)
