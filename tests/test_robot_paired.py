@@ -97,9 +97,8 @@ def test_two_encoders_roll_out_on_identical_layouts(tmp_path, monkeypatch):
         monkeypatch.setattr(
             RobotEnv, "reset", lambda self, seed, seen=seen: seen.append(seed) or real_reset(self, seed)
         )
-        probe.run_metaworld(
-            "vit_t16_metaworld", tmp_path / tag, protocol=SMOKE, only=[tag], demo_cache=tmp_path, progress=False
-        )
+        run = dict(protocol=SMOKE, only=[tag], demo_cache=tmp_path, progress=False)
+        probe.run_metaworld("vit_t16_metaworld", tmp_path / tag, workers=1, **run)  # the patched reset is here
     assert resets["pretrained"] == resets["random-init"] and len(resets["pretrained"]) > 0
     expected = [s for seed in range(SMOKE.seeds) for s in probe.layouts(SMOKE, seed)["val"] * 2]
     assert [s for s in resets["pretrained"] if s >= 2 * 10**6] == expected  # 2 checkpoints x the val layouts
@@ -118,11 +117,11 @@ def test_proprio_only_never_renders_and_feeds_the_policy_proprioception_alone(tm
     policy = probe.BCPolicy(0)
     envs = [RobotEnv("drawer-open", size=32) for _ in range(2)]
     try:
-        success, frames = probe.rollout(ProprioOnly(), policy, envs, [1, 2], horizon=5, record=True)
+        episodes = probe.rollout(ProprioOnly(), policy, envs, [1, 2], horizon=5, record=True)
     finally:
         for env in envs:
             env.close()
-    assert success.shape == (2,) and frames is None
+    assert episodes.success.shape == (2,) and episodes.frames is None
 
 
 def test_the_oracle_gets_the_simulator_state():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from rsp_zoo.cli._common import positive_int
 from rsp_zoo.data._fileio import check_new_output
@@ -11,7 +12,18 @@ from rsp_zoo.envs.metaworld import CAMERA, TASKS
 from rsp_zoo.eval.robot.protocol import PROTOCOLS
 
 # What --json prints (those a summary has): the state read-out has no power, cost or vision mark.
-JSON_FIELDS = ("paired", "encoders", "per_task", "protocol", "power", "cost", "tasks_without_vision_signal")
+JSON_FIELDS = (
+    "paired",
+    "encoders",
+    "per_task",
+    "progress",
+    "protocol",
+    "power",
+    "cost",
+    "plan",
+    "achieved",
+    "tasks_without_vision_signal",
+)
 
 
 def _tasks(text: str) -> list[str]:
@@ -69,8 +81,17 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
         "--protocol",
         default="default",
         choices=sorted(PROTOCOLS),
-        help="default: checkpoint chosen on validation layouts; cortexbench: the best checkpoint, CortexBench's "
-        "setting; quick: the previous default; smoke: the whole path in about a minute",
+        help="default: the cost-optimal seeds x episodes split for about 30 minutes on 2 cores, checkpoint chosen on "
+        "validation layouts; precise: the same design with the seeds for +-2.5 points (hours); cortexbench: the best "
+        "checkpoint, CortexBench's setting; quick: an earlier default; smoke: the whole path in about a minute. "
+        "The projected time and half-width are printed before the run starts",
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes running the (seed, task) jobs side by side (default: one per core); the results do not "
+        "depend on it",
     )
     p.add_argument("--seeds", type=positive_int, default=None, help="how many seeds (default: the protocol's)")
     p.add_argument("--demo-cache", default=None, help="demo cache folder (default: OUT/demos)")
@@ -117,6 +138,8 @@ def cmd_metaworld(args: argparse.Namespace) -> int:
         demo_cache=args.demo_cache,
         progress=not args.no_progress,
         report_only=args.report_only,
+        workers=args.workers,
+        notify=lambda line: print(line, file=sys.stderr, flush=True),  # stdout stays the table or the JSON
     )
     note = f"success (%), mean [95% paired bootstrap interval]; {summary['machine']['cpu']}"
     return _print_result(
