@@ -67,6 +67,29 @@ def test_json_has_the_named_fields(smoke_run):
         assert design["seeds"] >= 1 and design["seconds"] > 0
     assert projection["at_protocol_episodes"]["episodes"] == SMOKE.episodes
     assert set(projection["variance_components"]) == {"drawer-open"}
+    # The continuous score beside success, with its own A/A pair; the plan before the run and what it achieved.
+    progress = printed["progress"]
+    _interval(progress["paired"]["pretrained - random-init"])
+    _interval(progress["paired"]["pretrained - pretrained-aa"])
+    assert set(progress["power"]["aa_pretrained"]) == {"half_width", "contains_zero"}
+    assert "best shaped reward" in progress["definition"]
+    assert printed["protocol"]["version"] == 2 and "stops at that step" in printed["protocol"]["success_rule"]
+    assert printed["plan"]["seeds"] == SMOKE.seeds and printed["plan"]["cpu_s"] > 0
+    achieved = printed["achieved"]
+    assert achieved["half_width"] == pytest.approx(printed["power"]["min_detectable_difference"], abs=0.01)
+    assert achieved["projected_wall_s"] == printed["plan"]["wall_s"] and achieved["cpu_s_this_invocation"] > 0
+
+
+@pytest.mark.slow
+def test_each_episode_records_its_progress_and_steps(smoke_run):
+    _, out = smoke_run
+    for tag in SOURCES:
+        run = json.loads((out / "runs" / tag / "drawer-open" / "seed0.json").read_text())
+        success, progress, steps = (np.array(run[k]) for k in ("test_success", "test_progress", "test_steps"))
+        assert len(success) == len(progress) == len(steps) == SMOKE.episodes
+        assert (progress[success] == 1.0).all() and ((progress >= 0) & (progress <= 1)).all()
+        assert (steps[~success] == SMOKE.horizon).all() and (steps <= SMOKE.horizon).all()
+        assert run["steps_run"] >= steps.sum()
 
 
 @pytest.mark.slow

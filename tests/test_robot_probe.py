@@ -100,9 +100,12 @@ def test_demo_inputs_match_a_hand_computation(tmp_path):
 def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     cache = tmp_path / "demos"
     kwargs = dict(tasks=["drawer-open"], protocol=TINY, demo_cache=cache, progress=False, controls=False)
-    first = run_metaworld("vit_t16_metaworld", tmp_path / "a", **kwargs)
-    second = run_metaworld("vit_t16_metaworld", tmp_path / "b", baseline=False, **kwargs)
-    assert first["encoders"]["pretrained"] == second["encoders"]["pretrained"]  # same seeds, same numbers
+    first = run_metaworld("vit_t16_metaworld", tmp_path / "a", workers=1, **kwargs)
+    second = run_metaworld("vit_t16_metaworld", tmp_path / "b", baseline=False, workers=2, **kwargs)
+    # Same seeds, same numbers: in this process or in two worker processes (one job per seed).
+    assert (first["workers"], second["workers"]) == (1, 2)
+    assert first["encoders"]["pretrained"] == second["encoders"]["pretrained"]
+    assert first["progress"]["encoders"]["pretrained"] == second["progress"]["encoders"]["pretrained"]
     assert set(first["encoders"]) == {"pretrained", "random-init"}
     task = first["per_task"]["drawer-open"]
     for tag in first["encoders"]:

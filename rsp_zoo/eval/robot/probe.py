@@ -55,6 +55,7 @@ AA_SUFFIX = "-aa"
 AA_TAG = "pretrained-aa"  # the model again: the A/A run that sizes the headline's noise
 AA_CONTROL_TAG = "proprio-only-aa"  # proprio-only again: a cheap A/A of the estimator itself, no rendering
 AA_SEED_OFFSET = 1000  # an A/A copy's policy seeds: s + 1000 (same layouts, other init and minibatch order)
+SMALL_RUN_CPU_S = 300.0  # below this projected CPU time a run stays in one process unless workers= says otherwise
 
 
 @dataclass(frozen=True)
@@ -323,7 +324,8 @@ def run_metaworld(
         progress: tqdm progress bars.
         report_only: run nothing; summarise the results the folder holds (e.g. after split or cut runs).
         workers: processes that run the (seed, task) jobs side by side (default: one per CPU core, at most
-            one per job); 1 runs them in this process. The results do not depend on it.
+            one per job; one, this process, for a run projected under ``SMALL_RUN_CPU_S``). The results do
+            not depend on it.
         notify: called with the projection before the run starts and the achieved half-width after
             (the command line prints them); the summary records both either way.
 
@@ -377,13 +379,17 @@ def run_metaworld(
     todo = [
         (s, t, tags) for s, t in todo if (tags := tuple(c for c in entries if not _done(out, c, t, s, settings_of[c])))
     ]
-    workers = max(1, min(workers or _cpu_count(), len(todo)))
     previous = _read_json(out / "summary.json")
     projection = None
     if todo:
-        projection = _plan(job, entries, first, tasks, workers, previous)
+        project = _planner(job, entries, first, tasks, previous)
+        if workers is None:  # a worker's start (imports, encoders, envs) is not repaid by a run of a minute or two
+            workers = 1 if project(1)["cpu_s"] < SMALL_RUN_CPU_S else _cpu_count()
+        workers = max(1, min(workers, len(todo)))
+        projection = project(workers)
         if notify is not None:
             notify(plan.describe(projection, protocol, tasks))
+    workers = workers or 1
     _run_jobs(job, entries, todo, workers, progress)
     summary = report.summarize(out, model=str(model), tasks=tasks, protocol=protocol, encoders=list(entries))
     summary["protocol"]["camera"] = camera
@@ -415,16 +421,15 @@ def _cpu_seconds() -> float:
     return time.process_time() + children.ru_utime + children.ru_stime
 
 
-def _plan(
+def _planner(
     job: _Job,
     entries: dict[str, Entry],
     encoder: CLSFeatures,
     tasks: Sequence[str],
-    workers: int,
     previous: dict[str, Any] | None,
-) -> dict[str, Any]:
-    """The run's projection: costs from the folder's last summary, or a short calibration; the folder's variance
-    components, or the reference ones for CortexBench's five tasks."""
+) -> Callable[[int], dict[str, Any]]:
+    """The run's projection on a number of workers: costs from the folder's last summary, or a short calibration;
+    the folder's variance components, or the reference ones for CortexBench's five tasks."""
     costs = plan.costs_from_summary(previous) if previous else None
     costs = costs or plan.calibrate(encoder, job.protocol, tasks[0], job.camera, ROLLOUT_SLOTS)
     components = ((previous or {}).get("power", {}).get("projection") or {}).get("variance_components")
@@ -438,16 +443,15 @@ def _plan(
     image = sum(e.source.needs_frames for e in entries.values())
     settings = DemoSettings(tasks[0], job.protocol.demo_seed, job.protocol.size, job.protocol.horizon, 1)
     cached = (job.demo_root / replace(settings, camera=job.camera, crop=job.crop).folder_name).is_dir()
-    return plan.project(
+    columns = dict(tasks=tasks, image_columns=image, control_columns=len(entries) - image)
+    return lambda workers: plan.project(
         job.protocol,
         costs,
-        tasks=tasks,
-        image_columns=image,
-        control_columns=len(entries) - image,
         workers=workers,
         variance=variance,
         variance_source=source,
         demos_cached=cached,
+        **columns,
     )
 
 

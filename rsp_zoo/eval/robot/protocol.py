@@ -73,9 +73,11 @@ class Protocol:
 
 
 # The default's split of seeds x test episodes: the episodes per seed that minimise the half-width per CPU-second,
-# sqrt(var_episode x cost_seed / (var_seed x cost_episode)) (stats.best_episodes_per_seed), from the default
-# model's variance components (plan.REFERENCE_VARIANCE) and the costs measured on a 2-core AMD EPYC
-# (docs/robot-learning.md, "Protocols and cost"); then as many seeds as fit 30 minutes there.
+# sqrt(var_episode x cost_seed / (var_seed x cost_episode)) (stats.best_episodes_for_costs), from the default
+# model's variance components (plan.REFERENCE_VARIANCE) and the costs calibrated on a 2-core AMD EPYC: 18 with
+# every episode run to the horizon, 22 with early stopping at 61% of the horizon (benchmarks/robot_episode_cost.py);
+# then the seeds that fit 30 minutes on those 2 cores (projected 25-33 min, +-7.6 points). +-5 would take 7 seeds
+# (51-68 min there): docs/robot-learning.md, "Protocols and cost".
 DEFAULT_EPISODES = 20
 DEFAULT_SEEDS = 3
 
