@@ -14,7 +14,7 @@ from torch import nn
 import rsp_zoo
 import rsp_zoo.eval.robot  # noqa: F401  (first: it picks MuJoCo's headless EGL before mujoco loads)
 from rsp_zoo.eval.robot import plan, stats
-from rsp_zoo.eval.robot.protocol import PROTOCOLS
+from rsp_zoo.eval.robot.protocol import PROTOCOLS, train_steps
 
 require_robot()
 
@@ -153,7 +153,7 @@ COLUMNS = dict(tasks=["a", "b", "c", "d", "e"], image_columns=2, control_columns
 def test_the_projection_counts_the_protocols_work_by_hand():
     protocol = replace(PROTOCOLS["default"], size=112, seeds=2, episodes=4)
     steps = protocol.epochs * 25  # 25 x 250 demo steps in minibatches of 256: 24 full, one of 106
-    assert plan.train_steps(protocol) == steps
+    assert train_steps(protocol) == steps
     val = protocol.val_episodes * 2  # 2 validation episodes at each of 2 checkpoints
     per_column = {"image": steps * 0.008 + val * 250 * 0.01, "control": steps * 0.004 + val * 250 * 0.001}
     seed_fixed = 5 * 2 * (per_column["image"] + per_column["control"])

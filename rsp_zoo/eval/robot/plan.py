@@ -24,7 +24,7 @@ from rsp_zoo.envs.metaworld import RobotEnv, scripted_policy
 from rsp_zoo.eval.robot import stats
 from rsp_zoo.eval.robot.demos import eval_layout_seed
 from rsp_zoo.eval.robot.policy import BCPolicy
-from rsp_zoo.eval.robot.protocol import ROLLOUT_SLOTS, Protocol
+from rsp_zoo.eval.robot.protocol import ROLLOUT_SLOTS, Protocol, train_steps
 from rsp_zoo.eval.robot.sources import CLSFeatures, frame_settings
 
 # (between-seed, within-seed) variance of the paired pretrained - random-init success differences, points^2,
@@ -126,12 +126,6 @@ def costs_from_summary(summary: dict[str, Any]) -> Costs | None:
     if not unit or None in unit.values():
         return None
     return Costs(**{**unit, "source": f"the last run's recorded cost ({summary.get('machine', {}).get('cpu')})"})
-
-
-def train_steps(protocol: Protocol) -> int:
-    """Optimiser steps of one policy: epochs x the minibatches of the demos' steps (a last batch of one is skipped)."""
-    samples = protocol.demos * protocol.horizon
-    return protocol.epochs * (samples // protocol.batch_size + (samples % protocol.batch_size >= 2))
 
 
 def episodes_per_seed(protocol: Protocol) -> int:

@@ -81,6 +81,13 @@ class Protocol:
 DEFAULT_EPISODES = 20
 DEFAULT_SEEDS = 3
 
+
+def train_steps(protocol: Protocol) -> int:
+    """Optimiser steps of one policy: epochs x the minibatches of the demos' steps (a last batch of one is skipped)."""
+    samples = protocol.demos * protocol.horizon
+    return protocol.epochs * (samples // protocol.batch_size + (samples % protocol.batch_size >= 2))
+
+
 PROTOCOLS: dict[str, Protocol] = {
     # The default, sized for 30 minutes on 2 cores: frames rendered at the encoder's input size, half
     # CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training, the checkpoint

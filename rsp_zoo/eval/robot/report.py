@@ -21,7 +21,15 @@ from PIL import Image, ImageDraw
 from rsp_zoo.data._fileio import atomic_write
 from rsp_zoo.eval.results import write_csv
 from rsp_zoo.eval.robot import stats
-from rsp_zoo.eval.robot.protocol import DEVIATIONS, PROGRESS_RULE, RENDER_MODES, SELECTION_RULES, SUCCESS_RULE, Protocol
+from rsp_zoo.eval.robot.protocol import (
+    DEVIATIONS,
+    PROGRESS_RULE,
+    RENDER_MODES,
+    SELECTION_RULES,
+    SUCCESS_RULE,
+    Protocol,
+    train_steps,
+)
 
 HEADLINE = ("pretrained", "random-init")
 # (a, b): "a - b" is reported when both ran. The A/A pairs measure the noise; the last flags tasks without vision.
@@ -140,8 +148,6 @@ def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
     """What the results cost, in CPU seconds (``cpu_s``, ``rollout_cpu_s``: sharing the cores does not inflate
     them), per episode and per unit of work (:class:`~rsp_zoo.eval.robot.plan.Costs`, which a later run's
     projection reads)."""
-    from rsp_zoo.eval.robot.plan import train_steps
-
     rows = [r for per_task in results.values() for by_seed in per_task.values() for r in by_seed.values()]
     kinds = {k: [r for r in rows if (r["engine"] != "none") == (k == "frames")] for k in ("frames", "state")}
     measured = bool(rows) and all("rollout_cpu_s" in r and "steps_run" in r for r in rows)
