@@ -14,8 +14,6 @@ the whole batch. Every (source, task, seed) result is its own file, so a killed 
 
 from __future__ import annotations
 
-import copy
-import hashlib
 import json
 import multiprocessing
 import multiprocessing.util
@@ -29,15 +27,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm.auto import tqdm
 
 from rsp_zoo.data._fileio import atomic_write, locked
-from rsp_zoo.envs.metaworld import CAMERA, MAX_REWARD, TASKS, RobotEnv, check_camera, check_tasks
+from rsp_zoo.envs.metaworld import CAMERA, TASKS, RobotEnv, check_camera, check_tasks
 from rsp_zoo.eval.robot import plan, report
-from rsp_zoo.eval.robot.demos import Demo, DemoSettings, eval_layout_seed, load_or_record_demos, val_layout_seed
-from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, fuse_window, policy_input
+from rsp_zoo.eval.robot.demos import Demo, DemoSettings, load_or_record_demos
+from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, policy_input  # noqa: F401  (BCPolicy: re-exported)
 from rsp_zoo.eval.robot.protocol import PROTOCOLS, ROLLOUT_SLOTS, SMOKE_TASKS, Protocol
+from rsp_zoo.eval.robot.rollout import Episodes, evaluate, rollout  # noqa: F401  (the probe's names before rollout.py)
+from rsp_zoo.eval.robot.seed_run import Entry, SeedRun, layouts, train_policy  # noqa: F401  (likewise)
 from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
     CONTROLS,
     ENCODERS,
@@ -56,22 +55,6 @@ AA_TAG = "pretrained-aa"  # the model again: the A/A run that sizes the headline
 AA_CONTROL_TAG = "proprio-only-aa"  # proprio-only again: a cheap A/A of the estimator itself, no rendering
 AA_SEED_OFFSET = 1000  # an A/A copy's policy seeds: s + 1000 (same layouts, other init and minibatch order)
 SMALL_RUN_CPU_S = 300.0  # below this projected CPU time a run stays in one process unless workers= says otherwise
-
-
-@dataclass(frozen=True)
-class Entry:
-    """One measured column: a feature source and the offset of its policy seeds."""
-
-    source: FeatureSource
-    seed_offset: int = 0
-
-
-def layouts(protocol: Protocol, seed: int) -> dict[str, list[int]]:
-    """Seed ``seed``'s validation and test layouts: the same for every source (common random numbers)."""
-    return {
-        "val": [val_layout_seed(seed, e) for e in range(protocol.val_episodes)],
-        "test": [eval_layout_seed(seed, e) for e in range(protocol.episodes)],
-    }
 
 
 def demo_features(
@@ -100,134 +83,6 @@ def embed_demos(source: FeatureSource, demos: Sequence[Demo]) -> dict[str, torch
         xs.append(policy_input(fuse_history(emb), torch.from_numpy(demo.proprio)))
         ys.append(torch.from_numpy(demo.actions))
     return {"x": torch.cat(xs), "y": torch.cat(ys)}
-
-
-@dataclass
-class Episodes:
-    """What a set of rollouts scored, one entry per episode in layout order."""
-
-    success: np.ndarray  # (N,) bool: the success flag was set at some step (the episode stopped there)
-    progress: np.ndarray  # (N,) float in [0, 1]: 1 on success, else the best reward / MAX_REWARD (PROGRESS_RULE)
-    steps: np.ndarray  # (N,) int: steps simulated
-    frames: np.ndarray | None = None  # the first episode's frames (T, H, W, 3) when recorded
-
-
-@torch.inference_mode()
-def rollout(
-    source: FeatureSource,
-    policy: nn.Module,
-    envs: Sequence[RobotEnv],
-    layout_seeds: Sequence[int],
-    horizon: int,
-    *,
-    record: bool = False,
-    early_stop: bool = True,
-) -> Episodes:
-    """Every layout's episode, run side by side on the envs (slots): a slot whose episode ends takes the next layout.
-
-    Each step renders the running episodes (when the source needs frames), embeds them in one encoder call and
-    acts. An episode ends at its first successful step (``early_stop``) or at ``horizon``. The policy always
-    sees a batch of one row per slot (idle slots keep their last inputs), so an episode's actions do not depend
-    on how many others are still running: its outcome is the same with and without ``early_stop``.
-    """
-    policy.eval()
-    slots = list(envs[: len(layout_seeds)])
-    count = len(layout_seeds)
-    success, best = np.zeros(count, dtype=bool), np.zeros(count)
-    steps = np.zeros(count, dtype=int)
-    running = np.full(len(slots), -1)  # the episode each slot runs (-1: idle)
-    fresh = np.zeros(len(slots), dtype=bool)  # the slot's next frame is its episode's first
-    pending = iter(range(count))
-
-    def start(slot: int) -> None:
-        episode = next(pending, -1)
-        running[slot] = episode
-        if episode >= 0:
-            slots[slot].reset(layout_seeds[episode])
-            fresh[slot] = True
-
-    for slot in range(len(slots)):
-        start(slot)
-    window: torch.Tensor | None = None  # (slots, 3, D): features at t-2, t-1, t
-    recorded = []
-    while (running >= 0).any():
-        active = np.flatnonzero(running >= 0)
-        frames = np.stack([slots[i].render() for i in active]) if source.needs_frames else None
-        if record and frames is not None and running[active[0]] == 0:
-            recorded.append(frames[0])
-        emb = source.features(frames, np.stack([slots[i].obs for i in active]))
-        if window is None:
-            window = torch.zeros(len(slots), 3, emb.shape[1])
-        first = torch.from_numpy(fresh[active])[:, None, None]
-        window[active] = torch.where(
-            first, emb[:, None].expand(-1, 3, -1), torch.cat([window[active, 1:], emb[:, None]], 1)
-        )
-        fresh[active] = False
-        proprio = torch.from_numpy(np.stack([env.proprio for env in slots]))
-        actions = policy(policy_input(fuse_window(window), proprio)).numpy()
-        for i in active:
-            episode = running[i]
-            _, succeeded = slots[i].step(actions[i])
-            steps[episode] += 1
-            best[episode] = max(best[episode], slots[i].reward)
-            success[episode] |= succeeded
-            if (succeeded and early_stop) or steps[episode] == horizon:
-                start(i)
-    progress = np.where(success, 1.0, np.clip(best / MAX_REWARD, 0.0, 1.0))
-    return Episodes(success, progress, steps, np.stack(recorded) if recorded else None)
-
-
-def evaluate(
-    source: FeatureSource,
-    policy: nn.Module,
-    envs: Sequence[RobotEnv],
-    layout_seeds: Sequence[int],
-    horizon: int,
-    *,
-    batched: bool = True,
-    record: bool = False,
-    early_stop: bool = True,
-) -> Episodes:
-    """:func:`rollout` on all envs side by side, or (``batched=False``) on the first env alone, one at a time."""
-    slots = envs if batched else envs[:1]
-    return rollout(source, policy, slots, layout_seeds, horizon, record=record, early_stop=early_stop)
-
-
-def train_policy(
-    data: dict[str, torch.Tensor],
-    protocol: Protocol,
-    seed: int,
-    on_eval: Callable[[nn.Module, int], None],
-    on_epoch: Callable[[int], None] | None = None,
-) -> tuple[BCPolicy, str]:
-    """CortexBench's BC training (MSE, Adam, ``protocol.epochs``), calling ``on_eval(policy, epoch)`` at eval epochs.
-
-    Returns:
-        (the policy, sha256 of the minibatch order it was trained in: equal across sources of a seed).
-    """
-    torch.manual_seed(seed)
-    x, y = data["x"], data["y"]
-    policy = BCPolicy((x.shape[1] - y.shape[1]) // 3)
-    optimiser = torch.optim.Adam(policy.parameters(), lr=protocol.lr)
-    generator = torch.Generator().manual_seed(seed)
-    order_digest = hashlib.sha256()
-    for epoch in range(1, protocol.epochs + 1):
-        policy.train()
-        order = torch.randperm(len(x), generator=generator)
-        order_digest.update(order.numpy().tobytes())
-        for start in range(0, len(x), protocol.batch_size):
-            idx = order[start : start + protocol.batch_size]
-            if len(idx) < 2:  # BatchNorm needs two samples to train on
-                continue
-            loss = nn.functional.mse_loss(policy(x[idx]), y[idx])
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-        if epoch in protocol.eval_epochs:
-            on_eval(policy, epoch)
-        if on_epoch is not None:
-            on_epoch(epoch)
-    return policy, order_digest.hexdigest()
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -539,7 +394,7 @@ def _run_job(
     )
     for tag in tags:
         data = demo_features(entries[tag].source, demo_settings, job.demo_root, progress)
-        result = _SeedRun(entries[tag], data, envs[task], task, tag, seed, protocol)(job.out, progress)
+        result = SeedRun(entries[tag], data, envs[task], task, tag, seed, protocol)(job.out, progress)
         result["demo_success"] = data["demo_success"]
         record = {**job.settings_of[tag], **result}
         atomic_write(_result_path(job.out, tag, task, seed), json.dumps(record, indent=2))
@@ -566,82 +421,3 @@ def _done(out: Path, tag: str, task: str, seed: int, settings: dict[str, Any]) -
     if {k: found.get(k) for k in settings} != json.loads(json.dumps(settings)):
         raise ValueError(f"{out} holds a run with other settings ({found['protocol']['name']}): use a new --out folder")
     return True
-
-
-@dataclass
-class _SeedRun:
-    """One (source, task, seed): train, evaluate the checkpoints by the protocol's rule, report the chosen one."""
-
-    entry: Entry
-    data: dict[str, torch.Tensor]
-    envs: list[RobotEnv]
-    task: str
-    tag: str
-    seed: int
-    protocol: Protocol
-
-    def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> Episodes:
-        started, cpu_started = time.perf_counter(), time.process_time()
-        episodes = evaluate(self.entry.source, policy, self.envs, seeds, self.protocol.horizon, record=record)
-        self.rollout_s += time.perf_counter() - started
-        self.rollout_cpu_s += time.process_time() - cpu_started
-        self.episodes += len(seeds)
-        self.steps += int(episodes.steps.sum())
-        if episodes.frames is not None:
-            stem = self.out / "rollouts" / f"{self.tag}_{self.task}"
-            report.save_rollout(stem, episodes.frames, bool(episodes.success[0]))
-        return episodes
-
-    def __call__(self, out: Path, progress: bool) -> dict[str, Any]:
-        self.out, self.rollout_s, self.rollout_cpu_s, self.episodes, self.steps = out, 0.0, 0.0, 0, 0
-        protocol, plan = self.protocol, layouts(self.protocol, self.seed)
-        val: dict[str, list[bool]] = {}
-        test: dict[str, Episodes] = {}
-        states: dict[str, dict[str, torch.Tensor]] = {}
-        best_rule = protocol.selection == "best"
-        record_at = self.seed == 0 and best_rule
-
-        def on_eval(policy: nn.Module, epoch: int) -> None:
-            if best_rule:
-                record = record_at and epoch == protocol.eval_epochs[-1]
-                test[str(epoch)] = self._evaluate(policy, plan["test"], record)
-                return
-            states[str(epoch)] = copy.deepcopy(policy.state_dict())
-            if plan["val"]:
-                val[str(epoch)] = self._evaluate(policy, plan["val"]).success.tolist()
-
-        started, cpu_started = time.perf_counter(), time.process_time()
-        policy_seed = self.seed + self.entry.seed_offset
-        desc = f"{self.tag} {self.task} seed {self.seed}"
-        with tqdm(total=protocol.epochs, desc=desc, unit="epoch", disable=not progress, leave=False) as bar:
-            policy, order_sha = train_policy(self.data, protocol, policy_seed, on_eval, lambda _: bar.update())
-        scored = {e: r.success.tolist() for e, r in test.items()} if best_rule else (val or {e: [] for e in states})
-        chosen = max(scored, key=lambda e: (np.mean(scored[e]) if scored[e] else 0.0, -int(e)))
-        if not best_rule:
-            policy.load_state_dict(states[chosen])
-            test[chosen] = self._evaluate(policy, plan["test"], record=self.seed == 0)
-        report_of = test[chosen]
-        return {
-            "encoder": self.tag,
-            "engine": getattr(getattr(self.entry.source, "engine", None), "label", "none"),
-            "task": self.task,
-            "seed": self.seed,
-            "policy_seed": policy_seed,
-            "minibatch_order_sha256": order_sha,
-            "layouts": plan,
-            "val_success_by_epoch": val,
-            "test_success_by_epoch": {e: r.success.tolist() for e, r in test.items()},
-            "selected_epoch": int(chosen),
-            "test_success": report_of.success.tolist(),
-            "test_progress": [round(float(v), 6) for v in report_of.progress],
-            "test_steps": report_of.steps.tolist(),
-            "success": float(np.mean(report_of.success)),
-            "progress": float(np.mean(report_of.progress)),
-            "wall_s": round(time.perf_counter() - started, 1),
-            "rollout_s": round(self.rollout_s, 2),
-            # CPU seconds of this process (all its threads): the cost on a machine shared with other jobs.
-            "cpu_s": round(time.process_time() - cpu_started, 1),
-            "rollout_cpu_s": round(self.rollout_cpu_s, 2),
-            "episodes_run": self.episodes,
-            "steps_run": self.steps,
-        }

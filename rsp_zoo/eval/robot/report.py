@@ -170,10 +170,10 @@ def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
         "train_and_eval_wall_s": round(sum(r["wall_s"] for r in rows), 1),
         "train_and_eval_cpu_s": round(sum(r.get("cpu_s", 0.0) for r in rows), 1),
         "episodes_run": int(episodes),
-        "cpu_s_per_episode_with_encoder": _rounded(ratio("frames", "rollout_cpu_s", "episodes_run"), 3),
-        "cpu_s_per_episode_controls": _rounded(ratio("state", "rollout_cpu_s", "episodes_run"), 3),
+        "cpu_s_per_episode_with_encoder": ratio("frames", "rollout_cpu_s", "episodes_run"),
+        "cpu_s_per_episode_controls": ratio("state", "rollout_cpu_s", "episodes_run"),
         "steps_per_episode": protocol.horizon,
-        "mean_steps_per_episode": _rounded(fraction * protocol.horizon if fraction is not None else None, 1),
+        "mean_steps_per_episode": round(fraction * protocol.horizon, 1) if fraction is not None else None,
         # The demos' recording and embedding are not in the results: their units are estimated by the rollout step.
         "per_unit": {
             "image_step": per_step,
@@ -185,10 +185,6 @@ def _cost(results: dict[str, dict], protocol: Protocol) -> dict[str, Any]:
             "steps_fraction": fraction,
         },
     }
-
-
-def _rounded(value: float | None, digits: int) -> float | None:
-    return None if value is None else round(value, digits)
 
 
 def _projection(results: dict[str, dict], tasks: Sequence[str], protocol: Protocol) -> dict[str, Any] | None:
@@ -308,10 +304,9 @@ def achieved(summary: dict[str, Any]) -> dict[str, Any] | None:
 
 def describe_achieved(result: dict[str, Any], summary: dict[str, Any]) -> str:
     """One line for the terminal: the achieved half-width and time beside the projection."""
-    projected = result["projected_half_width"]
+    projected, planned = result["projected_half_width"], result["projected_wall_s"]
     versus = f" (projected +-{projected:.1f})" if projected is not None else ""
     wall = result["wall_s_this_invocation"] or 0.0
-    planned = result["projected_wall_s"]
     wall_versus = f" (projected {planned / 60:.0f} min)" if planned is not None else ""
     return (
         f"achieved: +-{result['half_width']:.1f} points (95%) on the mean success over {len(summary['tasks'])} "
