@@ -3,8 +3,10 @@
 ``env`` wraps a MetaWorld v3 task with CortexBench's ``top_cap2`` camera (or a random one) and fast
 headless rendering, ``demos`` records and caches scripted-policy demonstrations, ``sources`` are what
 the policy sees (a frozen encoder, or the proprio-only and oracle-state controls), ``policy`` is the
-fused-history MLP, ``probe`` trains and evaluates it (paired, batched rollouts), ``stats`` is the
-paired bootstrap, ``report`` writes the tables and figures, ``state_probe`` reads positions out of the
+fused-history MLP, ``rollout`` runs it (episodes side by side, each stopped at its first success),
+``seed_run`` trains and evaluates one (column, task, seed), ``probe`` runs them all (paired, on worker
+processes), ``plan`` projects a run's time and half-width before it starts, ``stats`` is the paired
+bootstrap, ``report`` writes the tables and figures, ``state_probe`` reads positions out of the
 features with a ridge, and ``davis_export`` writes rendered rollouts with true object masks in the
 DAVIS 2017 layout.
 
