@@ -67,6 +67,29 @@ def test_json_has_the_named_fields(smoke_run):
         assert design["seeds"] >= 1 and design["seconds"] > 0
     assert projection["at_protocol_episodes"]["episodes"] == SMOKE.episodes
     assert set(projection["variance_components"]) == {"drawer-open"}
+    # The continuous score beside success, with its own A/A pair; the plan before the run and what it achieved.
+    progress = printed["progress"]
+    _interval(progress["paired"]["pretrained - random-init"])
+    _interval(progress["paired"]["pretrained - pretrained-aa"])
+    assert set(progress["power"]["aa_pretrained"]) == {"half_width", "contains_zero"}
+    assert "best shaped reward" in progress["definition"]
+    assert printed["protocol"]["version"] == 2 and "stops at that step" in printed["protocol"]["success_rule"]
+    assert printed["plan"]["seeds"] == SMOKE.seeds and printed["plan"]["cpu_s"] > 0
+    achieved = printed["achieved"]
+    assert achieved["half_width"] == pytest.approx(printed["power"]["min_detectable_difference"], abs=0.01)
+    assert achieved["projected_wall_s"] == printed["plan"]["wall_s"] and achieved["cpu_s_this_invocation"] > 0
+
+
+@pytest.mark.slow
+def test_each_episode_records_its_progress_and_steps(smoke_run):
+    _, out = smoke_run
+    for tag in SOURCES:
+        run = json.loads((out / "runs" / tag / "drawer-open" / "seed0.json").read_text())
+        success, progress, steps = (np.array(run[k]) for k in ("test_success", "test_progress", "test_steps"))
+        assert len(success) == len(progress) == len(steps) == SMOKE.episodes
+        assert (progress[success] == 1.0).all() and ((progress >= 0) & (progress <= 1)).all()
+        assert (steps[~success] == SMOKE.horizon).all() and (steps <= SMOKE.horizon).all()
+        assert run["steps_run"] >= steps.sum()
 
 
 @pytest.mark.slow
@@ -97,9 +120,8 @@ def test_two_encoders_roll_out_on_identical_layouts(tmp_path, monkeypatch):
         monkeypatch.setattr(
             RobotEnv, "reset", lambda self, seed, seen=seen: seen.append(seed) or real_reset(self, seed)
         )
-        probe.run_metaworld(
-            "vit_t16_metaworld", tmp_path / tag, protocol=SMOKE, only=[tag], demo_cache=tmp_path, progress=False
-        )
+        run = dict(protocol=SMOKE, only=[tag], demo_cache=tmp_path, progress=False)
+        probe.run_metaworld("vit_t16_metaworld", tmp_path / tag, workers=1, **run)  # the patched reset is here
     assert resets["pretrained"] == resets["random-init"] and len(resets["pretrained"]) > 0
     expected = [s for seed in range(SMOKE.seeds) for s in probe.layouts(SMOKE, seed)["val"] * 2]
     assert [s for s in resets["pretrained"] if s >= 2 * 10**6] == expected  # 2 checkpoints x the val layouts
@@ -118,11 +140,11 @@ def test_proprio_only_never_renders_and_feeds_the_policy_proprioception_alone(tm
     policy = probe.BCPolicy(0)
     envs = [RobotEnv("drawer-open", size=32) for _ in range(2)]
     try:
-        success, frames = probe.rollout(ProprioOnly(), policy, envs, [1, 2], horizon=5, record=True)
+        episodes = probe.rollout(ProprioOnly(), policy, envs, [1, 2], horizon=5, record=True)
     finally:
         for env in envs:
             env.close()
-    assert success.shape == (2,) and frames is None
+    assert episodes.success.shape == (2,) and episodes.frames is None
 
 
 def test_the_oracle_gets_the_simulator_state():
