@@ -1,7 +1,7 @@
 """MetaWorld probe rollouts: the batched loop (episodes side by side) against one episode at a time.
 
 Both loops run the same episodes (same layouts, the same frozen encoder and an untrained policy:
-speed does not depend on the weights) through :func:`rsp_zoo.eval.robot.probe.evaluate`: batched, every
+speed does not depend on the weights) through :func:`rsp_zoo.eval.robot.rollout.run_test_episodes`: batched, every
 step renders all episodes and calls the encoder once on the batch; one at a time, each episode runs
 alone with batches of one. Frames/s counts rendered and encoded frames (rendering, encoder, policy
 and physics together), as the probe's evaluation spends them.
@@ -28,7 +28,7 @@ import rsp_zoo  # noqa: E402
 from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import eval_layout_seed  # noqa: E402
 from rsp_zoo.eval.robot.policy import BCPolicy  # noqa: E402
-from rsp_zoo.eval.robot.probe import evaluate, load_cls_features  # noqa: E402
+from rsp_zoo.eval.robot.probe import load_cls_features, run_test_episodes  # noqa: E402
 from rsp_zoo.eval.robot.report import cpu_name  # noqa: E402
 
 
@@ -38,12 +38,12 @@ def measure(model: str, task: str, episodes: int, size: int, steps: int) -> list
     policy = BCPolicy(runner.model.num_features).eval()
     envs = [RobotEnv(task, size=size) for _ in range(episodes)]
     layouts = [eval_layout_seed(0, e) for e in range(episodes)]
-    evaluate(runner, policy, envs[:1], layouts[:1], 3)  # warm-up: renderer contexts, first encoder call
+    run_test_episodes(runner, policy, envs[:1], layouts[:1], 3)  # warm-up: renderer contexts, first encoder call
     rows = []
     try:
         for batched in (False, True):
             start = time.perf_counter()
-            evaluate(runner, policy, envs, layouts, steps, batched=batched)
+            run_test_episodes(runner, policy, envs, layouts, steps, batched=batched)
             wall = time.perf_counter() - start
             loop = f"batched ({episodes} side by side)" if batched else "one episode at a time"
             rows.append(

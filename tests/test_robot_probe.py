@@ -24,7 +24,7 @@ from rsp_zoo.envs.metaworld import RobotEnv  # noqa: E402
 from rsp_zoo.eval.robot.demos import DemoSettings, load_or_record_demos  # noqa: E402
 from rsp_zoo.eval.robot.probe import embed_demos, load_cls_features, run_metaworld  # noqa: E402
 from rsp_zoo.eval.robot.protocol import PROTOCOLS  # noqa: E402
-from rsp_zoo.eval.robot.report import format_table  # noqa: E402
+from rsp_zoo.eval.robot.report import format_summary  # noqa: E402
 
 TINY = replace(
     PROTOCOLS["quick"], name="tiny", size=64, demos=2, horizon=40, episodes=2, epochs=4, eval_epochs=(2, 4), seeds=2
@@ -118,7 +118,7 @@ def test_tiny_probe_is_deterministic_and_resumes(tmp_path):
     assert run["test_success"] == run["test_success_by_epoch"][str(run["selected_epoch"])]
     for name in ("summary.json", "summary.md", "results.csv", "paired.png", "rollouts/pretrained_drawer-open.gif"):
         assert (tmp_path / "a" / name).is_file(), name
-    assert "random-init" in format_table(first)
+    assert "random-init" in format_summary(first)
     # A rerun finds every result and trains nothing: the result files are untouched.
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "a" / "runs").rglob("*.json")}
     run_metaworld("vit_t16_metaworld", tmp_path / "a", **kwargs)

@@ -308,14 +308,9 @@ def test_no_module_is_over_the_size_limit():
     assert not fixed, f"{fixed} no longer exceed {MAX_MODULE_LINES} lines: remove them from KNOWN_LONG"
 
 
-# Public names one package module defines at its top level that another also defines: each pair
-# below still means one concept twice and waits for its merge; a new one is an error.
-KNOWN_TWICE: dict[str, str] = {
-    "CONTROLS": "eval.robot.report repeats eval.robot.sources'",
-    "PAIRS": "eval.robot.report's and eval.robot.state_probe's pairs of sources",
-    "evaluate": "eval.run (label propagation) and eval.robot.probe (the MetaWorld probe)",
-    "format_table": "cli._common's table of rows and eval.robot.report's of a summary",
-}
+# Public names one package module defines at its top level that another also defines (one concept
+# twice, or two concepts under one name): none, and a new one is an error.
+KNOWN_TWICE: dict[str, str] = {}
 
 
 def top_level_names(package_dir: Path) -> dict[str, list[str]]:

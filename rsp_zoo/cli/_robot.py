@@ -121,7 +121,7 @@ def add_metaworld_parser(benchmarks: argparse._SubParsersAction) -> argparse.Arg
 def cmd_metaworld(args: argparse.Namespace) -> int:
     check_new_output(args.out, folder=True)  # resumed run folder: a file there is refused, before MuJoCo starts
     from rsp_zoo.eval.robot.probe import run_metaworld
-    from rsp_zoo.eval.robot.report import format_table
+    from rsp_zoo.eval.robot.report import format_summary
 
     summary = run_metaworld(
         args.model,
@@ -143,7 +143,7 @@ def cmd_metaworld(args: argparse.Namespace) -> int:
     )
     note = f"success (%), mean [95% paired bootstrap interval]; {summary['machine']['cpu']}"
     return _print_result(
-        args, summary, format_table(summary), f"{note}; results in {args.out} (summary.md, paired.png)"
+        args, summary, format_summary(summary), f"{note}; results in {args.out} (summary.md, paired.png)"
     )
 
 
@@ -159,7 +159,7 @@ def _print_result(args: argparse.Namespace, summary: dict, table: str, note: str
 
 def add_metaworld_state_parser(benchmarks: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``metaworld-state``: the ridge read-out of positions from the frozen [CLS]."""
-    from rsp_zoo.eval.robot.state_probe import DEFAULT_EPISODES, DEFAULT_STEPS
+    from rsp_zoo.eval.robot.state_probe import DEFAULT_STEPS, STATE_EPISODES
 
     p = benchmarks.add_parser(
         "metaworld-state",
@@ -171,7 +171,7 @@ def add_metaworld_state_parser(benchmarks: argparse._SubParsersAction) -> argpar
     _add_common(p, "run folder (collected episodes are cached there: a cut run resumes)")
     _add_model_options(p)
     p.add_argument(
-        "--episodes", type=positive_int, default=DEFAULT_EPISODES, help=f"per task, >= 5 (default {DEFAULT_EPISODES})"
+        "--episodes", type=positive_int, default=STATE_EPISODES, help=f"per task, >= 5 (default {STATE_EPISODES})"
     )
     p.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS, help=f"per episode (default {DEFAULT_STEPS})")
     p.set_defaults(func=cmd_metaworld_state)

@@ -35,7 +35,7 @@ from rsp_zoo.eval.robot import plan, report
 from rsp_zoo.eval.robot.demos import Demo, DemoSettings, load_or_record_demos
 from rsp_zoo.eval.robot.policy import BCPolicy, fuse_history, policy_input  # noqa: F401  (BCPolicy: re-exported)
 from rsp_zoo.eval.robot.protocol import PROTOCOLS, ROLLOUT_SLOTS, SMOKE_TASKS, Protocol
-from rsp_zoo.eval.robot.rollout import Episodes, evaluate, rollout  # noqa: F401  (the probe's names before rollout.py)
+from rsp_zoo.eval.robot.rollout import Episodes, rollout, run_test_episodes  # noqa: F401  (the probe's names before rollout.py)
 from rsp_zoo.eval.robot.seed_run import Entry, SeedRun, layouts, train_policy  # noqa: F401  (likewise)
 from rsp_zoo.eval.robot.sources import (  # noqa: F401  (re-exported: the probe's public names before sources.py existed)
     CONTROLS,

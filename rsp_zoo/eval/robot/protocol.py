@@ -11,6 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # How a seed's reported checkpoint is chosen (recorded in summary.json with the protocol).
+# The columns a run measures: the model and its random-init twin, and the two controls (sources.py).
+ENCODERS = ("pretrained", "random-init")
+CONTROLS = ("proprio-only", "oracle-state")
 SELECTION_RULES: dict[str, str] = {
     "validation": "each evaluation checkpoint is rolled out on validation layouts; the checkpoint with the highest "
     "validation success (ties: the earlier epoch) is then rolled out once on the test layouts, which no choice saw, "
@@ -157,7 +160,7 @@ PROTOCOLS: dict[str, Protocol] = {
 }
 SMOKE_TASKS = ("drawer-open",)
 
-# Where a protocol differs from CortexBench's published runs (recorded in summary.json and the README).
+# Where a protocol differs from CortexBench's published runs (recorded in summary.json and docs/robot-learning.md).
 DEVIATIONS: tuple[str, ...] = (
     "MetaWorld v3 environments (CortexBench used v2): same tasks, retuned physics and assets.",
     "Demos regenerated with MetaWorld v3's scripted policies, not CortexBench's released demo files.",

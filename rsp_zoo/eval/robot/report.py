@@ -22,6 +22,7 @@ from rsp_zoo.data._fileio import atomic_write
 from rsp_zoo.eval.results import write_csv
 from rsp_zoo.eval.robot import stats
 from rsp_zoo.eval.robot.protocol import (
+    CONTROLS,
     DEVIATIONS,
     PROGRESS_RULE,
     RENDER_MODES,
@@ -37,8 +38,7 @@ AA_PAIRS = (("pretrained", "pretrained-aa"), ("proprio-only", "proprio-only-aa")
 PAIRS = (HEADLINE, *AA_PAIRS, ("random-init", "proprio-only"))
 VISION_PAIR = "random-init - proprio-only"
 COLUMNS = ("pretrained", "random-init", "proprio-only", "oracle-state")
-CONTROLS = ("proprio-only", "oracle-state")
-TARGET_HALF_WIDTH = 5.0  # points on the mean over tasks: the resolution the yardstick aims at (README, Power)
+TARGET_HALF_WIDTH = 5.0  # points on the mean over tasks: the yardstick's aim (docs/robot-learning.md)
 MAX_EPISODES_PROJECTED = 64  # cap on the projected test episodes per seed (infinite when seeds do not differ)
 COLOURS = ((31, 119, 180), (214, 39, 40), (255, 127, 14), (120, 120, 120))
 ESTIMATOR = (
@@ -354,7 +354,7 @@ def progress_view(summary: dict[str, Any]) -> dict[str, Any] | None:
     return {**summary["progress"], "tasks_without_vision_signal": summary["tasks_without_vision_signal"]}
 
 
-def format_table(summary: dict[str, Any]) -> str:
+def format_summary(summary: dict[str, Any]) -> str:
     """The success table as aligned text, then the progress table when the results have it."""
     text = render_rows(table_rows(summary))
     view = progress_view(summary)

@@ -93,7 +93,7 @@ def rollout(
     return Episodes(success, progress, steps, np.stack(recorded) if recorded else None)
 
 
-def evaluate(
+def run_test_episodes(
     source: FeatureSource,
     policy: nn.Module,
     envs: Sequence[RobotEnv],

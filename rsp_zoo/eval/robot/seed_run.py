@@ -25,7 +25,7 @@ from rsp_zoo.eval.robot import report
 from rsp_zoo.eval.robot.demos import eval_layout_seed, val_layout_seed
 from rsp_zoo.eval.robot.policy import BCPolicy
 from rsp_zoo.eval.robot.protocol import Protocol
-from rsp_zoo.eval.robot.rollout import Episodes, evaluate
+from rsp_zoo.eval.robot.rollout import Episodes, run_test_episodes
 from rsp_zoo.eval.robot.sources import FeatureSource
 
 
@@ -96,7 +96,7 @@ class SeedRun:
 
     def _evaluate(self, policy: nn.Module, seeds: list[int], record: bool = False) -> Episodes:
         started, cpu_started = time.perf_counter(), time.process_time()
-        episodes = evaluate(self.entry.source, policy, self.envs, seeds, self.protocol.horizon, record=record)
+        episodes = run_test_episodes(self.entry.source, policy, self.envs, seeds, self.protocol.horizon, record=record)
         self.rollout_s += time.perf_counter() - started
         self.rollout_cpu_s += time.process_time() - cpu_started
         self.episodes += len(seeds)

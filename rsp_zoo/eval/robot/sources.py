@@ -19,11 +19,10 @@ import torch
 from torch import nn
 
 from rsp_zoo.envs.gym import FrameEmbedder
+from rsp_zoo.eval.robot.protocol import CONTROLS, ENCODERS  # noqa: F401  (CONTROLS: re-exported)
 from rsp_zoo.runtime._calibrate import tensors_sha256
 from rsp_zoo.runtime._engine import Engine, fastest_engine
 
-ENCODERS = ("pretrained", "random-init")
-CONTROLS = ("proprio-only", "oracle-state")
 EMBED_BATCH = 250
 # MetaWorld's 39-d observation: hand xyz, gripper, object 1 (xyz, quaternion), object 2 (xyz, quaternion),
 # the previous step's 18, goal xyz. The oracle gets both objects' poses and the goal.

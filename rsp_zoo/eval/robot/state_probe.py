@@ -35,12 +35,12 @@ from rsp_zoo.eval.robot.stats import BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED
 LAYOUT_SEED_BASE = 3_000_000  # away from the demos', the validation and the test layouts
 RIDGE_STRENGTHS = (0.1, 1.0, 10.0, 100.0, 1000.0)
 TARGETS = {"hand": slice(0, 3), "object": slice(4, 7), "goal": slice(36, 39)}
-DEFAULT_EPISODES = 20
+STATE_EPISODES = 20
 DEFAULT_STEPS = 150
 EVERY = 3
 NOISE = 0.3
 FOLDS = 5
-PAIRS = (("pretrained", "random-init"),)
+STATE_PAIRS = (("pretrained", "random-init"),)
 
 
 def collect(
@@ -162,7 +162,7 @@ def _tables(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
                 w: _interval(res["points"][a][w] - res["points"][b][w], res["reps"][a][w] - res["reps"][b][w])
                 for w in TARGETS
             }
-            for a, b in PAIRS
+            for a, b in STATE_PAIRS
             if a in sources and b in sources
         }
         per_task[task] = {"encoders": enc, "paired": paired}
@@ -177,7 +177,7 @@ def _tables(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
     encoders = {t: mean_of(lambda r, k, w, t=t: r[k][t][w]) for t in sources}
     paired = {
         pair_name(a, b): mean_of(lambda r, k, w, a=a, b=b: r[k][a][w] - r[k][b][w])
-        for a, b in PAIRS
+        for a, b in STATE_PAIRS
         if a in sources and b in sources
     }
     return {"per_task": per_task, "encoders": encoders, "paired": paired}
@@ -194,7 +194,7 @@ def run_state_probe(
     out: str | os.PathLike[str],
     *,
     tasks: Sequence[str] | None = None,
-    episodes: int = DEFAULT_EPISODES,
+    episodes: int = STATE_EPISODES,
     steps: int = DEFAULT_STEPS,
     camera: str = CAMERA,
     progress: bool = True,
@@ -242,7 +242,7 @@ def run_state_probe(
 
 def format_state_table(summary: dict[str, Any], *, markdown: bool = False) -> str:
     """R^2 [95% interval] per task and target: the paired difference first, then each source."""
-    head = pair_name(*PAIRS[0])
+    head = pair_name(*STATE_PAIRS[0])
     sources = list(summary["encoders"])
     header = ["task", "target", *([f"{head} (paired)"] if head in summary["paired"] else []), *sources]
     rows = [header]
