@@ -245,17 +245,23 @@ def crop_resize_normalize(
     flip: bool,
     mean: Sequence[float],
     std: Sequence[float],
+    uint8: bool = True,
 ) -> torch.Tensor:
     """(T, H, W, 3) uint8 -> (T, 3, size, size) normalised float, one crop and flip for all T frames.
 
-    Bicubic with antialiasing and clamping to [0, 1], as PIL's bicubic resize of a uint8 image.
+    Bicubic with antialiasing, as PIL's bicubic resize of a uint8 image: on the uint8 pixels
+    (torch's vectorised channels-last kernel, which rounds as PIL does: within one level of it),
+    or with ``uint8=False`` in float, clamped to [0, 1] (the loader of rsp-zoo 0.1; ten times slower).
     """
     top, left, h, w = crop
-    x = torch.from_numpy(np.ascontiguousarray(frames[:, top : top + h, left : left + w]))
-    x = x.permute(0, 3, 1, 2).float().div_(255.0)
-    x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
-    if flip:
-        x = x.flip(-1)
+    x = torch.from_numpy(frames[:, top : top + h, left : left + w]).permute(0, 3, 1, 2)  # a channels-last view
+    if uint8:
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).contiguous()
+        x = (x.flip(-1) if flip else x).float().div_(255.0)  # contiguous: half the time of channels-last here
+    else:
+        x = x.contiguous().float().div_(255.0)
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
+        x = x.flip(-1) if flip else x
     return normalize(x, mean, std)
 
 
@@ -266,6 +272,10 @@ class FramePairDataset(Dataset):
 
     ``__getitem__`` returns ``(src, tgt, failed)``: two (R, 3, S, S) tensors and the number of
     videos that could not be read and were replaced by another (reported by the trainer).
+
+    ``fast=False`` is the loader of rsp-zoo 0.1, the baseline of ``benchmarks/loader.py``: FFmpeg's
+    decoder threads, seeks by a fixed 24-frame rule, the resize in float. Both draw the same pairs
+    and crops; their pixels differ by at most one level of 255.
     """
 
     def __init__(
@@ -278,6 +288,7 @@ class FramePairDataset(Dataset):
         scale: tuple[float, float] = (0.5, 1.0),
         independent_aug: bool = False,
         seed: int = 0,
+        fast: bool = True,
     ) -> None:
         if repeated_sampling < 1:
             raise ValueError(f"repeated_sampling must be >= 1, got {repeated_sampling}")
@@ -291,6 +302,7 @@ class FramePairDataset(Dataset):
         self.scale = scale
         self.independent_aug = independent_aug
         self.seed = seed
+        self.fast = fast
 
     def __len__(self) -> int:
         return len(self.videos)
@@ -298,7 +310,10 @@ class FramePairDataset(Dataset):
     def _pairs(self, entry: dict[str, Any], rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         pairs = [sample_pair_indices(entry["num_frames"], rng, self.gap) for _ in range(self.repeated_sampling)]
         start = entry.get("start_frame", 0)  # a LeRobot episode's first frame in its camera's mp4
-        frames = read_frames(self.root / entry["path"], [start + i for pair in pairs for i in pair])  # (2R, H, W, 3)
+        wanted = [start + i for pair in pairs for i in pair]
+        # A worker has a core to itself: decoding on it beats FFmpeg's threads, which compete for the cores.
+        reading = {"threads": 1} if self.fast else {"threads": 0, "keyframe_index": False}
+        frames = read_frames(self.root / entry["path"], wanted, **reading)  # (2R, H, W, 3)
         src, tgt = [], []
         for r in range(self.repeated_sampling):
             two = frames[2 * r : 2 * r + 2]
@@ -312,13 +327,14 @@ class FramePairDataset(Dataset):
                         bool(rng.random() < 0.5),
                         IMAGENET_MEAN,
                         IMAGENET_STD,
+                        self.fast,
                     )[0]
                     for j in range(2)
                 ]
             else:
                 crop = random_resized_crop_params(height, width, rng, self.scale)
                 out = crop_resize_normalize(
-                    two, crop, self.input_size, bool(rng.random() < 0.5), IMAGENET_MEAN, IMAGENET_STD
+                    two, crop, self.input_size, bool(rng.random() < 0.5), IMAGENET_MEAN, IMAGENET_STD, self.fast
                 )
             src.append(out[0])
             tgt.append(out[1])

@@ -63,6 +63,16 @@ def _open(path: str | Path):
     return container
 
 
+def _rgb_converter():
+    """``frame -> (H, W, 3) uint8 RGB``, with one colour converter for all frames of a video.
+
+    ``frame.to_ndarray(format="rgb24")`` sets up a new converter for every frame, which costs
+    three times the conversion itself at 256 px.
+    """
+    reformatter = _import_av().video.reformatter.VideoReformatter()
+    return lambda frame: reformatter.reformat(frame, format="rgb24").to_ndarray()
+
+
 def _stream_fps(stream) -> Fraction:
     rate = stream.average_rate or stream.guessed_rate or stream.base_rate
     if not rate:
@@ -130,11 +140,46 @@ def probe(path: str | Path) -> VideoInfo:
     return VideoInfo(num_frames=num_frames, fps=float(fps), width=width, height=height)
 
 
-def read_frames(path: str | Path, indices: Sequence[int]) -> np.ndarray:
+def _keyframe_lookup(stream, fps: Fraction):
+    """``frame index -> index of the last keyframe at or before it`` from the container's index, or None.
+
+    Only an index of every frame is trusted (mp4's and mov's sample tables): Matroska's cues may
+    list a keyframe per cluster or fewer, and a missed keyframe would make a seek look useless.
+    mp4 indexes samples by decode timestamp, which runs behind the presentation timestamp by the
+    B-frame delay; the first entry's offset from the stream's start measures that delay. An
+    estimate off by a frame costs a frame more to decode, never a wrong frame.
+    """
+    entries = stream.index_entries
+    if not stream.frames or len(entries) < stream.frames or stream.time_base is None:
+        return None
+    start = stream.start_time or 0
+    delay = entries[0].timestamp - start
+    per_frame = Fraction(1) / fps / stream.time_base  # timestamp units per frame
+
+    def before(index: int) -> int | None:
+        found = entries.search_timestamp(start + delay + int(index * per_frame), backward=True, any_frame=False)
+        if found < 0:
+            return None
+        return int(round((entries[found].timestamp - start - delay) / per_frame))
+
+    return before
+
+
+def read_frames(
+    path: str | Path, indices: Sequence[int], *, threads: int = 0, keyframe_index: bool = True
+) -> np.ndarray:
     """Decode the frames at ``indices`` (any order, repeats allowed) as a (T, H, W, 3) uint8 RGB array.
 
-    Seeks to the keyframe before each wanted frame when it is far from the decoder's position,
-    so only a short run of frames around each index is decoded.
+    Seeks to the keyframe before a wanted frame only when that keyframe lies past the decoder's
+    position (read from an mp4's or mov's index of every frame), so each frame costs the shortest
+    decode there is; in other containers it seeks when the frame is more than 24 frames ahead.
+
+    Args:
+        path: the video.
+        indices: frame indices.
+        threads: decoder threads; 0 lets FFmpeg choose (frame and slice threads over the cores), 1
+            decodes on the calling thread (a loader worker that has one core to itself).
+        keyframe_index: False seeks by the 24-frame rule alone (the reader of rsp-zoo 0.1, a baseline).
 
     Raises:
         ValueError: naming the file, for an unreadable video, a negative index, or an index past
@@ -147,17 +192,23 @@ def read_frames(path: str | Path, indices: Sequence[int]) -> np.ndarray:
         raise ValueError(f"read_frames({str(path)!r}): frame indices must be >= 0, got {wanted[0]}")
     container = _open(path)
     found: dict[int, np.ndarray] = {}
+    to_rgb = _rgb_converter()
     try:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
+        stream.thread_type = "AUTO" if threads != 1 else "NONE"
+        stream.codec_context.thread_count = threads
         fps = _stream_fps(stream)
         start = stream.start_time or 0
+        keyframe_before = _keyframe_lookup(stream, fps) if keyframe_index else None
         position = -1  # index of the last decoded frame; -1 before the first decode
         pending = list(wanted)
         frames = None
         while pending:
             target = pending[0]
-            if frames is None or target < position or target - position > _SEEK_MIN_GAP:
+            keyframe = keyframe_before(target) if keyframe_before is not None else None
+            # Seek when that decodes fewer frames than going on from the decoder's position.
+            far = position < keyframe if keyframe is not None else target - position > _SEEK_MIN_GAP
+            if frames is None or target < position or far:
                 # Seek to the keyframe at or before the target's timestamp (this also resets the decoder).
                 pts = start + int(Fraction(target) / fps / stream.time_base)
                 container.seek(pts, stream=stream, backward=True, any_frame=False)
@@ -169,7 +220,7 @@ def read_frames(path: str | Path, indices: Sequence[int]) -> np.ndarray:
                 position = _frame_index(frame, stream, fps)
                 while pending and pending[0] <= position:
                     # A timestamp gap (dropped frame) can skip an index: the next frame stands in.
-                    found[pending.pop(0)] = frame.to_ndarray(format="rgb24")
+                    found[pending.pop(0)] = to_rgb(frame)
                     reached = True
                 if reached:
                     break
@@ -208,6 +259,7 @@ def iter_frames(
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"iter_frames: max_frames must be >= 1 or None, got {max_frames}")
     container = _open(path)
+    to_rgb = _rgb_converter()
     yielded = decoded = incomplete = 0
     end = 0.0  # seconds from the stream's start to the end of the latest decoded frame
     try:
@@ -227,7 +279,7 @@ def iter_frames(
                     end = max(end, float((frame.pts - start) * stream.time_base) + frame_time)
                 if (decoded - 1) % step:
                     continue
-                yield frame.to_ndarray(format="rgb24")
+                yield to_rgb(frame)
                 yielded += 1
                 if max_frames is not None and yielded >= max_frames:
                     return

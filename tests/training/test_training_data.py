@@ -108,7 +108,7 @@ def test_crop_params_stay_inside_and_cover_the_scale_range():
 def _fake_reader(monkeypatch):
     """Videos whose frames are all the same image: a shared crop gives equal frames."""
     image = np.random.default_rng(1).integers(0, 256, (72, 96, 3), dtype=np.uint8)
-    monkeypatch.setattr(data, "read_frames", lambda path, idx: np.stack([image] * len(idx)))
+    monkeypatch.setattr(data, "read_frames", lambda path, idx, **_: np.stack([image] * len(idx)))
 
 
 def test_one_crop_and_flip_for_both_frames_unless_independent(monkeypatch):
