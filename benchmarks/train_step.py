@@ -14,6 +14,7 @@ is the row's own):
   inductor (``block.compile()``); the first, untimed step compiles.
 * ``ours bf16``: the same under bf16 autocast, as the trainer runs it: on a CPU with the explicit
   softmax attention, since PyTorch's CPU flash-attention backward is slow in bf16.
+* ``ours bf16 compiled blocks``: ``ours bf16`` with the blocks compiled (``benchmarks/gpu_check.sh``'s row).
 * ``ours bf16 no fused`` / ``ours bf16 no reuse``: without one of the two levers each.
 * ``ours bf16 sdpa``: the trainer's bf16 step of two rounds before: SDPA's kernel, neither lever.
 * ``authors fp32`` / ``authors bf16`` (only with ``--authors_repo``): the authors' own ``models_rsp.RSP``
@@ -80,6 +81,8 @@ ROWS = {
     "ours fp32 explicit attention": {"precision": "fp32", "explicit_attention": True},
     # fp32 with every encoder and decoder block compiled by inductor (regional compilation): fused elementwise ops.
     "ours fp32 compiled blocks": {"precision": "fp32", "compile_blocks": True},
+    # The GPU check's row: bf16 autocast, fused attention where it pays (on a GPU), compiled blocks.
+    "ours bf16 compiled blocks": {"precision": "bf16", "compile_blocks": True},
     # The same without one lever each, and the trainer's bf16 step of two rounds before (SDPA, neither lever).
     "ours bf16 no fused": {"precision": "bf16", "fused_adamw": False},
     "ours bf16 no reuse": {"precision": "bf16", "reuse_memory": False},

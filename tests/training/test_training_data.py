@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import shutil
+from fractions import Fraction
 
+import av
 import numpy as np
 import pytest
 import torch
 
 import training.data as data
-from rsp_zoo.data._video import iter_frames, probe, read_frames
+from rsp_zoo.data._video import _keyframe_lookup, iter_frames, probe, read_frames
 from training.data import (
     FramePairDataset,
     ResumableDistributedSampler,
@@ -162,5 +164,35 @@ def test_random_seeking_reads_match_a_full_decode_on_re_encoded_clips(small_clip
         # Random reads, plus frames at the very end after the decoder drained (B-frames).
         cases = [[int(i) for i in rng.integers(0, n, 4)] for _ in range(15)] + [[n - 4, n - 3, n - 1]]
         for wanted in cases:
-            got = read_frames(clip, wanted)
-            assert all(np.array_equal(got[j], every[i]) for j, i in enumerate(wanted)), (clip.name, wanted)
+            # The trainer's reading (one thread, keyframe index) and 0.1's (FFmpeg's threads, 24-frame rule).
+            for how in ({}, {"threads": 1}, {"keyframe_index": False}):
+                got = read_frames(clip, wanted, **how)
+                assert all(np.array_equal(got[j], every[i]) for j, i in enumerate(wanted)), (clip.name, wanted, how)
+
+
+def test_the_keyframe_index_names_the_keyframe_before_each_frame(small_clips):
+    for clip in sorted(small_clips.glob("*.mp4")):
+        with av.open(str(clip)) as container:
+            stream = container.streams.video[0]
+            keys = [i for i, frame in enumerate(container.decode(stream)) if frame.key_frame]
+            before = _keyframe_lookup(stream, Fraction(stream.average_rate))
+            assert not stream.codec_context.has_b_frames  # training.preresize writes none
+            assert max(np.diff(keys)) <= 4  # a keyframe every 4 frames at most (scene cuts add some)
+            assert [before(t) for t in range(stream.frames)] == [
+                max(k for k in keys if k <= t) for t in range(stream.frames)
+            ]
+
+
+def test_the_loader_draws_the_pairs_and_crops_of_0_1(small_clips, monkeypatch):
+    read, asked = data.read_frames, []
+    monkeypatch.setattr(
+        data, "read_frames", lambda path, idx, **how: asked.append((path, idx)) or read(path, idx, **how)
+    )
+    videos = build_index(small_clips)["videos"]
+    items = {
+        fast: [FramePairDataset(small_clips, videos, 48, 2, fast=fast)[i] for i in range(8)] for fast in (True, False)
+    }
+    assert asked[: len(asked) // 2] == asked[len(asked) // 2 :]  # the same frames of the same videos
+    for (src, tgt, _), (src0, tgt0, _) in zip(items[True], items[False], strict=True):
+        # The same crops and flips: the pixels differ by the resize's rounding, at most one level of 255 (std >= 0.224).
+        assert (src - src0).abs().max() <= 1 / 255 / 0.224 + 1e-4 and (tgt - tgt0).abs().max() <= 1 / 255 / 0.224 + 1e-4

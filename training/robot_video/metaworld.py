@@ -114,7 +114,7 @@ def run_job(job: Job) -> int:
             if all(p.is_file() for p in paths.values()):
                 continue
             for cam, frames in render_episode(env, job, episode, appearance).items():
-                encode_video(paths[cam], frames, FPS, job.size, job.size, crf=20, gop=8)
+                encode_video(paths[cam], frames, FPS, job.size, job.size, crf=20, gop=8, fast_decode=False)
                 written += 1
     return written
 
