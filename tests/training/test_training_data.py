@@ -194,5 +194,8 @@ def test_the_loader_draws_the_pairs_and_crops_of_0_1(small_clips, monkeypatch):
     }
     assert asked[: len(asked) // 2] == asked[len(asked) // 2 :]  # the same frames of the same videos
     for (src, tgt, _), (src0, tgt0, _) in zip(items[True], items[False], strict=True):
-        # The same crops and flips: the pixels differ by the resize's rounding, at most one level of 255 (std >= 0.224).
-        assert (src - src0).abs().max() <= 1 / 255 / 0.224 + 1e-4 and (tgt - tgt0).abs().max() <= 1 / 255 / 0.224 + 1e-4
+        # The same crops and flips: the two resizes differ by their rounding, a few levels of 255 at most and a
+        # fraction of one on average (std >= 0.224), where another crop or flip would differ by tens.
+        level = 1 / 255 / 0.224
+        for a, b in ((src, src0), (tgt, tgt0)):
+            assert (a - b).abs().max() <= 4 * level and (a - b).abs().mean() <= 0.5 * level
