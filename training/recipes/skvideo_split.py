@@ -35,7 +35,8 @@ def main(argv: list[str] | None = None) -> None:
         for part, frames in (("train", range(0, cut)), ("held_out", range(cut, n))):
             dst = args.out_dir / part / f"{clip.stem}.mp4"
             if not dst.is_file():
-                resize_video(clip, dst, short_side=args.short_side, frames=frames)
+                # The encoding the model card's recorded run trained on (preresize's defaults before issue 34).
+                resize_video(clip, dst, short_side=args.short_side, frames=frames, gop=16, fast_decode=False)
             print(f"{dst}: frames {frames.start}-{frames.stop - 1} of {clip.name}")
 
 

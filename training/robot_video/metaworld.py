@@ -114,6 +114,7 @@ def run_job(job: Job) -> int:
             if all(p.is_file() for p in paths.values()):
                 continue
             for cam, frames in render_episode(env, job, episode, appearance).items():
+                # As the recipe's recorded run rendered them (B-frames, deblocking: no fast-decode tuning).
                 encode_video(paths[cam], frames, FPS, job.size, job.size, crf=20, gop=8, fast_decode=False)
                 written += 1
     return written
