@@ -57,8 +57,8 @@ def test_no_pair_spans_two_episodes(monkeypatch):
     reads: list[tuple[dict, list[int], np.ndarray]] = []
     real_read = training.data.read_frames
 
-    def recording_read(path, indices):
-        frames = real_read(path, indices)
+    def recording_read(path, indices, **how):
+        frames = real_read(path, indices, **how)
         reads.append((path, list(indices), frames))
         return frames
 
