@@ -1,0 +1,133 @@
+"""The accuracy gates an engine must hold against eager fp32 on the job's first batch before it runs a job.
+
+A gate compares what an engine gives with what eager fp32 gives on the same frames:
+
+- ``"exact"``: the lowest [CLS] cosine must be at least 0.9999. Only paths that compute nearly
+  the same numbers pass (the fp32 graphs; bf16 weights on ViT-S/16); int8 on ViT-S/16 does not.
+- ``"task"``: what downstream work reads, beside a looser cosine floor. Label propagation keeps
+  each patch's top-k neighbours under the patch affinity (:mod:`rsp_zoo.eval.labelprop`), so the
+  share of those neighbours an engine keeps is checked; a linear probe and retrieval read the
+  [CLS] neighbourhoods, so the share of each image's nearest [CLS] neighbours in the batch that
+  it keeps is checked too. The thresholds were validated against J&F and the MetaWorld state
+  read-out (docs/inference.md, "int8 admitted by the tasks").
+
+A high cosine does not imply kept neighbours: features that share a large common direction (as
+ViT patch tokens do) stay at cosine 0.9999 while a small error reorders who is nearest to whom.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+
+# Neighbours per patch as DAVIS label propagation keeps them (labelprop.PRESETS["davis"].topk), and
+# per image among the batch's [CLS] (a k-NN probe's neighbourhood).
+PATCH_TOPK = 7
+CLS_TOPK = 5
+# The [CLS] check needs this many images: with 2 the one other image is always the nearest.
+CLS_MIN_BATCH = 3
+
+
+@dataclass(frozen=True)
+class Gate:
+    """The lowest agreement with eager fp32 an engine must reach; None: that measure is not checked."""
+
+    name: str
+    min_cls_cosine: float
+    min_patch_neighbours: float | None = None
+    min_cls_neighbours: float | None = None
+
+    def key(self) -> dict[str, object]:
+        """What a cached choice was gated with (part of its cache key)."""
+        return asdict(self)
+
+
+EXACT = Gate("exact", min_cls_cosine=0.9999)
+# Validated on vit_t16_metaworld and random-init ViT-S/16 (docs/inference.md): int8 at these
+# agreements moved J&F and the state read-out by less than the tasks' own run-to-run spread.
+TASK = Gate("task", min_cls_cosine=0.995, min_patch_neighbours=0.80, min_cls_neighbours=0.80)
+GATES = {gate.name: gate for gate in (EXACT, TASK)}
+
+
+@dataclass
+class Agreement:
+    """How closely an engine's features follow eager fp32's on one batch; None: not measurable on it."""
+
+    cls_cosine: float  # the lowest over the batch
+    patch_neighbours: float | None  # mean share of each patch's top-PATCH_TOPK neighbours kept
+    cls_neighbours: float | None  # mean share of each image's top-CLS_TOPK [CLS] neighbours kept
+
+    def describe(self) -> str:
+        """One line: each measure, with what could not be measured named."""
+
+        def share(value: float | None, what: str) -> str:
+            return f"{what} {value:.3f}" if value is not None else f"{what} not measurable on this batch"
+
+        return (
+            f"[CLS] cosine {self.cls_cosine:.6f}, {share(self.patch_neighbours, f'patch top-{PATCH_TOPK} kept')}, "
+            f"{share(self.cls_neighbours, f'[CLS] top-{CLS_TOPK} kept')}"
+        )
+
+
+def _kept(ref_scores: torch.Tensor, cand_scores: torch.Tensor, k: int) -> float:
+    """Mean share of each row's top-``k`` columns under ``ref_scores`` that ``cand_scores`` also ranks top-``k``."""
+    ref = torch.topk(ref_scores, k, dim=-1).indices
+    cand = torch.topk(cand_scores, k, dim=-1).indices
+    hits = (ref.unsqueeze(-1) == cand.unsqueeze(-2)).any(-1).sum(-1)
+    return float(hits.double().mean() / k)
+
+
+def _patch_scores(grid: torch.Tensor) -> torch.Tensor:
+    """(B, N, C) cosines of every patch to its context: the other patches of its frame and, in a batch of
+    several, every patch of the next frame (as label propagation matches a frame against its predecessors)."""
+    feats = F.normalize(grid.flatten(1, 2).double(), dim=-1)  # (B, N, D)
+    context = feats if feats.shape[0] == 1 else torch.cat([feats, feats.roll(-1, dims=0)], dim=1)
+    scores = feats @ context.transpose(1, 2)
+    n = feats.shape[1]
+    self_match = torch.eye(n, scores.shape[-1], dtype=torch.bool)
+    return scores.masked_fill(self_match, -math.inf)
+
+
+def _cls_scores(cls: torch.Tensor) -> torch.Tensor:
+    feats = F.normalize(cls.double(), dim=-1)
+    return (feats @ feats.T).fill_diagonal_(-math.inf)
+
+
+def agreement(
+    reference: tuple[torch.Tensor, torch.Tensor], candidate: tuple[torch.Tensor, torch.Tensor]
+) -> Agreement:
+    """How closely ``candidate``'s ([CLS] (B, D), patch grid (B, h, w, D)) follows ``reference``'s (eager
+    fp32 on the same batch). Non-finite outputs give a NaN cosine, which no gate passes."""
+    ref_cls, ref_grid = (t.detach().cpu() for t in reference)
+    cls, grid = (t.detach().cpu() for t in candidate)
+    cosine = float(F.cosine_similarity(cls.double(), ref_cls.double(), dim=-1).min())
+    finite = bool(torch.isfinite(cls).all() and torch.isfinite(grid).all())
+    if not finite:
+        cosine = math.nan
+    batch, patches = grid.shape[0], grid.shape[1] * grid.shape[2]
+    contexts = patches - 1 + (patches if batch > 1 else 0)
+    patch = None
+    if finite and contexts >= 1:
+        patch = _kept(_patch_scores(ref_grid), _patch_scores(grid), min(PATCH_TOPK, contexts))
+    neighbours = None
+    if finite and batch >= CLS_MIN_BATCH:
+        neighbours = _kept(_cls_scores(ref_cls), _cls_scores(cls), min(CLS_TOPK, batch - 1))
+    return Agreement(cosine, patch, neighbours)
+
+
+def gate_problem(gate: Gate, measured: Agreement) -> str | None:
+    """Why ``measured`` fails ``gate`` (None: it holds it). NaN fails every check; a measure the batch
+    could not give (None) is not held against it."""
+    if not measured.cls_cosine >= gate.min_cls_cosine:
+        return f"[CLS] cosine to eager fp32 {measured.cls_cosine:.6f} < {gate.min_cls_cosine}"
+    checks = (
+        (gate.min_patch_neighbours, measured.patch_neighbours, f"patch top-{PATCH_TOPK} neighbours kept"),
+        (gate.min_cls_neighbours, measured.cls_neighbours, f"[CLS] top-{CLS_TOPK} neighbours kept"),
+    )
+    for threshold, value, what in checks:
+        if threshold is not None and value is not None and not value >= threshold:
+            return f"{what} {value:.3f} < {threshold} (the {gate.name} gate)"
+    return None
