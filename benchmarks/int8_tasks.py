@@ -46,7 +46,7 @@ from rsp_zoo.runtime._gate import EXACT, TASK, agreement, gate_problem  # noqa: 
 
 Features = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 MODELS = (("vit_t16_metaworld", True), ("vit_s16_k400", False))
-NOISE = (0.05, 0.1, 0.15, 0.2, 0.3)  # noise std per coordinate, as a share of the token's RMS
+NOISE = (0.01, 0.02, 0.05, 0.1, 0.2)  # noise std per coordinate, as a share of the token's RMS
 GATE_BATCH = 16
 
 
@@ -142,7 +142,7 @@ def measure_model(name: str, pretrained: bool, args: argparse.Namespace, synthet
     for path, run in found.items():
         start = time.perf_counter()
         agree = agreement(reference, run(batch))
-        row = {"model": label, "path": path, **vars(agree)}
+        row = {"model": label, "path": path, "cls_cosine": agree.cls_cosine, **agree.measures}
         row["exact_gate"] = gate_problem(EXACT, agree) or "holds"
         row["task_gate"] = gate_problem(TASK, agree) or "holds"
         row["jf_metaworld"] = davis_jf(run, patch, args.davis, args.short_side)
@@ -167,13 +167,15 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=["drawer-open", "hammer"], help="state read-out tasks")
     parser.add_argument("--episodes", type=int, default=10, help="state read-out episodes per task (>= 5)")
     parser.add_argument("--steps", type=int, default=60, help="steps per episode (every 3rd is kept)")
-    parser.add_argument("--models", nargs="+", default=[m for m, _ in MODELS], help="of vit_t16_metaworld, vit_s16_k400")
+    parser.add_argument(
+        "--models", nargs="+", default=[m for m, _ in MODELS], help="of vit_t16_metaworld, vit_s16_k400"
+    )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, help="write the rows to this file (refused if it exists)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     if args.json:
-        check_new_output(args.json, args.overwrite)
+        check_new_output(args.json, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)
     load = os.getloadavg()

@@ -81,7 +81,7 @@ def test_never_slower_than_eager_and_broken_runtimes_are_skipped(tiny, monkeypat
     choice, _ = choose_engine(tiny, torch.randn(1, 3, 32, 32), use_cache=False)
     assert choice.engine == ("torch", "fp32")  # 3% faster is inside the noise margin
     assert choice.rejected["openvino fp32"] == "RuntimeError: this runtime cannot run the graph here"
-    assert "no engine holding the gate" in choice.explain()[-1]
+    assert "no engine holding the exact gate" in choice.explain()[-1]
     fake_engines(monkeypatch, [("torch", "fp32")], seconds, broken={("torch", "fp32")})
     with pytest.raises(RuntimeError, match="cannot run"):  # the reference itself failing is an error
         choose_engine(tiny, torch.randn(1, 3, 32, 32), use_cache=False)
@@ -214,6 +214,8 @@ def test_embed_explain_prints_the_calibrated_choice(tmp_path, monkeypatch, capsy
     assert (header["backend"], header["precision"]) in EXACT_ONNX and header["explain"][0].startswith("engine for")
     assert main([*argv, "--fp32", "--no-progress", "--explain", "--overwrite"]) == 0
     assert "torch fp32: asked for" in capsys.readouterr().out
+    assert main([*argv, "--precision", "exact", "--no-progress", "--explain", "--overwrite"]) == 0
+    assert "holding the exact gate" in capsys.readouterr().out or load_embeddings(out)[1]["engine"].startswith("exact")
     result = embed(tiny_vit32(), [folder], precision="auto", progress=False)  # 5 >= 3 images: calibrated
     assert result.metadata["engine"].startswith("auto: 32x32 b8")
 
@@ -223,3 +225,49 @@ def test_openvino_backend_falls_out_when_not_installed(monkeypatch):
     assert ("openvino", "fp32") not in calibrate.candidates()
     bf16 = [("torch", "bf16")] if runtime.cpu_has_native_bf16() else []
     assert calibrate.candidates() == [("torch", "fp32"), *bf16]
+
+
+INT8_ENGINES = [("torch", "fp32"), ("onnxruntime", "fp32"), ("onnxruntime", "int8")]
+INT8_SECONDS = {("torch", "fp32"): 1.0, ("onnxruntime", "fp32"): 0.9, ("onnxruntime", "int8"): 0.5}
+
+
+def test_auto_admits_int8_by_the_task_gate_where_no_bf16_is_and_exact_never(tiny, monkeypatch, bf16_units):
+    """int8 at cosine 0.999 with its neighbours kept: "auto" takes it on a CPU without bf16 units (and
+    records that the task gate admitted it); "exact" keeps today's 0.9999 gate on every CPU."""
+    fake_engines(monkeypatch, INT8_ENGINES, INT8_SECONDS, {("onnxruntime", "int8"): 0.999})
+    x = torch.randn(16, 3, 32, 32)
+    auto, exact = calibrate.CalibratedEngine(tiny), calibrate.CalibratedEngine(tiny, precision="exact")
+    auto(x), exact(x)
+    (chosen,), (kept,) = auto.choices.values(), exact.choices.values()
+    assert kept.engine == ("onnxruntime", "fp32") and kept.gate == "exact" and "0.999000 < 0.9999" in str(kept.rejected)
+    assert chosen.engine == (("onnxruntime", "fp32") if bf16_units else ("onnxruntime", "int8"))
+    assert chosen.gate == ("exact" if bf16_units else "task") and exact.label.startswith("exact: 32x32 b32")
+    assert (chosen.key != kept.key) is not bf16_units  # one entry per gate: neither answers for the other
+    assert cached_choice(chosen.key).gate == chosen.gate and cached_choice(kept.key).gate == "exact"
+    if not bf16_units:
+        measured = chosen.measures["onnxruntime int8"]
+        assert measured["patch_neighbours"] == measured["cls_neighbours"] == 1.0 and "task gate" in chosen.explain()[-1]
+
+
+def test_the_task_gate_refuses_int8_that_scrambles_the_neighbours(tiny, monkeypatch):
+    monkeypatch.setattr(runtime, "cpu_has_native_bf16", lambda: False)
+    int8 = ("onnxruntime", "int8")
+    fake_engines(monkeypatch, INT8_ENGINES, INT8_SECONDS, {int8: 0.9995}, scrambled={int8})
+    choice, _ = choose_engine(tiny, torch.randn(16, 3, 32, 32), gate=calibrate.gate_for("auto"), use_cache=False)
+    assert choice.engine == ("onnxruntime", "fp32")
+    assert "patch top-7 neighbours kept" in choice.rejected["onnxruntime int8"]
+    assert choice.cosines["onnxruntime int8"] > 0.995  # the cosine alone would have let it through
+
+
+def test_exact_is_one_more_precision_everywhere(tiny, monkeypatch):
+    from rsp_zoo.embed._files import resolve_engine
+    from rsp_zoo.envs.gym import FrameEmbedder
+
+    cpu = torch.device("cpu")
+    assert "exact" in engine_module.PRECISIONS
+    assert engine_module.check_engine("auto", "exact", cpu) == engine_module.fastest_engine(cpu)  # unmeasured
+    assert engine_module.check_engine("onnxruntime", "exact", cpu) == ("onnxruntime", "fp32")  # never its int8
+    assert resolve_engine("auto", "exact", cpu, 10_000) == ("auto", "exact")
+    assert resolve_engine("auto", "exact", cpu, 3) == engine_module.fastest_engine(cpu)
+    assert isinstance(calibrate.make_engine(tiny, "auto", "exact"), calibrate.CalibratedEngine)
+    assert FrameEmbedder(tiny, precision="exact").engine.gate is calibrate.EXACT

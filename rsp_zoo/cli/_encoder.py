@@ -272,8 +272,9 @@ def add_embed_parser(sub: argparse._SubParsersAction, help_text: str) -> None:
         choices=PRECISIONS,
         default="auto",
         help=f"auto (default): for jobs of {ONNX_MIN_IMAGES}+ images on a CPU, the engine measured fastest here "
-        "with [CLS] cosine >= 0.9999 to eager fp32 (cached per machine); else bf16 weights where the hardware has "
-        "bf16 matrix units, or eager fp32; see docs/inference.md",
+        "that holds the accuracy gate against eager fp32 on the job's first batch (cached per machine; without bf16 "
+        "units the task gate, which int8 can pass); else bf16 weights where the hardware has bf16 matrix units, or "
+        "eager fp32. exact: the same, held to [CLS] cosine >= 0.9999 on every CPU. See docs/inference.md",
     )
     p.add_argument(
         "--fp32", dest="precision", action="store_const", const="fp32", help="force float32 (same as --precision fp32)"

@@ -29,7 +29,7 @@ from timm.models.vision_transformer import VisionTransformer
 from rsp_zoo.data._fileio import IMAGE_SUFFIXES, atomic_path, atomic_write, check_new_output, read_image
 from rsp_zoo.data._video import VIDEO_SUFFIXES
 from rsp_zoo.runtime import _calibrate as calibrate
-from rsp_zoo.runtime._engine import AUTO, check_engine
+from rsp_zoo.runtime._engine import check_engine, is_calibrated
 
 EMBED_OUTPUTS = ("cls", "patch", "grid")  # of data._features.OUTPUTS: what a file of embeddings holds
 ONNX_MIN_IMAGES = 64  # below this, the seconds of calibration (exports, checks, timing) cost more than they save
@@ -151,28 +151,29 @@ def iter_input_frames(
 def resolve_engine(backend: str, precision: str, device: torch.device, num_images: int | None) -> tuple[str, str]:
     """The ``(backend, precision)`` a job runs with: :func:`rsp_zoo.runtime.check_engine`, sized for the job.
 
-    With both ``"auto"`` on a CPU and a job of ``ONNX_MIN_IMAGES`` or more, ``("auto", "auto")``:
-    the :class:`~rsp_zoo.runtime.CalibratedEngine` calibrates on the job's first batch
+    With backend ``"auto"`` and precision ``"auto"`` or ``"exact"``, on a CPU and a job of
+    ``ONNX_MIN_IMAGES`` or more, the pair itself: the :class:`~rsp_zoo.runtime.CalibratedEngine`
+    calibrates on the job's first batch under that precision's gate
     (:func:`rsp_zoo.runtime._calibrate.choose_engine`). A smaller job (or one of unknown size), and any job
     on a GPU, runs :func:`rsp_zoo.runtime.fastest_engine`'s unmeasured choice (bf16 weights where
     the hardware has bf16 units, else eager fp32): calibrating takes seconds, more than it saves.
 
     Args:
         backend: ``"auto"``, ``"torch"``, ``"onnxruntime"`` or ``"openvino"``.
-        precision: ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``.
+        precision: ``"auto"``, ``"exact"``, ``"fp32"``, ``"bf16"`` or ``"int8"``.
         device: where the model is.
         num_images: how many images the job has (None: unknown).
     """
     resolved = check_engine(backend, precision, device)
     many = num_images is not None and num_images >= ONNX_MIN_IMAGES
-    if (backend, precision) == AUTO and device.type == "cpu" and many:
-        return AUTO
+    if is_calibrated(backend, precision) and device.type == "cpu" and many:
+        return backend, precision
     return resolved
 
 
 def engine_reason(requested: tuple[str, str], resolved: tuple[str, str], num_images: int | None) -> str:
     """Why a job that asked for ``requested`` runs ``resolved`` (the calibrated case explains itself)."""
-    if requested != AUTO:
+    if not is_calibrated(*requested):
         return f"{' '.join(resolved)}: asked for (--backend {requested[0]} --precision {requested[1]})"
     return (
         f"{' '.join(resolved)}: the unmeasured default (bf16 weights with bf16 matrix units, else eager fp32); "
@@ -212,8 +213,9 @@ def embed(
         output: ``"cls"`` ([CLS] vectors), ``"patch"`` (patch tokens, flattened) or ``"grid"``
             (patch tokens on the patch grid).
         batch_size: images per forward pass.
-        precision: ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``; backend: ``"auto"``, ``"torch"`` or
-            ``"onnxruntime"``. ``"auto"`` picks the fastest verified pair (see :func:`resolve_engine`).
+        precision: ``"auto"``, ``"exact"``, ``"fp32"``, ``"bf16"`` or ``"int8"``; backend: ``"auto"``,
+            ``"torch"``, ``"onnxruntime"`` or ``"openvino"``. ``"auto"`` picks the fastest verified pair,
+            ``"exact"`` the fastest held to the eager-exact gate (see :func:`resolve_engine`).
         frame_step: keep every n-th frame of each video.
         max_frames: at most this many frames per video.
         allow_partial: embed what a truncated video holds, with a warning, instead of failing.
@@ -279,7 +281,7 @@ def embed_frames(
             bar.update(len(batch))
     if not rows:
         raise ValueError("there were no frames to embed")
-    if (backend, precision) == AUTO:  # the first batch's bucket is the job's: its engine ran nearly every image
+    if is_calibrated(backend, precision):  # the first batch's bucket is the job's: its engine ran nearly every image
         first = next(iter(run.choices.values()))
         (backend, precision), explain = first.engine, [line for c in run.choices.values() for line in c.explain()]
     else:

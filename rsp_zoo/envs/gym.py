@@ -17,7 +17,8 @@ Frames go through :func:`rsp_zoo.preprocess`'s tensor path and :class:`rsp_zoo.r
 without gradients. The engine is chosen as everywhere in the zoo (``backend=``, ``precision=``,
 :func:`rsp_zoo.runtime.make_engine`): ``"auto"`` for both is the path measured fastest on this CPU
 with the accuracy gate held (calibrated on the first batch of each size, cached per machine; an
-environment runs for many steps, so the measurement is repaid), on a GPU the fastest verified one.
+environment runs for many steps, so the measurement is repaid), on a GPU the fastest verified one;
+``precision="exact"`` holds the calibration to the eager-exact gate.
 """
 
 from __future__ import annotations
@@ -104,8 +105,9 @@ class FrameEmbedder:
         output: ``"cls"``, ``"patch"`` or ``"tokens"`` (see the module docstring).
         history: how many frames' features to stack (1: the current frame's alone, no extra axis).
         backend, precision: the engine, as :func:`rsp_zoo.embed.embed` takes it: ``"auto"``, ``"torch"``,
-            ``"onnxruntime"`` or ``"openvino"``; ``"auto"``, ``"fp32"``, ``"bf16"`` or ``"int8"``
-            (:func:`rsp_zoo.runtime.check_engine`). Both ``"auto"``: calibrated (module docstring).
+            ``"onnxruntime"`` or ``"openvino"``; ``"auto"``, ``"exact"``, ``"fp32"``, ``"bf16"`` or
+            ``"int8"`` (:func:`rsp_zoo.runtime.check_engine`). Backend ``"auto"`` with ``"auto"`` or
+            ``"exact"``: calibrated (module docstring; ``"exact"`` holds the eager-exact gate).
         engine: the earlier spelling (a precision or a (backend, precision) pair); FutureWarning.
         device: where a named model is loaded (default: the CPU).
     """
@@ -123,7 +125,7 @@ class FrameEmbedder:
     ) -> None:
         import rsp_zoo
         from rsp_zoo.runtime._calibrate import make_engine
-        from rsp_zoo.runtime._engine import AUTO, check_engine
+        from rsp_zoo.runtime._engine import check_engine, is_calibrated
 
         output, backend, precision = _engine_options(output, backend, precision, engine)
         if not isinstance(history, int) or history < 1:
@@ -135,7 +137,7 @@ class FrameEmbedder:
         self.model = model
         self.output, self.history = output, history
         self.transform = rsp_zoo.preprocess(model)
-        if (backend, precision) != AUTO:
+        if not is_calibrated(backend, precision):
             backend, precision = check_engine(backend, precision, next(model.parameters()).device)
         self.engine = make_engine(model, backend, precision)
         _, height, width = self.transform.data_config["input_size"]

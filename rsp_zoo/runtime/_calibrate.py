@@ -1,19 +1,21 @@
 """Pick the inference engine by measuring it: a short calibration per (model, input size, batch bucket), cached.
 
 :func:`choose_engine` times every engine this machine can run (:func:`candidates`) on a batch of
-the job's own frames, interleaved round by round, and keeps the fastest whose [CLS] stays within
-the accuracy gate of eager fp32 (lowest cosine >= :data:`MIN_CLS_COSINE`). Eager fp32 is always
-measured and wins unless another engine beats it by :data:`WIN_MARGIN`, so the choice is never a
-path measured slower than eager fp32.
+the job's own frames, interleaved round by round, and keeps the fastest that holds the accuracy
+gate against eager fp32 on that batch (:mod:`rsp_zoo.runtime._gate`): the eager-exact gate (lowest
+[CLS] cosine >= :data:`MIN_CLS_COSINE`) for ``precision="exact"`` and on CPUs with bf16 units,
+else the task gate (the neighbours label propagation and a probe read, beside a cosine floor),
+which int8 can pass. Eager fp32 is always measured and wins unless another engine beats it by
+:data:`WIN_MARGIN`, so the choice is never a path measured slower than eager fp32.
 
 The choice is cached in ``cache_dir()/calibration.json``, keyed by everything that can change the
 answer: the CPU model, thread count, torch / onnxruntime / openvino versions, the weights' sha256,
-the input size and the batch bucket. Another key is a miss (measured again). The file is the
+the input size, the batch bucket and the gate. Another key is a miss (measured again). The file is the
 user's to edit, so nothing in it is trusted as is: a corrupt file or entry (not JSON, a NaN or
 string rate, an unknown engine, a key edited away from its id, a choice that never held the
-gate) is named in one warning, ignored, and replaced by a new measurement; the gate is the
-code's, never the file's; and a cached choice other than eager fp32 is re-checked against eager
-fp32 on the job's first batch before it is used (:func:`recheck`). Writers hold a lock and
+gate it names) is named in one warning, ignored, and replaced by a new measurement; the gate's
+thresholds are the code's, never the file's; and a cached choice other than eager fp32 is gated
+again against eager fp32 on the job's first batch before it is used (:func:`recheck`). Writers hold a lock and
 replace the file atomically, so concurrent jobs lose no entry.
 
 :class:`CalibratedEngine` is the ``("auto", "auto")`` engine: it calibrates on the first batch of
@@ -45,9 +47,10 @@ from rsp_zoo.runtime._calibration_cache import (
     key_problem,
     read_entries,
 )
-from rsp_zoo.runtime._engine import AUTO, Engine, backend_installed, fastest_engine
+from rsp_zoo.runtime._engine import Engine, backend_installed, fastest_engine, is_calibrated
+from rsp_zoo.runtime._gate import EXACT, GATES, MEASURES, TASK, Gate, agreement, gate_problem
 
-MIN_CLS_COSINE = 0.9999
+MIN_CLS_COSINE = EXACT.min_cls_cosine
 # Another engine must beat eager fp32 by this much: two timed calls on a shared CPU vary by a few percent.
 WIN_MARGIN = 1.05
 # Batch-size buckets (the smallest bucket >= the batch; the last takes every larger batch) and the
@@ -70,9 +73,9 @@ def candidates() -> list[tuple[str, str]]:
     """The engines worth timing on this CPU, eager fp32 (the reference) first.
 
     bf16 weights only with bf16 matrix units (emulated bf16 is several times slower than fp32).
-    Dynamic int8 everywhere: the gate decides (the default ViT-Ti holds it even with the 7-bit
-    AVX2 weights, ViT-S/16 does not). Static QDQ int8 is not a candidate: it held the gate on no
-    model measured and its calibration takes minutes (docs/inference.md).
+    Dynamic int8 everywhere: the gate decides (the default ViT-Ti holds even the exact gate with
+    the 7-bit AVX2 weights; ViT-S/16 holds the task gate only). Static QDQ int8 is not a candidate:
+    it held the exact gate on no model measured and its calibration takes minutes (docs/inference.md).
     """
     found = [REFERENCE]
     if runtime.cpu_has_native_bf16():
@@ -100,7 +103,16 @@ def _version(package: str) -> str | None:
         return None
 
 
-def cache_key(model: nn.Module, size: tuple[int, int], bucket: int) -> dict[str, Any]:
+def gate_for(precision: str) -> Gate:
+    """The gate of a calibrated ``precision``: ``"exact"``'s is :data:`~rsp_zoo.runtime._gate.EXACT`;
+    ``"auto"``'s the task gate on CPUs without bf16 units (where int8 is the one path past fp32's
+    speed), else the exact one (bf16 weights hold it there and are faster)."""
+    if precision not in ("auto", "exact"):
+        raise ValueError(f"a calibrated engine's precision is auto or exact, got {precision!r}")
+    return TASK if precision == "auto" and not runtime.cpu_has_native_bf16() else EXACT
+
+
+def cache_key(model: nn.Module, size: tuple[int, int], bucket: int, gate: Gate = EXACT) -> dict[str, Any]:
     """What a cached choice is valid for; any field that differs makes it stale."""
     return {
         "version": CACHE_VERSION,
@@ -112,7 +124,7 @@ def cache_key(model: nn.Module, size: tuple[int, int], bucket: int) -> dict[str,
         "tensors_sha256": tensors_sha256(model),
         "size": list(size),
         "bucket": bucket,
-        "gate": MIN_CLS_COSINE,
+        "gate": gate.key(),
     }
 
 
@@ -125,6 +137,8 @@ class Choice:
     measured_batch: int
     rates: dict[str, float]  # "backend precision" -> images/s, for the engines that held the gate
     cosines: dict[str, float]  # lowest [CLS] cosine to eager fp32, for every engine that ran
+    gate: str = EXACT.name  # the gate that admitted every timed engine (rsp_zoo.runtime._gate.GATES)
+    measures: dict[str, dict[str, float | None]] = field(default_factory=dict)  # engine -> the task gate's
     rejected: dict[str, str] = field(default_factory=dict)  # engine -> why it was not eligible
     measured_at: str = ""
     seconds: float = 0.0  # the calibration's own cost
@@ -147,15 +161,18 @@ class Choice:
         for label in sorted(self.rates, key=self.rates.get, reverse=True):  # type: ignore[arg-type]
             mark = "  <- chosen" if label == " ".join(self.engine) else ""
             ratio = f" ({self.rates[label] / base:.2f}x eager fp32)" if base else ""
+            kept = self.measures.get(label, {})
+            kept_text = "".join(f", {MEASURES[k]} {v:.3f}" for k, v in kept.items() if v is not None)
             lines.append(
-                f"  {label}: {self.rates[label]:.2f} img/s{ratio}, [CLS] cosine {self.cosines[label]:.6f}{mark}"
+                f"  {label}: {self.rates[label]:.2f} img/s{ratio}, [CLS] cosine {self.cosines[label]:.6f}"
+                f"{kept_text}{mark}"
             )
         for label, why in self.rejected.items():
             lines.append(f"  {label}: not eligible: {why}")
         if self.engine == REFERENCE:
-            lines.append(f"  why: no engine holding the gate was {WIN_MARGIN:.2f}x eager fp32 or faster")
+            lines.append(f"  why: no engine holding the {self.gate} gate was {WIN_MARGIN:.2f}x eager fp32 or faster")
         else:
-            lines.append(f"  why: the fastest engine whose [CLS] cosine to eager fp32 is >= {MIN_CLS_COSINE}")
+            lines.append(f"  why: the fastest engine that holds the {self.gate} gate ({GATES[self.gate].describe()})")
         return lines + [f"  {note}" for note in self.notes]
 
     def to_json(self) -> dict[str, Any]:
@@ -177,7 +194,7 @@ def lookup(key: dict[str, Any]) -> tuple[Choice | None, str | None]:
     name = entry_id(key)
     if problem or name not in entries:
         return None, problem and f"{path} {problem}"
-    problem = entry_problem(entries[name], MIN_CLS_COSINE, " ".join(REFERENCE))
+    problem = entry_problem(entries[name], " ".join(REFERENCE))
     problem = problem or key_problem(entries[name]["key"], key)
     if problem:
         return None, f"{path}: entry {name}: {problem}"
@@ -201,7 +218,7 @@ def store_choice(choice: Choice) -> None:
         entries = {
             k: v
             for k, v in read_entries(path)[0].items()
-            if entry_problem(v, MIN_CLS_COSINE, reference) is None and entry_id(v["key"]) == k
+            if entry_problem(v, reference) is None and entry_id(v["key"]) == k
         }
         entries[entry_id(choice.key)] = choice.to_json()
         oldest = sorted(entries, key=lambda k: str(entries[k].get("measured_at", "")))
@@ -214,10 +231,6 @@ def _why(err: Exception) -> str:
     """An error in one line: its type and the first line of its message."""
     lines = str(err).strip().splitlines()
     return f"{type(err).__name__}: {lines[0][:160]}" if lines else type(err).__name__
-
-
-def _min_cosine(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(torch.nn.functional.cosine_similarity(a.double(), b.double(), dim=-1).min())
 
 
 def best_seconds(built: dict[str, Engine], x: torch.Tensor) -> dict[str, float]:
@@ -233,17 +246,25 @@ def best_seconds(built: dict[str, Engine], x: torch.Tensor) -> dict[str, float]:
 
 
 def measure(
-    model: nn.Module, images: torch.Tensor, key: dict[str, Any], excluded: dict[str, str] | None = None
+    model: nn.Module,
+    images: torch.Tensor,
+    key: dict[str, Any],
+    excluded: dict[str, str] | None = None,
+    gate: Gate = EXACT,
 ) -> tuple[Choice, Engine]:
     """Time :func:`candidates` on ``images``, tiled to the bucket's batch: (the choice, its built engine).
 
     ``excluded``: engine label -> why it is not eligible (a cached choice that failed :func:`recheck`).
+    ``gate``: what an engine must hold against eager fp32, on the job's own frames (not their tiling:
+    a repeated frame would be its own nearest neighbour).
     """
     start = time.perf_counter()
     batch = MEASURE_BATCH[key["bucket"]]
     x = images[torch.arange(batch) % images.shape[0]].float()
+    own = min(batch, images.shape[0])
     built: dict[str, Engine] = {}
     cosines: dict[str, float] = {}
+    measures: dict[str, dict[str, float | None]] = {}
     rejected: dict[str, str] = {}
     reference = None
     for engine in candidates():
@@ -253,16 +274,19 @@ def measure(
             continue
         try:
             run = Engine(model, *engine)
-            cls = run(x)[0]  # builds (exports, compiles) the engine; also the warm-up call
+            out = tuple(t[:own] for t in run(x))  # builds (exports, compiles) the engine; also the warm-up call
         except Exception as err:  # a runtime that cannot run this graph here: not eligible, said why
             if engine == REFERENCE:
                 raise
             rejected[label] = _why(err)
             continue
-        reference = cls if reference is None else reference
-        cosines[label] = _min_cosine(cls, reference)
-        if engine != REFERENCE and not cosines[label] >= MIN_CLS_COSINE:  # NaN never holds the gate
-            rejected[label] = f"[CLS] cosine to eager fp32 {cosines[label]:.6f} < {MIN_CLS_COSINE}"
+        reference = out if reference is None else reference
+        agreed = agreement(reference, out)  # type: ignore[arg-type]
+        cosines[label] = agreed.cls_cosine
+        measures[label] = agreed.measures
+        problem = gate_problem(gate, agreed) if engine != REFERENCE else None  # NaN never holds a gate
+        if problem:
+            rejected[label] = problem
             continue
         built[label] = run
     rates = {label: batch / seconds for label, seconds in best_seconds(built, x).items()}
@@ -276,6 +300,8 @@ def measure(
         measured_batch=batch,
         rates=rates,
         cosines=cosines,
+        gate=gate.name,
+        measures=measures if gate.minimums else {},
         rejected=rejected,
         measured_at=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         seconds=time.perf_counter() - start,
@@ -283,23 +309,26 @@ def measure(
     return choice, built[best]
 
 
-def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = True) -> tuple[Choice, Engine]:
+def choose_engine(
+    model: nn.Module, images: torch.Tensor, *, use_cache: bool = True, gate: Gate = EXACT
+) -> tuple[Choice, Engine]:
     """The engine for ``images``' size and batch bucket: cached, else measured on ``images`` and cached.
 
     Args:
         model: the encoder (on the CPU).
         images: a normalised (B, 3, H, W) batch of the job's own frames: timed and gated on.
         use_cache: read and write the calibration cache.
+        gate: what every engine must hold against eager fp32 (:func:`gate_for` a precision).
 
     Returns:
         (the :class:`Choice`, an :class:`~rsp_zoo.runtime.Engine` running it).
     """
     size = (int(images.shape[-2]), int(images.shape[-1]))
-    key = cache_key(model, size, batch_bucket(int(images.shape[0])))
+    key = cache_key(model, size, batch_bucket(int(images.shape[0])), gate)
     cached, problem = lookup(key) if use_cache else (None, None)
     excluded: dict[str, str] = {}
     if cached is not None:
-        run, note = recheck(model, cached.engine, images)
+        run, note = recheck(model, cached.engine, images, gate)
         if run is not None:
             cached.notes += [note] if note else []
             return cached, run
@@ -307,7 +336,7 @@ def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = T
         problem = f"{cache_path()}: entry {entry_id(key)}: the cached {' '.join(cached.engine)} {note}"
     if problem:  # one line, then measured again: the new entry replaces the bad one
         warnings.warn(f"{problem}; ignored, measuring again", UserWarning, stacklevel=2)
-    choice, run = measure(model, images, key, excluded)
+    choice, run = measure(model, images, key, excluded, gate)
     if problem:
         choice.notes.append(f"calibration cache not used: {problem}")
     if use_cache:
@@ -318,13 +347,15 @@ def choose_engine(model: nn.Module, images: torch.Tensor, *, use_cache: bool = T
     return choice, run
 
 
-def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> tuple[Engine | None, str]:
+def recheck(
+    model: nn.Module, engine: tuple[str, str], images: torch.Tensor, gate: Gate = EXACT
+) -> tuple[Engine | None, str]:
     """A cached ``engine``, checked before it runs a job: (its :class:`Engine`, a line on the check), or
     (None, why it must not run).
 
-    The cached record alone is no proof (the file may have been edited), so the engine's [CLS] on
-    ``images``, the job's first batch, is held to :data:`MIN_CLS_COSINE` against eager fp32's. Eager
-    fp32 is the reference itself: not re-run.
+    The cached record alone is no proof (the file may have been edited), so the engine's output on
+    ``images``, the job's first batch, is held to ``gate`` against eager fp32's. Eager fp32 is the
+    reference itself: not re-run.
     """
     if engine not in candidates():
         return None, "is an engine this machine does not run"
@@ -333,29 +364,35 @@ def recheck(model: nn.Module, engine: tuple[str, str], images: torch.Tensor) -> 
     x = images.float()
     try:
         run = Engine(model, *engine)
-        cls = run(x)[0]
+        out = run(x)
     except Exception as err:  # the cached runtime cannot run here any more (its own graph check failed)
         return None, f"failed on this job's first batch: {_why(err)}"
-    cosine = _min_cosine(cls, Engine(model, *REFERENCE)(x)[0])
-    if not cosine >= MIN_CLS_COSINE:  # NaN fails too
-        return None, f"strays on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} < {MIN_CLS_COSINE}"
-    return run, f"re-checked on this job's first batch: [CLS] cosine to eager fp32 {cosine:.6f} >= {MIN_CLS_COSINE}"
+    agreed = agreement(Engine(model, *REFERENCE)(x), out)
+    problem = gate_problem(gate, agreed)  # NaN fails too
+    if problem:
+        return None, f"strays on this job's first batch: {problem}"
+    return run, f"re-checked on this job's first batch, {gate.name} gate held: {agreed.describe()}"
 
 
 class CalibratedEngine:
-    """The ``("auto", "auto")`` engine: per input size and batch bucket, :func:`choose_engine`'s pick
-    (measured on the first batch of that kind, or read from its cache), run by an :class:`Engine`.
+    """The ``("auto", "auto")`` and ``("auto", "exact")`` engines: per input size and batch bucket,
+    :func:`choose_engine`'s pick under :func:`gate_for` ``precision`` (measured on the first batch of
+    that kind, or read from its cache), run by an :class:`Engine`.
 
     Args:
         model: the encoder; on a GPU the unmeasured :func:`~rsp_zoo.runtime.fastest_engine` runs (the
             calibrated runtimes are the CPU's).
+        precision: ``"auto"`` (the task gate on CPUs without bf16 units) or ``"exact"`` (the
+            eager-exact gate everywhere).
         each_bucket: calibrate every new batch bucket of a size; False reuses the engine of the
             size's first bucket (a job's short last batch is not worth a calibration).
     """
 
-    backend, precision = AUTO
+    backend = "auto"
 
-    def __init__(self, model: nn.Module, *, each_bucket: bool = True) -> None:
+    def __init__(self, model: nn.Module, *, precision: str = "auto", each_bucket: bool = True) -> None:
+        self.gate = gate_for(precision)
+        self.precision = precision
         self._model = model
         self.each_bucket = each_bucket
         self.choices: dict[tuple[tuple[int, int], int], Choice] = {}
@@ -370,7 +407,7 @@ class CalibratedEngine:
     def label(self) -> str:
         """Each choice so far, e.g. ``"auto: 224x224 b1 openvino fp32"``."""
         picked = [f"{s[0]}x{s[1]} b{bucket} {' '.join(c.engine)}" for (s, bucket), c in self.choices.items()]
-        return "auto" + (": " + ", ".join(picked) if picked else "")
+        return self.precision + (": " + ", ".join(picked) if picked else "")
 
     def __call__(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self._delegate(images)(images)
@@ -387,15 +424,15 @@ class CalibratedEngine:
         if device.type != "cpu":
             self._delegates[key] = Engine(self._model, *fastest_engine(device))
         else:
-            self.choices[key], self._delegates[key] = choose_engine(self._model, images)
+            self.choices[key], self._delegates[key] = choose_engine(self._model, images, gate=self.gate)
         return self._delegates[key]
 
 
 def make_engine(
     model: nn.Module, backend: str, precision: str, *, each_bucket: bool = True
 ) -> Engine | CalibratedEngine:
-    """The engine ``(backend, precision)`` for ``model``: calibrated for ``("auto", "auto")``, else fixed
-    (a resolved pair: :func:`rsp_zoo.runtime.check_engine`)."""
-    if (backend, precision) == AUTO:
-        return CalibratedEngine(model, each_bucket=each_bucket)
+    """The engine ``(backend, precision)`` for ``model``: calibrated for ``("auto", "auto")`` and
+    ``("auto", "exact")``, else fixed (a resolved pair: :func:`rsp_zoo.runtime.check_engine`)."""
+    if is_calibrated(backend, precision):
+        return CalibratedEngine(model, precision=precision, each_bucket=each_bucket)
     return Engine(model, backend, precision)

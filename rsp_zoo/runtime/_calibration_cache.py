@@ -3,7 +3,8 @@
 The file is the user's, so :mod:`rsp_zoo.runtime._calibrate` trusts none of it as is: a file that is not
 one this code writes, an entry that is no record of a gated measurement (:func:`entry_problem`),
 or an entry whose key was edited away from its id (:func:`key_problem`) is named, in one line,
-and measured again. The gate is the caller's (the code's), never a number read from the file.
+and measured again. An entry names the gate that admitted its choice (``"exact"`` or ``"task"``);
+the thresholds are the code's (:data:`rsp_zoo.runtime._gate.GATES`), never numbers read from the file.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from rsp_zoo.runtime._engine import BACKEND_PRECISIONS
+from rsp_zoo.runtime._gate import GATES, MEASURES, Agreement, gate_problem
 
 CACHE_FILE = "calibration.json"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: entries name their gate and record the task measures
 MAX_CACHE_BYTES = 16 << 20  # 256 entries take well under 1 MiB: a larger file is not one this code wrote
 ENGINE_LABELS = frozenset(
     f"{backend} {precision}" for backend, kinds in BACKEND_PRECISIONS.items() for precision in kinds
@@ -92,16 +94,37 @@ def _table_problem(entry: dict[str, Any], name: str) -> str | None:
     return None
 
 
-def entry_problem(entry: Any, gate: float, reference: str) -> str | None:
+def _measures_problem(entry: dict[str, Any]) -> str | None:
+    """Why ``entry["measures"]`` (engine label -> {task measure: a number, or null where the batch could
+    not give it}) is unusable."""
+    table = entry.get("measures", {})
+    if not isinstance(table, dict):
+        return f"field 'measures' is {_kind(table)}, not an object"
+    for label, values in table.items():
+        known = isinstance(values, dict) and set(values) <= set(MEASURES)
+        if label not in ENGINE_LABELS or not known or not all(v is None or _number(v) for v in values.values()):
+            return f"field 'measures' gives {_show(label)} {_show(values)}, not the task measures"
+    return None
+
+
+def _held(entry: dict[str, Any], label: str) -> str | None:
+    """Why the record of ``label`` in ``entry`` fails the code's gate of the entry's name (None: it holds it).
+    A task-gate record must give every measure the gate checks (a missing one fails it)."""
+    measures = entry.get("measures", {}).get(label, {})
+    return gate_problem(GATES[entry["gate"]], Agreement(entry["cosines"][label], measures))
+
+
+def entry_problem(entry: Any, reference: str) -> str | None:
     """Why a cache entry is no record of a gated measurement (None: it is one).
 
-    ``gate`` is the lowest [CLS] cosine the code requires and ``reference`` the label of the engine
-    every other is compared with (``"torch fp32"``): every timed engine but the reference, the chosen
-    one included, must have held the gate, whatever else the entry says about itself.
+    ``reference`` is the label of the engine every other is compared with (``"torch fp32"``): every
+    timed engine but the reference, the chosen one included, must hold the code's gate of the name
+    the entry gives, on the measures it recorded, whatever else the entry says about itself.
     """
     if not isinstance(entry, dict):
         return f"the entry is {_kind(entry)}, not an object"
-    missing = [name for name in ("engine", "key", "measured_batch", "rates", "cosines") if name not in entry]
+    names = ("engine", "gate", "key", "measured_batch", "rates", "cosines")
+    missing = [name for name in names if name not in entry]
     if missing:
         return f"field {missing[0]!r} is missing"
     engine = entry["engine"]
@@ -110,10 +133,15 @@ def entry_problem(entry: Any, gate: float, reference: str) -> str | None:
         return f"field 'engine' is {_show(engine)}, not one of {', '.join(sorted(ENGINE_LABELS))}"
     if not isinstance(entry["key"], dict):
         return f"field 'key' is {_kind(entry['key'])}, not an object"
+    if not isinstance(entry["gate"], str) or entry["gate"] not in GATES:
+        return f"field 'gate' is {_show(entry['gate'])}, not one of {', '.join(GATES)}"
+    key_gate = entry["key"].get("gate")
+    if isinstance(key_gate, dict) and key_gate.get("name") != entry["gate"]:
+        return f"field 'gate' is {entry['gate']!r}, but the key was gated by {_show(key_gate.get('name'))}"
     batch = entry["measured_batch"]
     if not (isinstance(batch, int) and not isinstance(batch, bool) and batch >= 1):
         return f"field 'measured_batch' is {_show(batch)}, not a batch size"
-    problem = _table_problem(entry, "rates") or _table_problem(entry, "cosines")
+    problem = _table_problem(entry, "rates") or _table_problem(entry, "cosines") or _measures_problem(entry)
     if problem:
         return problem
     rates, cosines = entry["rates"], entry["cosines"]
@@ -122,8 +150,9 @@ def entry_problem(entry: Any, gate: float, reference: str) -> str | None:
     for timed in rates:
         if timed not in cosines:
             return f"field 'cosines' has no {timed}, which field 'rates' times"
-        if timed != reference and not cosines[timed] >= gate:
-            return f"{timed} is timed, but its [CLS] cosine {cosines[timed]} did not pass the gate ({gate})"
+        failed = _held(entry, timed) if timed != reference else None
+        if failed:
+            return f"{timed} is timed, but its record fails the {entry['gate']} gate: {failed}"
     if label not in rates:
         return f"field 'engine' is {label}, which the accuracy gate never passed (not in field 'rates')"
     for name, kind in {"rejected": dict, "measured_at": str, "seconds": (int, float)}.items():

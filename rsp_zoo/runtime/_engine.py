@@ -11,7 +11,10 @@ An engine is a (backend, precision) pair (docs/inference.md has the measurements
   against eager fp32 (:mod:`rsp_zoo.runtime._onnx_quantize`); on request.
 - ``("auto", "auto")``: per (input size, batch-size bucket), the path
   :func:`rsp_zoo.runtime._calibrate.choose_engine` measured fastest on this CPU with the accuracy gate held
-  (:class:`rsp_zoo.runtime.CalibratedEngine`, which runs each choice through an :class:`Engine`).
+  (:class:`rsp_zoo.runtime.CalibratedEngine`, which runs each choice through an :class:`Engine`); on
+  CPUs without bf16 units the gate is the task gate, which int8 can pass (:mod:`rsp_zoo.runtime._gate`).
+- ``("auto", "exact")``: the same, held to the eager-exact gate ([CLS] cosine >= 0.9999) on every CPU,
+  for users who want features faithful to eager fp32. With a named backend, ``"exact"`` is its fp32.
 
 :class:`Engine` builds a graph per input size the first time it sees that size, so one encoder
 serves frames of any size (a label-propagation video, a robot camera).
@@ -35,9 +38,12 @@ from rsp_zoo.errors import RspZooError
 from rsp_zoo.runtime import _precision as runtime
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
-PRECISIONS = ("auto", "fp32", "bf16", "int8")
+PRECISIONS = ("auto", "exact", "fp32", "bf16", "int8")
 BACKEND_PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8"), "openvino": ("fp32",)}
 AUTO = ("auto", "auto")
+# With backend "auto", these precisions are a calibrated engine: "auto" under the gate the CPU calls
+# for, "exact" under the eager-exact gate (rsp_zoo.runtime._gate).
+CALIBRATED_PRECISIONS = ("auto", "exact")
 # An OpenVINO graph may differ from PyTorch by no more than the exported ONNX graph may.
 OPENVINO_TOLERANCE = 1e-4
 
@@ -45,6 +51,11 @@ OPENVINO_TOLERANCE = 1e-4
 def backend_installed(backend: str) -> bool:
     """Whether ``backend``'s runtime can be imported (torch always can)."""
     return backend == "torch" or importlib.util.find_spec(backend) is not None
+
+
+def is_calibrated(backend: str, precision: str) -> bool:
+    """Whether ``(backend, precision)`` is a calibrated engine (measured on the job's first batch)."""
+    return backend == "auto" and precision in CALIBRATED_PRECISIONS
 
 
 def fastest_engine(device: torch.device) -> tuple[str, str]:
@@ -62,7 +73,9 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
     """Resolve ``"auto"`` in either field and reject pairs that cannot run; returns (backend, precision).
 
     A named precision settles the backend (``int8`` runs in ONNX Runtime, ``bf16`` in PyTorch); a
-    named backend settles what ``"auto"`` precision means (its fastest precision on this device).
+    named backend settles what ``"auto"`` precision means (its fastest precision on this device) and
+    ``"exact"`` means its fp32. With both unnamed (``"auto"`` or ``"exact"``) the answer is the
+    unmeasured default; a job that calibrates keeps the pair instead (:func:`is_calibrated`).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -72,11 +85,13 @@ def check_engine(backend: str, precision: str, device: torch.device) -> tuple[st
         raise ValueError(f"the {backend} backend runs on the CPU, the model is on {device}; use --backend torch")
     fast_backend, fast_precision = fastest_engine(device)
     if backend == "auto":
-        if precision == "auto":
+        if precision in CALIBRATED_PRECISIONS:
             return fast_backend, fast_precision
         backend = "onnxruntime" if precision == "int8" else "torch"
         if backend == "onnxruntime" and device.type != "cpu":
             raise ValueError(f"int8 runs in ONNX Runtime on the CPU, the model is on {device}; use --precision bf16")
+    if precision == "exact":
+        return backend, "fp32"
     if precision == "auto":
         if backend == "torch":
             return backend, runtime.torch_precision(device)

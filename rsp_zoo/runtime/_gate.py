@@ -8,8 +8,10 @@ A gate compares what an engine gives with what eager fp32 gives on the same fram
   each patch's top-k neighbours under the patch affinity (:mod:`rsp_zoo.eval.labelprop`), so the
   share of those neighbours an engine keeps is checked; a linear probe and retrieval read the
   [CLS] neighbourhoods, so the share of each image's nearest [CLS] neighbours in the batch that
-  it keeps is checked too. The thresholds were validated against J&F and the MetaWorld state
-  read-out (docs/inference.md, "int8 admitted by the tasks").
+  it keeps is checked too, and a linear read-out sees the [CLS] after its offset is removed, so
+  the share of the batch's [CLS] variation the engine keeps (1 - error energy / the energy of the
+  [CLS] around their mean, both centred) is the third. The thresholds were validated against J&F and the
+  MetaWorld state read-out (docs/inference.md, "int8 admitted by the tasks").
 
 A high cosine does not imply kept neighbours: features that share a large common direction (as
 ViT patch tokens do) stay at cosine 0.9999 while a small error reorders who is nearest to whom.
@@ -18,7 +20,7 @@ ViT patch tokens do) stay at cosine 0.9999 while a small error reorders who is n
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -27,49 +29,58 @@ import torch.nn.functional as F
 # per image among the batch's [CLS] (a k-NN probe's neighbourhood).
 PATCH_TOPK = 7
 CLS_TOPK = 5
-# The [CLS] check needs this many images: with 2 the one other image is always the nearest.
+# The [CLS] measures need this many images: with 2 the other is always the nearest, with 1 nothing varies.
 CLS_MIN_BATCH = 3
+# The task measures, by name, in words.
+MEASURES = {
+    "patch_neighbours": f"patch top-{PATCH_TOPK} neighbours kept",
+    "cls_neighbours": f"[CLS] top-{CLS_TOPK} neighbours kept",
+    "cls_variation": "[CLS] variation kept",
+}
 
 
 @dataclass(frozen=True)
 class Gate:
-    """The lowest agreement with eager fp32 an engine must reach; None: that measure is not checked."""
+    """The lowest [CLS] cosine to eager fp32 an engine must reach, and the lowest of each task measure
+    (:data:`MEASURES`) where the gate checks it."""
 
     name: str
     min_cls_cosine: float
-    min_patch_neighbours: float | None = None
-    min_cls_neighbours: float | None = None
+    minimums: dict[str, float] = field(default_factory=dict)
 
     def key(self) -> dict[str, object]:
         """What a cached choice was gated with (part of its cache key)."""
         return asdict(self)
 
+    def describe(self) -> str:
+        """What the gate asks of an engine against eager fp32, in words."""
+        return ", ".join(
+            [f"[CLS] cosine >= {self.min_cls_cosine}"] + [f"{MEASURES[k]} >= {v}" for k, v in self.minimums.items()]
+        )
+
 
 EXACT = Gate("exact", min_cls_cosine=0.9999)
 # Validated on vit_t16_metaworld and random-init ViT-S/16 (docs/inference.md): int8 at these
 # agreements moved J&F and the state read-out by less than the tasks' own run-to-run spread.
-TASK = Gate("task", min_cls_cosine=0.995, min_patch_neighbours=0.80, min_cls_neighbours=0.80)
+TASK = Gate("task", 0.995, {"patch_neighbours": 0.8, "cls_neighbours": 0.8, "cls_variation": 0.8})
 GATES = {gate.name: gate for gate in (EXACT, TASK)}
 
 
 @dataclass
 class Agreement:
-    """How closely an engine's features follow eager fp32's on one batch; None: not measurable on it."""
+    """How closely an engine's features follow eager fp32's on one batch: the lowest [CLS] cosine, and
+    each of :data:`MEASURES` (None where the batch cannot give it: too few images or patches)."""
 
-    cls_cosine: float  # the lowest over the batch
-    patch_neighbours: float | None  # mean share of each patch's top-PATCH_TOPK neighbours kept
-    cls_neighbours: float | None  # mean share of each image's top-CLS_TOPK [CLS] neighbours kept
+    cls_cosine: float
+    measures: dict[str, float | None] = field(default_factory=dict)
 
     def describe(self) -> str:
         """One line: each measure, with what could not be measured named."""
-
-        def share(value: float | None, what: str) -> str:
-            return f"{what} {value:.3f}" if value is not None else f"{what} not measurable on this batch"
-
-        return (
-            f"[CLS] cosine {self.cls_cosine:.6f}, {share(self.patch_neighbours, f'patch top-{PATCH_TOPK} kept')}, "
-            f"{share(self.cls_neighbours, f'[CLS] top-{CLS_TOPK} kept')}"
-        )
+        parts = [f"[CLS] cosine {self.cls_cosine:.6f}"]
+        for name, what in MEASURES.items():
+            value = self.measures.get(name)
+            parts.append(f"{what} {value:.3f}" if value is not None else f"{what} not measurable on this batch")
+        return ", ".join(parts)
 
 
 def _kept(ref_scores: torch.Tensor, cand_scores: torch.Tensor, k: int) -> float:
@@ -86,8 +97,7 @@ def _patch_scores(grid: torch.Tensor) -> torch.Tensor:
     feats = F.normalize(grid.flatten(1, 2).double(), dim=-1)  # (B, N, D)
     context = feats if feats.shape[0] == 1 else torch.cat([feats, feats.roll(-1, dims=0)], dim=1)
     scores = feats @ context.transpose(1, 2)
-    n = feats.shape[1]
-    self_match = torch.eye(n, scores.shape[-1], dtype=torch.bool)
+    self_match = torch.eye(feats.shape[1], scores.shape[-1], dtype=torch.bool)
     return scores.masked_fill(self_match, -math.inf)
 
 
@@ -96,26 +106,32 @@ def _cls_scores(cls: torch.Tensor) -> torch.Tensor:
     return (feats @ feats.T).fill_diagonal_(-math.inf)
 
 
-def agreement(
-    reference: tuple[torch.Tensor, torch.Tensor], candidate: tuple[torch.Tensor, torch.Tensor]
-) -> Agreement:
+def _variation_kept(reference: torch.Tensor, candidate: torch.Tensor) -> float:
+    """1 - the energy of the error over that of ``reference``, each taken around its batch mean: what a
+    linear read-out of standardised features sees (an offset every [CLS] shares is no signal to it)."""
+    ref = reference.double() - reference.double().mean(0)
+    cand = candidate.double() - candidate.double().mean(0)
+    spread = ref.pow(2).sum().clamp_min(torch.finfo(torch.float64).tiny)
+    return float(1 - (cand - ref).pow(2).sum() / spread)
+
+
+def agreement(reference: tuple[torch.Tensor, torch.Tensor], candidate: tuple[torch.Tensor, torch.Tensor]) -> Agreement:
     """How closely ``candidate``'s ([CLS] (B, D), patch grid (B, h, w, D)) follows ``reference``'s (eager
     fp32 on the same batch). Non-finite outputs give a NaN cosine, which no gate passes."""
     ref_cls, ref_grid = (t.detach().cpu() for t in reference)
     cls, grid = (t.detach().cpu() for t in candidate)
+    if not bool(torch.isfinite(cls).all() and torch.isfinite(grid).all()):
+        return Agreement(math.nan, dict.fromkeys(MEASURES, math.nan))
     cosine = float(F.cosine_similarity(cls.double(), ref_cls.double(), dim=-1).min())
-    finite = bool(torch.isfinite(cls).all() and torch.isfinite(grid).all())
-    if not finite:
-        cosine = math.nan
     batch, patches = grid.shape[0], grid.shape[1] * grid.shape[2]
     contexts = patches - 1 + (patches if batch > 1 else 0)
-    patch = None
-    if finite and contexts >= 1:
-        patch = _kept(_patch_scores(ref_grid), _patch_scores(grid), min(PATCH_TOPK, contexts))
-    neighbours = None
-    if finite and batch >= CLS_MIN_BATCH:
-        neighbours = _kept(_cls_scores(ref_cls), _cls_scores(cls), min(CLS_TOPK, batch - 1))
-    return Agreement(cosine, patch, neighbours)
+    measures: dict[str, float | None] = dict.fromkeys(MEASURES)
+    if contexts >= 1:
+        measures["patch_neighbours"] = _kept(_patch_scores(ref_grid), _patch_scores(grid), min(PATCH_TOPK, contexts))
+    if batch >= CLS_MIN_BATCH:
+        measures["cls_neighbours"] = _kept(_cls_scores(ref_cls), _cls_scores(cls), min(CLS_TOPK, batch - 1))
+        measures["cls_variation"] = _variation_kept(ref_cls, cls)
+    return Agreement(cosine, measures)
 
 
 def gate_problem(gate: Gate, measured: Agreement) -> str | None:
@@ -123,11 +139,8 @@ def gate_problem(gate: Gate, measured: Agreement) -> str | None:
     could not give (None) is not held against it."""
     if not measured.cls_cosine >= gate.min_cls_cosine:
         return f"[CLS] cosine to eager fp32 {measured.cls_cosine:.6f} < {gate.min_cls_cosine}"
-    checks = (
-        (gate.min_patch_neighbours, measured.patch_neighbours, f"patch top-{PATCH_TOPK} neighbours kept"),
-        (gate.min_cls_neighbours, measured.cls_neighbours, f"[CLS] top-{CLS_TOPK} neighbours kept"),
-    )
-    for threshold, value, what in checks:
-        if threshold is not None and value is not None and not value >= threshold:
-            return f"{what} {value:.3f} < {threshold} (the {gate.name} gate)"
+    for name, minimum in gate.minimums.items():
+        value = measured.measures.get(name, math.nan)
+        if value is not None and not value >= minimum:
+            return f"{MEASURES[name]} {value:.3f} < {minimum} (the {gate.name} gate)"
     return None

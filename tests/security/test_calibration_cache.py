@@ -17,6 +17,7 @@ from PIL import Image
 from rsp_zoo.cli import main
 from rsp_zoo.runtime import _calibrate as calibrate
 from rsp_zoo.runtime._calibrate import cache_path, choose_engine
+from rsp_zoo.runtime._gate import EXACT, TASK
 
 INT8 = ("onnxruntime", "int8")
 ONNX = ("onnxruntime", "fp32")
@@ -35,11 +36,12 @@ def fakes(monkeypatch):
     fake_engines(monkeypatch, ENGINES, SECONDS, STRAYS)
 
 
-def _choose(model, batch: int = 8):
+def _choose(model, batch: int = 8, gate=EXACT):
     """choose_engine on a batch of ``batch`` frames, and the warnings it gave about the cache file."""
+    x = torch.randn(batch, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        choice, _ = choose_engine(model, torch.randn(batch, 3, 32, 32, generator=torch.Generator().manual_seed(0)))
+        choice, _ = choose_engine(model, x, gate=gate)
     return choice, [str(w.message) for w in caught if str(cache_path()) in str(w.message)]
 
 
@@ -66,8 +68,8 @@ def _assert_measured_again_and_rewritten(model, choice, said: list[str], fragmen
         (b"[]", "holds an array, not an object"),
         (b'"calibration"', "holds a string, not an object"),
         (b'{"entries": {}}', "field 'version' is None"),
-        (b'{"version": 1}', "field 'entries' is null"),
-        (b'{"version": 1, "entries": []}', "field 'entries' is an array"),
+        (b'{"version": 2}', "field 'entries' is null"),
+        (b'{"version": 2, "entries": []}', "field 'entries' is an array"),
     ],
     ids=["binary", "truncated", "empty", "nested", "a-list", "a-string", "no-version", "no-entries", "entries-list"],
 )
@@ -123,7 +125,10 @@ ENTRY_EDITS = {
     "key-a-string": (_set("key", "x"), "field 'key' is a string, not an object"),
     "unknown-backend": (_set("engine", ["tensorrt", "fp32"]), "field 'engine' is ['tensorrt', 'fp32']"),
     "engine-three-parts": (_set("engine", ["torch", "fp32", "x"]), "field 'engine' is ['torch', 'fp32', 'x']"),
-    "nan-cosine": (_set("cosines.onnxruntime fp32", math.nan), "onnxruntime fp32 is timed, but its [CLS] cosine nan"),
+    "nan-cosine": (
+        _set("cosines.onnxruntime fp32", math.nan),
+        "onnxruntime fp32 is timed, but its record fails the exact gate: [CLS] cosine to eager fp32 nan",
+    ),
     "measured-at-a-number": (_set("measured_at", 5), "field 'measured_at' is a number"),
     "seconds-a-string": (_set("seconds", "1 s"), "field 'seconds' is a string"),
     "rates-a-list": (_set("rates", [1.0]), "field 'rates' is an array"),
@@ -132,14 +137,24 @@ ENTRY_EDITS = {
     "rejected-a-list": (_set("rejected", ["x"]), "field 'rejected' is an array"),
     "entry-a-list": (lambda entry: [entry], "the entry is an array, not an object"),
     # The gate is the code's: a key edited to a lax threshold, or to other weights / another torch, is not this run's.
-    "lax-gate": (_set("key.gate", 0), "field 'key.gate' is 0, not this run's 0.9999"),
+    "lax-gate": (_set("key.gate", 0), "field 'key.gate' is 0, not this run's {'name': 'exact', 'min_cls_cosine'"),
+    "lax-threshold": (
+        _set("key.gate.min_cls_cosine", 0.9),
+        "field 'key.gate' is {'name': 'exact', 'min_cls_cosine': 0.9",
+    ),
+    # The entry names the gate that admitted it; the thresholds are the code's, the name must be its key's.
+    "no-gate": (_drop("gate"), "field 'gate' is missing"),
+    "unknown-gate": (_set("gate", "lenient"), "field 'gate' is 'lenient', not one of exact, task"),
+    "gate-not-the-keys": (_set("gate", "task"), "field 'gate' is 'task', but the key was gated by 'exact'"),
+    "measures-a-list": (_set("measures", [1.0]), "field 'measures' is an array"),
+    "measures-a-string": (_set("measures", {"torch fp32": "all"}), "field 'measures' gives 'torch fp32' 'all'"),
     "other-torch": (_set("key.torch", "1.0.0"), "field 'key.torch' is '1.0.0'"),
     "other-weights": (_set("key.tensors_sha256", "0" * 64), "field 'key.tensors_sha256'"),
     # A path the gate never passed (int8 measured at 0.999), named as the choice.
     "ungated-choice": (_set("engine", list(INT8)), "onnxruntime int8, which the accuracy gate never passed"),
     "ungated-timed": (
         lambda entry: _set("engine", list(INT8))(_set("rates.onnxruntime int8", 1e6)(entry)),
-        "onnxruntime int8 is timed, but its [CLS] cosine 0.999 did not pass the gate (0.9999)",
+        "onnxruntime int8 is timed, but its record fails the exact gate: [CLS] cosine to eager fp32 0.999000 < 0.9999",
     ),
 }
 
@@ -182,6 +197,43 @@ def test_a_cached_choice_is_rechecked_on_the_first_batch(tiny, monkeypatch, brok
     again, said = _choose(tiny)
     assert again.source == "cache" and again.engine == ONNX and not said
     assert any("re-checked on this job's first batch" in line for line in again.explain())
+
+
+TASK_EDITS = {  # a record of int8 admitted by the task gate, edited: the code's task thresholds still hold it
+    "lowered": (
+        _set("measures.onnxruntime int8.patch_neighbours", 0.5),
+        "onnxruntime int8 is timed, but its record fails the task gate: patch top-7 neighbours kept 0.500 < 0.8",
+    ),
+    "dropped": (_set("measures", {}), "its record fails the task gate: patch top-7 neighbours kept nan"),
+    "renamed-measure": (
+        _set("measures.onnxruntime int8", {"anything": 1.0}),
+        "field 'measures' gives 'onnxruntime int8' {'anything': 1.0}",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(TASK_EDITS))
+def test_a_task_gate_record_is_held_to_the_codes_task_gate(tiny, fakes, case):
+    honest, said = _choose(tiny, gate=TASK)  # int8 at cosine 0.999, its neighbours and variation kept
+    assert honest.engine == INT8 and honest.gate == "task" and not said
+    edit, fragment = TASK_EDITS[case]
+    data = json.loads(cache_path().read_text())
+    (name,) = data["entries"]
+    data["entries"][name] = edit(data["entries"][name])
+    cache_path().write_text(json.dumps(data))
+    choice, said = _choose(tiny, gate=TASK)
+    assert len(said) == 1 and fragment in said[0], said
+    assert choice.source == "measured" and choice.engine == INT8  # measured again: it holds the gate honestly
+
+
+def test_a_cached_task_choice_whose_first_batch_scrambles_the_neighbours_is_not_used(tiny, monkeypatch):
+    fake_engines(monkeypatch, ENGINES, SECONDS, STRAYS)
+    assert _choose(tiny, batch=16, gate=TASK)[0].engine == INT8
+    fake_engines(monkeypatch, ENGINES, SECONDS, STRAYS, scrambled={INT8})  # this job's frames: neighbours lost
+    choice, said = _choose(tiny, batch=16, gate=TASK)
+    assert len(said) == 1 and "the cached onnxruntime int8 strays on this job's first batch: patch top-7" in said[0]
+    assert choice.engine == ONNX and "first batch" in choice.rejected["onnxruntime int8"]
+    assert _choose(tiny, batch=16)[0].key != choice.key  # the exact gate's entry is another one
 
 
 def test_a_cached_engine_this_machine_does_not_run_is_measured_again(tiny, fakes):
