@@ -5,7 +5,8 @@ softmax instead of SDPA), fp32 torch.compile (inductor, freezing), ONNX Runtime 
 engine's settings: all graph rewrites, idle threads sleep; basic rewrites only; spinning
 threads), OpenVINO fp32, ONNX Runtime int8 (dynamic, and static QDQ calibrated on real
 frames), bf16 autocast / weights / compiled (only on CPUs with bf16 units unless --bf16),
-and the engine's calibrated choice (``rsp_zoo.runtime._calibrate``, measured afresh). For each path
+and the engine's calibrated choice (``rsp_zoo.runtime._calibrate``, measured afresh, on real frames)
+under precision "auto" (on a CPU without bf16 units: the task gate) and "exact". For each path
 and batch size: images/s (the median of rounds in which every path runs once, interleaved),
 the ratio to eager fp32, ms per batch (at batch 1: the latency per frame), the setup time
 (export, quantisation, compile, calibration) and the matmul limit: this machine's measured
@@ -47,6 +48,7 @@ from inference_paths import (  # noqa: E402 (a sibling script, found through the
     AUTO_PATH,
     BF16_PATHS,
     COMPILED_PATHS,
+    EXACT_PATH,
     PATH_NAMES,
     build_path,
     jf_mean,
@@ -104,9 +106,16 @@ def cpu_name() -> str:
 
 
 def measure_speed(
-    names: list[str], batch_sizes: list[int], size: int, timing: dict[str, float], build: Callable[[str], Callable]
+    names: list[str],
+    batch_sizes: list[int],
+    frames: torch.Tensor,
+    timing: dict[str, float],
+    build: Callable[[str], Callable],
 ) -> list[dict]:
     """images/s, ms per batch, setup seconds (export, quantisation, compile: the first call) per path and batch.
+
+    ``frames``: real frames, as many as the largest batch (the calibrated path gates on them as on a
+    job's first batch; the speed does not depend on them).
 
     Every path of a batch is built first; then each round times one call of every path in turn, so
     a burst of load on a shared CPU hits all paths alike. A path leaves the rounds once it has
@@ -114,7 +123,7 @@ def measure_speed(
     """
     results = []
     for batch in batch_sizes:
-        x = torch.randn(batch, 3, size, size)
+        x = frames[:batch]
         built, setup, times = {}, {}, {}
         for name in names:
             start = time.perf_counter()
@@ -140,7 +149,7 @@ def measure_speed(
             rate = batch / float(np.median(times[name]))
             row = {"path": name, "batch": batch, "images_per_s": rate, "ratio": rate / base, "calls": len(times[name])}
             row.update(ms_per_batch=1e3 * batch / rate, setup_s=setup[name])
-            if name == AUTO_PATH:
+            if name in (AUTO_PATH, EXACT_PATH):
                 row["chosen"] = built[name].label
             results.append(row)
             print(f"  {name:34s} batch {batch:3d}: {rate:7.2f} img/s, {rate / base:5.2f}x", flush=True)
@@ -233,7 +242,8 @@ def main() -> None:
     for kind, rate in ceiling.items():
         if rate is not None:
             print(f"matmul {kind}: {rate / 1e9:.0f} GFLOP/s -> ceiling {rate / flops:.1f} images/s")
-    results = measure_speed(names, batch_sizes, args.img_size, timing, lambda name: build_path(name, model, cache))
+    frames = real_frames(max(batch_sizes), (args.img_size, args.img_size), model)
+    results = measure_speed(names, batch_sizes, frames, timing, lambda name: build_path(name, model, cache))
     add_limits(results, ceiling, flops)
     accuracy = {}
     for name in accuracy_models:

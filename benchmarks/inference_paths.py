@@ -32,6 +32,7 @@ ENGINE_PATHS: dict[str, tuple[str, str, dict]] = {
     "onnxruntime int8 static QDQ": ("onnxruntime", "int8", {"int8_method": "static"}),
 }
 AUTO_PATH = "engine auto (calibrated)"
+EXACT_PATH = "engine exact (calibrated)"  # precision="exact": held to the eager-exact gate
 AUTOCAST = "bf16 autocast"
 COMPILED = "bf16 weights + torch.compile"
 COMPILED_FP32 = "fp32 torch.compile"
@@ -52,6 +53,7 @@ PATH_NAMES = (
     "bf16 weights",
     COMPILED,
     AUTO_PATH,
+    EXACT_PATH,
 )
 BF16_PATHS = (AUTOCAST, "bf16 weights", COMPILED)
 COMPILED_PATHS = (COMPILED, COMPILED_FP32)
@@ -99,13 +101,13 @@ def _eager_variant(model: torch.nn.Module, name: str) -> Path_:
     return run
 
 
-def _auto(model: torch.nn.Module, cache_dir: Path | None) -> Path_:
+def _auto(model: torch.nn.Module, cache_dir: Path | None, precision: str) -> Path_:
     """The engine's own choice, calibrated afresh (a private cache) on the first batch of each bucket."""
     from rsp_zoo.runtime import _calibrate as calibrate
 
     if cache_dir is not None:
         calibrate.cache_path = lambda: cache_dir / calibrate.CACHE_FILE  # type: ignore[assignment]
-    return calibrate.CalibratedEngine(model)
+    return calibrate.CalibratedEngine(model, precision=precision)
 
 
 def build_path(name: str, model: torch.nn.Module, cache_dir: Path | None = None) -> Path_:
@@ -128,8 +130,8 @@ def build_path(name: str, model: torch.nn.Module, cache_dir: Path | None = None)
         return _compiled(model, torch.bfloat16 if name == COMPILED else torch.float32)
     if name in (CHANNELS_LAST, EXPLICIT_ATTENTION):
         return _eager_variant(model, name)
-    if name == AUTO_PATH:
-        return _auto(model, cache_dir)
+    if name in (AUTO_PATH, EXACT_PATH):
+        return _auto(model, cache_dir, "auto" if name == AUTO_PATH else "exact")
     raise ValueError(f"unknown path {name!r}; choose from {', '.join(PATH_NAMES)}")
 
 

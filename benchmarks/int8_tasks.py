@@ -23,6 +23,7 @@ paired (the same frames through every path), so they are meaningful at this size
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import sys
@@ -158,6 +159,64 @@ def measure_model(name: str, pretrained: bool, args: argparse.Namespace, synthet
     return rows
 
 
+COLUMNS = [
+    ["model", "model"],
+    ["path", "features"],
+    ["cls_cosine", "min [CLS] cosine", ".5f"],
+    ["patch_neighbours", "patch top-7 kept", ".3f"],
+    ["cls_neighbours", "[CLS] top-5 kept", ".3f"],
+    ["cls_variation", "[CLS] variation kept", ".3f"],
+    ["gate", "gate held"],
+    ["jf_metaworld", "J&F metaworld-davis (change)"],
+    ["jf_synthetic", "J&F generated (change)"],
+    ["r2_hand", "R^2 hand (change)"],
+    ["r2_object", "R^2 object (change)"],
+    ["r2_goal", "R^2 goal (change)"],
+]
+
+
+def _listed(value: list[str] | str) -> list[str]:
+    """A list argument as recorded: a list, or (by an earlier run of this script) its repr."""
+    return value if isinstance(value, list) else ast.literal_eval(value)
+
+
+def results_file(payload: dict, command: str) -> dict:
+    """The rows as a results/ file (results/README.md), the gates judged by the code's thresholds now."""
+    from rsp_zoo.runtime._gate import MEASURES, Agreement
+
+    rows = []
+    for raw in payload["rows"]:
+        row = {k: raw.get(k) for k in ("model", "path", "cls_cosine", *MEASURES)}
+        agree = Agreement(raw["cls_cosine"], {k: raw.get(k) for k in MEASURES})
+        held = [g.name for g in (EXACT, TASK) if gate_problem(g, agree) is None]
+        row["gate"] = " and ".join(held) if held else "neither"
+        for key, fmt in (("jf_metaworld", ".2f"), ("jf_synthetic", ".2f"), ("r2_hand", ".3f")):
+            row[key] = f"{raw[key]:{fmt}} ({raw[key + '_change']:+{fmt}})"
+        for key in ("r2_object", "r2_goal"):
+            row[key] = f"{raw[key]:.3f} ({raw[key + '_change']:+.3f})" if key in raw else None
+        rows.append(row)
+    args = payload["args"]
+    conditions = (
+        f"the machine was shared with other jobs (load average {payload['load_average'][0][0]:.1f} at the start, "
+        f"{payload['load_average'][1][0]:.1f} at the end; {payload['threads']} torch threads); every path on the same "
+        f"frames: label propagation (DAVIS preset, {args['short_side']} px short side) on 4 metaworld-davis sequences "
+        f"of 16 frames and {args['synthetic']} generated sequences of {args['frames']} frames; the state read-out on "
+        f"{args['episodes']} episodes of {args['steps']} steps of {', '.join(_listed(args['tasks']))} (every 3rd frame); "
+        "the gate's measures on 16 metaworld-davis frames; noise: Gaussian, its std per coordinate that share of each "
+        "token's RMS"
+    )
+    return {
+        "benchmark": "int8 tasks",
+        "title": "what int8 and noisier features change in the tasks, beside the gate's measures",
+        "date": payload.get("date"),
+        "cpu": payload["cpu"],
+        "command": command,
+        "conditions": conditions,
+        "columns": COLUMNS,
+        "rows": rows,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--davis", type=Path, required=True, help="a metaworld-davis root (rsp-zoo data ...)")
@@ -172,10 +231,12 @@ def main() -> None:
     )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, help="write the rows to this file (refused if it exists)")
+    parser.add_argument("--results", type=Path, help="also write a results/ file (refused if it exists)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
-    if args.json:
-        check_new_output(args.json, overwrite=args.overwrite)
+    for path in (args.json, args.results):
+        if path:
+            check_new_output(path, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)
     load = os.getloadavg()
@@ -188,12 +249,19 @@ def main() -> None:
     from rsp_zoo.runtime._precision import cpu_model
 
     payload = {"cpu": f"{cpu_model()}, {os.cpu_count()} cores", "threads": torch.get_num_threads()}
-    payload |= {"load_average": [load, os.getloadavg()], "args": {k: str(v) for k, v in vars(args).items()}}
-    payload["rows"] = rows
+    payload |= {
+        "load_average": [load, os.getloadavg()],
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+    }
+    payload |= {"rows": rows, "date": time.strftime("%Y-%m-%d")}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(args.json, json.dumps(payload, indent=1) + "\n")
         print(f"wrote {args.json}")
+    if args.results:
+        command = "MUJOCO_GL=egl python benchmarks/int8_tasks.py " + " ".join(sys.argv[1:])
+        atomic_write(args.results, json.dumps(results_file(payload, command), indent=1) + "\n")
+        print(f"wrote {args.results}")
 
 
 if __name__ == "__main__":
