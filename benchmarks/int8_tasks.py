@@ -201,7 +201,8 @@ def results_file(payload: dict, command: str) -> dict:
         f"{payload['load_average'][1][0]:.1f} at the end; {payload['threads']} torch threads); every path on the same "
         f"frames: label propagation (DAVIS preset, {args['short_side']} px short side) on 4 metaworld-davis sequences "
         f"of 16 frames and {args['synthetic']} generated sequences of {args['frames']} frames; the state read-out on "
-        f"{args['episodes']} episodes of {args['steps']} steps of {', '.join(_listed(args['tasks']))} (every 3rd frame); "
+        f"{args['episodes']} episodes of {args['steps']} steps of each of {', '.join(_listed(args['tasks']))} "
+        "(every 3rd frame kept); "
         "the gate's measures on 16 metaworld-davis frames; noise: Gaussian, its std per coordinate that share of each "
         "token's RMS"
     )
