@@ -130,11 +130,30 @@ def state_r2(run: Features, model: torch.nn.Module, data: dict[str, dict]) -> di
     return {what: float(np.mean(v)) for what, v in scores.items() if v}
 
 
+def _model(name: str, pretrained: bool) -> tuple[torch.nn.Module, str]:
+    torch.manual_seed(0)  # the random-init ViT-S/16 of benchmarks/inference.py
+    return rsp_zoo.load(name, pretrained=pretrained), f"{name} ({'its weights' if pretrained else 'random init'})"
+
+
+def gate_measures(reference: tuple[torch.Tensor, torch.Tensor], output: tuple[torch.Tensor, torch.Tensor]) -> dict:
+    agree = agreement(reference, output)
+    return {"cls_cosine": agree.cls_cosine, **agree.measures}
+
+
+def regate(rows: list[dict], davis: Path) -> None:
+    """Measure the gate again for ``rows`` (an earlier run's) in place: its measures need only the first batch."""
+    for name, pretrained in MODELS:
+        model, label = _model(name, pretrained)
+        if any(row["model"] == label for row in rows):
+            batch, found = first_batch(model, davis), paths(model)
+            reference = found["eager fp32"](batch)
+            for row in (r for r in rows if r["model"] == label):
+                row.update(gate_measures(reference, found[row["path"]](batch)))
+
+
 def measure_model(name: str, pretrained: bool, args: argparse.Namespace, synthetic: Path) -> list[dict]:
-    torch.manual_seed(0)
-    model = rsp_zoo.load(name, pretrained=pretrained)
+    model, label = _model(name, pretrained)
     patch = int(model.patch_embed.patch_size[0])
-    label = f"{name} ({'its weights' if pretrained else 'random init'})"
     batch = first_batch(model, args.davis)
     data = state_data(model, args.tasks, args.episodes, args.steps)
     rows = []
@@ -142,10 +161,7 @@ def measure_model(name: str, pretrained: bool, args: argparse.Namespace, synthet
     reference = found["eager fp32"](batch)
     for path, run in found.items():
         start = time.perf_counter()
-        agree = agreement(reference, run(batch))
-        row = {"model": label, "path": path, "cls_cosine": agree.cls_cosine, **agree.measures}
-        row["exact_gate"] = gate_problem(EXACT, agree) or "holds"
-        row["task_gate"] = gate_problem(TASK, agree) or "holds"
+        row = {"model": label, "path": path, **gate_measures(reference, run(batch))}
         row["jf_metaworld"] = davis_jf(run, patch, args.davis, args.short_side)
         row["jf_synthetic"] = davis_jf(run, patch, synthetic, args.short_side)
         row |= {f"r2_{what}": value for what, value in state_r2(run, model, data).items()}
@@ -218,6 +234,22 @@ def results_file(payload: dict, command: str) -> dict:
     }
 
 
+def run_all(args: argparse.Namespace) -> dict:
+    from rsp_zoo.runtime._precision import cpu_model
+
+    load = os.getloadavg()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="rsp_int8_seq_") as root:
+        synthetic = make_sequences(Path(root), args.synthetic, num_frames=args.frames)
+        for name, pretrained in MODELS:
+            if name in args.models:
+                rows += measure_model(name, pretrained, args, synthetic)
+    payload = {"cpu": f"{cpu_model()}, {os.cpu_count()} cores", "threads": torch.get_num_threads()}
+    payload["load_average"] = [load, os.getloadavg()]
+    payload["args"] = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    return payload | {"rows": rows, "date": time.strftime("%Y-%m-%d")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--davis", type=Path, required=True, help="a metaworld-davis root (rsp-zoo data ...)")
@@ -233,6 +265,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, help="write the rows to this file (refused if it exists)")
     parser.add_argument("--results", type=Path, help="also write a results/ file (refused if it exists)")
+    parser.add_argument(
+        "--regate", type=Path, help="an earlier --json: keep its task figures, measure only the gate again"
+    )
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     for path in (args.json, args.results):
@@ -240,28 +275,20 @@ def main() -> None:
             check_new_output(path, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)
-    load = os.getloadavg()
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="rsp_int8_seq_") as root:
-        synthetic = make_sequences(Path(root), args.synthetic, num_frames=args.frames)
-        for name, pretrained in MODELS:
-            if name in args.models:
-                rows += measure_model(name, pretrained, args, synthetic)
-    from rsp_zoo.runtime._precision import cpu_model
-
-    payload = {"cpu": f"{cpu_model()}, {os.cpu_count()} cores", "threads": torch.get_num_threads()}
-    payload |= {
-        "load_average": [load, os.getloadavg()],
-        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-    }
-    payload |= {"rows": rows, "date": time.strftime("%Y-%m-%d")}
+    command = "MUJOCO_GL=egl python benchmarks/int8_tasks.py " + " ".join(sys.argv[1:])
+    if args.regate:
+        payload = json.loads(args.regate.read_text())
+        regate(payload["rows"], args.davis)
+        ran = payload.get("command", "MUJOCO_GL=egl python benchmarks/int8_tasks.py --davis DIR --json FILE")
+        payload["command"] = f"{ran}, then the gate's measures again: {command}"
+    else:
+        payload = run_all(args) | {"command": command}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(args.json, json.dumps(payload, indent=1) + "\n")
         print(f"wrote {args.json}")
     if args.results:
-        command = "MUJOCO_GL=egl python benchmarks/int8_tasks.py " + " ".join(sys.argv[1:])
-        atomic_write(args.results, json.dumps(results_file(payload, command), indent=1) + "\n")
+        atomic_write(args.results, json.dumps(results_file(payload, payload["command"]), indent=1) + "\n")
         print(f"wrote {args.results}")
 
 

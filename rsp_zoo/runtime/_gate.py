@@ -9,8 +9,8 @@ A gate compares what an engine gives with what eager fp32 gives on the same fram
   share of those neighbours an engine keeps is checked; a linear probe and retrieval read the
   [CLS] neighbourhoods, so the share of each image's nearest [CLS] neighbours in the batch that
   it keeps is checked too, and a linear read-out sees the [CLS] after its offset is removed, so
-  the share of the batch's [CLS] variation the engine keeps (1 - error energy / the energy of the
-  [CLS] around their mean, both centred) is the third. The thresholds were validated against J&F and the
+  the share of the batch's [CLS] variation the engine keeps (1 - the error's variance over the
+  [CLS]'s, per standardised feature, averaged) is the third. The thresholds were validated against J&F and the
   MetaWorld state read-out (docs/inference.md, "int8 admitted by the tasks").
 
 A high cosine does not imply kept neighbours: features that share a large common direction (as
@@ -107,12 +107,14 @@ def _cls_scores(cls: torch.Tensor) -> torch.Tensor:
 
 
 def _variation_kept(reference: torch.Tensor, candidate: torch.Tensor) -> float:
-    """1 - the energy of the error over that of ``reference``, each taken around its batch mean: what a
-    linear read-out of standardised features sees (an offset every [CLS] shares is no signal to it)."""
+    """1 - the error's variance over the reference's, per feature across the batch, averaged over the
+    features: what a linear read-out of standardised features sees. An offset every [CLS] shares is no
+    signal to it, and a feature that barely varies weighs as much as one that varies a lot (so an error
+    in it, small beside the vector's length, can still ruin the read-out)."""
     ref = reference.double() - reference.double().mean(0)
     cand = candidate.double() - candidate.double().mean(0)
-    spread = ref.pow(2).sum().clamp_min(torch.finfo(torch.float64).tiny)
-    return float(1 - (cand - ref).pow(2).sum() / spread)
+    spread = ref.pow(2).mean(0).clamp_min(torch.finfo(torch.float64).tiny)
+    return float(1 - ((cand - ref).pow(2).mean(0) / spread).mean())
 
 
 def agreement(reference: tuple[torch.Tensor, torch.Tensor], candidate: tuple[torch.Tensor, torch.Tensor]) -> Agreement:
