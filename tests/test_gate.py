@@ -82,7 +82,10 @@ def test_what_a_small_batch_cannot_measure_is_not_held_against_it():
     )  # 2 images: the other is nearest
     assert "[CLS] variation kept not measurable" in measured.describe()
     one = agreement((cls[:1], grid[:1, :1, :1]), (cls[:1], grid[:1, :1, :1]))  # one patch of one frame
-    assert one.measures["patch_neighbours"] is None and gate_problem(TASK, one) is None
+    assert one.measures["patch_neighbours"] is None and gate_problem(TASK, one) is None  # exact: nothing to show
+    strays = agreement((cls[:1], grid[:1]), _noisy((cls[:1], grid[:1]), 0.02))  # int8-like, on one frame
+    assert 0.995 < strays.cls_cosine < 0.9999 and strays.measures["patch_neighbours"] > 0.9
+    assert "not measurable on this batch (it needs 3 images)" in gate_problem(TASK, strays)
 
 
 def test_non_finite_features_fail_every_gate():

@@ -2,7 +2,8 @@
 
 Internals: ``_precision`` (CPU detection and precision choice), ``_engine`` (one inference path:
 a backend and a precision), ``_calibrate`` (the path measured fastest on this CPU under an
-accuracy gate, cached), ``_onnx_export`` and ``_onnx_quantize`` (ONNX graphs, int8).
+accuracy gate, cached), ``_gate`` (the gates: eager-exact and task), ``_onnx_export`` and
+``_onnx_quantize`` (ONNX graphs, int8).
 """
 
 from __future__ import annotations

@@ -137,12 +137,18 @@ def agreement(reference: tuple[torch.Tensor, torch.Tensor], candidate: tuple[tor
 
 
 def gate_problem(gate: Gate, measured: Agreement) -> str | None:
-    """Why ``measured`` fails ``gate`` (None: it holds it). NaN fails every check; a measure the batch
-    could not give (None) is not held against it."""
+    """Why ``measured`` fails ``gate`` (None: it holds it). NaN fails every check. A measure the batch
+    could not give (None: too few images) is no pass: an engine that strays further than the exact
+    gate allows must show on a batch that it keeps what the tasks read."""
     if not measured.cls_cosine >= gate.min_cls_cosine:
         return f"[CLS] cosine to eager fp32 {measured.cls_cosine:.6f} < {gate.min_cls_cosine}"
     for name, minimum in gate.minimums.items():
         value = measured.measures.get(name, math.nan)
+        if value is None and not measured.cls_cosine >= EXACT.min_cls_cosine:
+            return (
+                f"{MEASURES[name]} not measurable on this batch (it needs {CLS_MIN_BATCH} images), and the [CLS] "
+                f"cosine {measured.cls_cosine:.6f} < {EXACT.min_cls_cosine} of the exact gate"
+            )
         if value is not None and not value >= minimum:
             return f"{MEASURES[name]} {value:.3f} < {minimum} (the {gate.name} gate)"
     return None
