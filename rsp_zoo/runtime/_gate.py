@@ -62,7 +62,7 @@ class Gate:
 EXACT = Gate("exact", min_cls_cosine=0.9999)
 # Validated on vit_t16_metaworld and random-init ViT-S/16 (docs/inference.md): int8 at these
 # agreements moved J&F and the state read-out by less than the tasks' own run-to-run spread.
-TASK = Gate("task", 0.995, {"patch_neighbours": 0.9, "cls_neighbours": 0.95, "cls_variation": 0.998})
+TASK = Gate("task", 0.995, {"patch_neighbours": 0.95, "cls_neighbours": 0.95, "cls_variation": 0.998})
 GATES = {gate.name: gate for gate in (EXACT, TASK)}
 
 

@@ -202,7 +202,7 @@ def test_a_cached_choice_is_rechecked_on_the_first_batch(tiny, monkeypatch, brok
 TASK_EDITS = {  # a record of int8 admitted by the task gate, edited: the code's task thresholds still hold it
     "lowered": (
         _set("measures.onnxruntime int8.patch_neighbours", 0.5),
-        "onnxruntime int8 is timed, but its record fails the task gate: patch top-7 neighbours kept 0.500 < 0.9",
+        "onnxruntime int8 is timed, but its record fails the task gate: patch top-7 neighbours kept 0.500 < 0.95",
     ),
     "dropped": (_set("measures", {}), "its record fails the task gate: patch top-7 neighbours kept nan"),
     "renamed-measure": (
