@@ -60,8 +60,9 @@ class Gate:
 
 
 EXACT = Gate("exact", min_cls_cosine=0.9999)
-# Validated on vit_t16_metaworld and random-init ViT-S/16 (docs/inference.md): int8 at these
-# agreements moved J&F and the state read-out by less than the tasks' own run-to-run spread.
+# Set on vit_t16_metaworld and random-init ViT-S/16, int8 and noisier fp32 (docs/inference.md,
+# results/int8-tasks_*.json): above 0.95 patch neighbours kept J&F moved < 0.4 points; above 0.998
+# variation kept the state read-out moved <= 0.012 R^2 (below it, 0.02-0.1 and more).
 TASK = Gate("task", 0.995, {"patch_neighbours": 0.95, "cls_neighbours": 0.95, "cls_variation": 0.998})
 GATES = {gate.name: gate for gate in (EXACT, TASK)}
 
