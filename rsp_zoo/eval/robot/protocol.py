@@ -8,7 +8,7 @@ raises).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 # How a seed's reported checkpoint is chosen (recorded in summary.json with the protocol).
 # The columns a run measures: the model and its random-init twin, and the two controls (sources.py).
@@ -91,36 +91,27 @@ def train_steps(protocol: Protocol) -> int:
     return protocol.epochs * (samples // protocol.batch_size + (samples % protocol.batch_size >= 2))
 
 
+# The default, sized for 30 minutes on 2 cores: frames rendered at the encoder's input size, half
+# CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training, the checkpoint
+# chosen on validation layouts apart from the test layouts, and the cost-optimal seeds x episodes split.
+_DEFAULT = Protocol(
+    "default",
+    size=None,
+    demos=25,
+    horizon=250,
+    episodes=DEFAULT_EPISODES,
+    epochs=100,
+    eval_epochs=(50, 100),
+    seeds=DEFAULT_SEEDS,
+    val_episodes=2,
+    render="input",
+)
+
 PROTOCOLS: dict[str, Protocol] = {
-    # The default, sized for 30 minutes on 2 cores: frames rendered at the encoder's input size, half
-    # CortexBench's horizon (the experts succeed by step 210), CortexBench's demos and training, the checkpoint
-    # chosen on validation layouts apart from the test layouts, and the cost-optimal seeds x episodes split.
-    "default": Protocol(
-        "default",
-        size=None,
-        demos=25,
-        horizon=250,
-        episodes=DEFAULT_EPISODES,
-        epochs=100,
-        eval_epochs=(50, 100),
-        seeds=DEFAULT_SEEDS,
-        val_episodes=2,
-        render="input",
-    ),
+    "default": _DEFAULT,
     # The default's design with enough seeds for a projected half-width of at most 2.5 points on the 5-task mean
     # success (plan.REFERENCE_VARIANCE): hours, not minutes (rsp-zoo prints the projection before it starts).
-    "precise": Protocol(
-        "precise",
-        size=None,
-        demos=25,
-        horizon=250,
-        episodes=DEFAULT_EPISODES,
-        epochs=100,
-        eval_epochs=(50, 100),
-        seeds=28,
-        val_episodes=2,
-        render="input",
-    ),
+    "precise": replace(_DEFAULT, name="precise", seeds=28),
     # CortexBench's MetaWorld setting (eai-vc cortexbench/mujoco_vc), on MetaWorld v3: the best checkpoint.
     "cortexbench": Protocol(
         "cortexbench",
