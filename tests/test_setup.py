@@ -103,9 +103,9 @@ def test_a_users_mujoco_gl_wins(monkeypatch):
 def test_a_backend_mujoco_refuses_is_one_clear_error(monkeypatch):
     real = _deps.importlib.import_module
 
-    def refuse(name, *args):
+    def refuse(name, *args, **kwargs):
         if name != "mujoco":
-            return real(name, *args)
+            return real(name, *args, **kwargs)
         raise RuntimeError("invalid value for environment variable MUJOCO_GL: bogus")
 
     monkeypatch.setattr(_deps.importlib, "import_module", refuse)
