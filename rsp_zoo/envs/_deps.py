@@ -41,7 +41,9 @@ def gl_backend(system: str | None = None, find_library: Callable[[str], str | No
 
 def use_gl_backend() -> str:
     """Set ``MUJOCO_GL`` to :func:`gl_backend` unless the user chose one; returns the value in force."""
-    return os.environ.setdefault("MUJOCO_GL", gl_backend())
+    if "MUJOCO_GL" not in os.environ:  # gl_backend may search the library paths: once, not at every require()
+        os.environ["MUJOCO_GL"] = gl_backend()
+    return os.environ["MUJOCO_GL"]
 
 
 def require(module: str) -> ModuleType:
