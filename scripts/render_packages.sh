@@ -6,7 +6,8 @@
 set -u
 DEBS="libegl1 libegl-mesa0 libgl1-mesa-dri"
 OS_RELEASE="${OS_RELEASE:-/etc/os-release}"
-NEEDS="Debian/Ubuntu: apt-get install $DEBS; Fedora: dnf install mesa-libEGL mesa-dri-drivers; Arch: pacman -S mesa; or MUJOCO_GL=osmesa with OSMesa"
+# NEEDS is rsp_zoo.envs._deps.RENDER_HINT, what a failed render says (tests/test_setup.py keeps them equal).
+NEEDS="Debian/Ubuntu: apt-get install $DEBS; Fedora: dnf install mesa-libEGL mesa-dri-drivers; Arch: pacman -S mesa; or MUJOCO_GL=osmesa where OSMesa is installed"
 
 case "$(uname -s)" in
   Darwin) exit 0 ;;  # MuJoCo renders through macOS's own OpenGL (MUJOCO_GL=cgl): nothing to install

@@ -58,6 +58,7 @@ def test_a_system_without_dpkg_names_each_familys_packages(tmp_path):
     assert result.returncode == 0 and calls == []
     (line,) = result.stdout.splitlines()
     assert "dnf install mesa-libEGL" in line and "pacman -S mesa" in line and "MUJOCO_GL=osmesa" in line
+    assert line.endswith(_deps.RENDER_HINT), "the set-up and a failed render name the same packages"
 
 
 def test_macos_needs_no_system_package(tmp_path):
