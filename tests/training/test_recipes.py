@@ -1,0 +1,79 @@
+"""The default model's shell recipes build the commands they document (a fake Python records each one)."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = ROOT / "training" / "recipes"
+ASSET = ROOT / "training" / "assets" / "vit_t16_metaworld.rsp.safetensors"
+
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="the recipes are bash scripts")
+
+
+def run_recipe(tmp_path: Path, script: str, **env: str) -> list[list[str]]:
+    """The argument lists the recipe passes to Python, in order; nothing is run."""
+    log = tmp_path / "calls.txt"
+    fake = tmp_path / "python"
+    fake.write_text(f'#!/bin/sh\nprintf "%s\\n" "$*" >> {shlex.quote(str(log))}\n')
+    fake.chmod(0o755)
+    clean = {k: v for k, v in os.environ.items() if k not in ("STEPS", "CAMERAS", "INIT_FROM", "TRAIN_FLAGS")}
+    subprocess.run(
+        ["bash", str(RECIPES / script), str(tmp_path / "out")],
+        env={**clean, "PYTHON": str(fake), **env},
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    return [line.split() for line in log.read_text().splitlines()]
+
+
+def call_of(calls: list[list[str]], word: str) -> list[str]:
+    found = [c for c in calls if word in c]
+    assert found, f"no call with {word!r} in {calls}"
+    return found[0]
+
+
+def flag(call: list[str], name: str) -> str:
+    return call[call.index(name) + 1]
+
+
+def test_first_recipe_keeps_the_shipped_models_settings(tmp_path):
+    calls = run_recipe(tmp_path, "vit_t16_metaworld.sh")
+    train = call_of(calls, "training/pretrain.py")
+    assert (flag(train, "--input_size"), flag(train, "--lr"), flag(train, "--max_steps")) == ("112", "1e-3", "9000")
+    assert "--init_from" not in train
+    assert flag(call_of(calls, "training.robot_video.metaworld"), "--size") == "128"
+    assert any("metaworld" in c and "eval" in c for c in calls), "the probe runs by default"
+    assert not any("--state" in c for c in calls), "no training state is exported unless asked"
+
+
+def test_a_stage_continues_the_training_state_at_its_own_size_and_exports_the_next_one(tmp_path):
+    calls = run_recipe(tmp_path, "vit_t16_metaworld_stage.sh", STEPS="30")
+    train = call_of(calls, "training/pretrain.py")
+    # The first stage has only the shipped encoder to start from; later ones the asset an earlier stage kept.
+    assert flag(train, "--init_from") == ("training/assets/vit_t16_metaworld.rsp.safetensors" if ASSET.exists()
+                                          else "vit_t16_metaworld")  # fmt: skip
+    assert (flag(train, "--input_size"), flag(train, "--max_steps")) == ("160", "30")
+    assert flag(call_of(calls, "training.robot_video.metaworld"), "--size") == "160"
+    state = call_of(calls, "--state")
+    assert state[state.index("--state") - 1].endswith("checkpoint-00000030.pth")
+    assert flag(state, "--out") == str(tmp_path / "out" / "export" / "vit_t16_metaworld.rsp.safetensors")
+    assert not any("metaworld" in c and "--protocol" in c for c in calls), "the stage leaves the probe out"
+    report = call_of(calls, "training.recipes.default_model_report")
+    assert report[report.index("--short_sides") + 1 :] == ["480", "160"]
+    assert [flag(c, "--camera") for c in calls if "metaworld-state" in c] == ["random", "top_cap2"]
+
+
+def test_a_stage_can_be_given_its_source(tmp_path):
+    train = call_of(
+        run_recipe(tmp_path, "vit_t16_metaworld_stage.sh", INIT_FROM="vit_s16_k400"), "training/pretrain.py"
+    )
+    assert flag(train, "--init_from") == "vit_s16_k400"
