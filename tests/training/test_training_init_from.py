@@ -263,3 +263,22 @@ def test_the_state_asset_stays_out_of_the_wheel():
     setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert setuptools["packages"]["find"]["include"] == ["rsp_zoo*"]  # training/ is no package of the wheel
     assert set(setuptools["package-data"]) == {"rsp_zoo"}
+
+
+def test_the_committed_training_state_is_whole_and_continues_the_shipped_architecture():
+    """The default model's asset (training/assets/) matches its record, loads strictly and logs its stages."""
+    from training.state_asset import read_state_asset
+
+    asset = REPO / "training" / "assets" / "vit_t16_metaworld.rsp.safetensors"
+    if not asset.exists():
+        pytest.skip("no stage has been kept yet")
+    state, cfg, stages = read_state_asset(asset)  # refuses an asset its record contradicts
+    shipped = load_file(str(REPO / "rsp_zoo" / "weights" / "vit_t16_metaworld.safetensors"))
+    assert {k: v.shape for k, v in shipped.items() if k != "pos_embed"} == {
+        k: v.shape for k, v in state.items() if k in shipped and k != "pos_embed"
+    }, "the asset's encoder is the shipped encoder's architecture (the image size may differ)"
+    model = RSP(cfg)
+    model.load_state_dict(from_release_state_dict(model, state))  # every part, strictly
+    assert all(v.dtype == torch.float16 for v in state.values())
+    assert stages and all(s["steps"] > 0 and s["note"] for s in stages), "each stage is logged with its note"
+    assert json.loads(record_path(asset).read_text())["stages"] == stages
