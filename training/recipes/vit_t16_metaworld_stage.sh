@@ -4,6 +4,8 @@
 # left it; the shipped encoder with a fresh decoder, posterior and prior before the first stage), trained, and
 # exported under OUT both as the encoder and as the next training state, then measured beside random init.
 #   bash training/recipes/vit_t16_metaworld_stage.sh [OUT]
+# Give each stage its own OUT: in a folder that holds the last stage's checkpoints, --resume auto continues
+# that run (a cut stage restarts this way) instead of starting the next stage from the asset.
 # Keeping the stage (its compute is not lost even when it does not yet beat random init) and shipping the encoder
 # are separate commands, printed at the end; the model card lists every stage.
 # The defaults are stage 1's (2026-12-25): frames rendered and trained at 160 px instead of 128 and 112, so that
