@@ -264,3 +264,31 @@ def test_missing_package_file_says_to_reinstall(tmp_path, monkeypatch):
     write_manifest(tmp_path / "m.json", monkeypatch, tiny=tiny_entry(source=source, sha256="0" * 64, size_bytes=1))
     with pytest.raises(WeightsUnavailableError, match="reinstall rsp-zoo"):
         rsp_zoo.load("tiny")
+
+
+@pytest.mark.parametrize(
+    ("declared", "label"),
+    [
+        ({}, "none yet"),
+        ({"release_url": "https://example.org/r.pth"}, "release (rsp-zoo import)"),
+        (
+            {"hf_hub": {"repo_id": "o/r", "filename": "m.safetensors", "revision": "0123456789abcdef"}},
+            "hf-hub:o/r@01234567",
+        ),
+        (  # a Hub copy outranks the release link, as it does when weights are resolved
+            {
+                "hf_hub": {"repo_id": "o/r", "filename": "m.safetensors", "revision": "f" * 40},
+                "release_url": "https://x",
+            },
+            "hf-hub:o/r@ffffffff",
+        ),
+        ({"package_file": "weights/m.safetensors", "release_url": "https://x"}, "package"),
+        ({"local_file": "/somewhere/m.safetensors"}, "user file"),
+    ],
+)
+def test_the_listed_source_is_the_first_declared_one_in_the_resolution_order(declared, label):
+    from rsp_zoo.hub._sources import source_label
+
+    entry = tiny_entry()
+    entry["source"].update(declared)
+    assert source_label(entry) == label

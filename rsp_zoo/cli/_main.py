@@ -41,20 +41,6 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 # list / info / download / import / verify
 
 
-def _source_label(entry: dict[str, Any]) -> str:
-    source = entry["source"]
-    if source.get("local_file"):
-        return "user file"
-    if source["package_file"]:
-        return "package"
-    if source["hf_hub"]:
-        hub = source["hf_hub"]
-        return f"hf-hub:{hub['repo_id']}@{hub['revision'][:8]}"
-    if source["release_url"]:
-        return "release (rsp-zoo import)"
-    return "none yet"
-
-
 _VIT_COUNTED_KWARGS = {"img_size", "patch_size", "embed_dim", "depth", "mlp_ratio", "in_chans"}
 
 
@@ -125,6 +111,7 @@ def _cache_state(name: str) -> tuple[str | None, str]:
 
 def _model_row(name: str) -> dict[str, Any]:
     from rsp_zoo.hub._registry import is_user_model, model_info
+    from rsp_zoo.hub._sources import source_label
 
     entry = model_info(name)
     path, state = _cache_state(name)
@@ -135,7 +122,7 @@ def _model_row(name: str) -> dict[str, Any]:
         "params": _param_count(entry),
         "cached": state == "cached",
         "path": path,
-        "source": _source_label(entry),
+        "source": source_label(entry),
         "description": entry["description"],
     }
 

@@ -49,6 +49,7 @@ __all__ = [
     "resolve_weights",
     "safetensors_bytes",
     "sha256_file",
+    "source_label",
     "store_weights",
 ]
 
@@ -81,6 +82,10 @@ class _Source:
     def how_to_get(self, entry: dict[str, Any]) -> str | None:
         return None
 
+    def label(self, entry: dict[str, Any]) -> str | None:
+        """How ``rsp-zoo list`` names this source when the entry declares it (a cache is never declared)."""
+        return None
+
     def _path(self, entry: dict[str, Any]) -> Path | None:
         """A local source's file, if it is there."""
         return None
@@ -107,6 +112,9 @@ class _PackageFile(_Source):
             return None
         return f"the file shipped with the package ({shipped}) is missing: reinstall rsp-zoo"
 
+    def label(self, entry: dict[str, Any]) -> str | None:
+        return "package" if entry["source"]["package_file"] else None
+
 
 class _UserFile(_Source):
     """A user model's own file (``source.local_file``, see ``registry.add_user_model``)."""
@@ -123,6 +131,9 @@ class _UserFile(_Source):
     def how_to_get(self, entry: dict[str, Any]) -> str | None:
         local = entry["source"].get("local_file")
         return f"its file {local} is missing: export it again" if local else None
+
+    def label(self, entry: dict[str, Any]) -> str | None:
+        return "user file" if entry["source"].get("local_file") else None
 
 
 class _ZooCache(_Source):
@@ -185,6 +196,10 @@ class _HubDownload(_Source):
             return None
         return f"`rsp-zoo download {entry['name']}` on a machine with network access"
 
+    def label(self, entry: dict[str, Any]) -> str | None:
+        hub = entry["source"]["hf_hub"]
+        return f"hf-hub:{hub['repo_id']}@{hub['revision'][:8]}" if hub else None
+
 
 def _manual_route(entry: dict[str, Any]) -> str:
     return f"download {entry['source']['release_url']} in a browser and run `rsp-zoo import {entry['name']} FILE`"
@@ -238,6 +253,9 @@ class _Release(_Source):
             return None
         return f"download the authors' release file from {link} and run `rsp-zoo import {entry['name']} FILE`"
 
+    def label(self, entry: dict[str, Any]) -> str | None:
+        return "release (rsp-zoo import)" if entry["source"]["release_url"] else None
+
 
 # Read top to bottom: the first available source gives the weights (a bad local copy is an error,
 # not a reason to look further). The local ones need no network; store_weights has verified the
@@ -283,6 +301,11 @@ def how_to_get(entry: dict[str, Any]) -> str:
         # Callers end the sentence themselves.
         return (entry["source"]["release_note"] or f"no hosted copy of {entry['name']} exists yet").rstrip(".")
     return "; or ".join(ways)
+
+
+def source_label(entry: dict[str, Any]) -> str:
+    """Where a model's weights come from, as ``rsp-zoo list`` shows it: the first source the entry declares."""
+    return next((label for source in SOURCES if (label := source.label(entry))), "none yet")
 
 
 def download(name: str, *, progress: bool = True) -> Path:
