@@ -63,7 +63,8 @@ class _Source:
 
     ``available`` looks on disk only; ``fetch`` gives the file (a remote source downloads it);
     ``verify`` checks it against the manifest, deleting a bad copy of a cache when ``delete_bad``;
-    ``how_to_get`` is what a user can do to get the weights this way, or None.
+    ``how_to_get`` is what a user can do to get the weights this way, or None; ``label`` names a source the
+    entry declares, for ``rsp-zoo list``.
     """
 
     remote = False  # fetch sends requests: only resolve_weights asks a remote source
