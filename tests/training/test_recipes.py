@@ -13,6 +13,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "training" / "recipes"
 ASSET = ROOT / "training" / "assets" / "vit_t16_metaworld.rsp.safetensors"
+# What the recipes read from the environment (their headers list them).
+RECIPE_VARIABLES = set(
+    "STEPS EPISODES VIEWS APPEARANCE TRAIN_FLAGS CAMERAS PROBE_FLAGS STATE_CAMERAS REPORT_FLAGS RENDER_SIZE "
+    "INPUT_SIZE LR INIT_FROM STATE_ASSET STAGE_NOTE".split()
+)
 
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="the recipes are bash scripts")
 
@@ -23,7 +28,7 @@ def run_recipe(tmp_path: Path, script: str, **env: str) -> list[list[str]]:
     fake = tmp_path / "python"
     fake.write_text(f'#!/bin/sh\nprintf "%s\\n" "$*" >> {shlex.quote(str(log))}\n')
     fake.chmod(0o755)
-    clean = {k: v for k, v in os.environ.items() if k not in ("STEPS", "CAMERAS", "INIT_FROM", "TRAIN_FLAGS")}
+    clean = {k: v for k, v in os.environ.items() if k not in RECIPE_VARIABLES}  # the caller's own settings
     subprocess.run(
         ["bash", str(RECIPES / script), str(tmp_path / "out")],
         env={**clean, "PYTHON": str(fake), **env},
