@@ -78,3 +78,20 @@ def test_random_inits_measured_while_training_are_kept_and_the_trained_encoder_r
     Image.open(first).save(first, quality=20)  # other frames under the same name: a new random-init folder
     default_model_report.main([*flags, "--baseline_only"])
     assert len(list(runs.glob("random_init_seed0-*"))) == 2
+
+
+def test_a_training_state_asset_is_measured_as_its_checkpoint_would_be():
+    """What a GPU stage sends back is the asset, not the checkpoint: the report reads it, every part, in fp32."""
+    from pathlib import Path
+
+    from training.state_asset import read_state_asset
+
+    asset = Path(__file__).resolve().parents[2] / "training" / "assets" / "vit_t16_metaworld.rsp.safetensors"
+    if not asset.exists():
+        pytest.skip("no stage has been kept yet")
+    model = default_model_report.load_rsp(asset)
+    tensors, cfg, _ = read_state_asset(asset)
+    assert model.cfg == cfg and not model.training
+    assert release_state_dict(model).keys() == tensors.keys()
+    assert all(v.dtype.is_floating_point and v.dtype != tensors[k].dtype for k, v in release_state_dict(model).items())
+    assert all((v == tensors[k].float()).all() for k, v in release_state_dict(model).items())
