@@ -110,6 +110,12 @@ def test_a_gpu_stage_trains_on_the_gpu_with_every_core_and_returns_only_what_it_
     assert sorted(p.name for p in out.iterdir()) == [
         "log.jsonl", "manifest.json", "vit_t16_metaworld.rsp.safetensors", "vit_t16_metaworld.safetensors"
     ]  # fmt: skip
+    work = tmp_path / "work"
+    (work / "robot_data" / "rendered.mp4").write_bytes(b"v")
+    (work / "stage" / "train_vit_t16_metaworld" / "checkpoint-00000030.pth").write_bytes(b"c")
+    run_recipe(tmp_path, "vit_t16_metaworld_gpu_stage.sh", STEPS="30", WORK=str(work))  # a repeated call
+    assert (work / "robot_data" / "rendered.mp4").exists(), "the video is kept"
+    assert not (work / "stage" / "train_vit_t16_metaworld" / "checkpoint-00000030.pth").exists(), "not resumed"
 
 
 def test_a_gpu_stage_measures_a_step_then_fits_its_steps_to_the_budget_left(tmp_path):
@@ -117,6 +123,7 @@ def test_a_gpu_stage_measures_a_step_then_fits_its_steps_to_the_budget_left(tmp_
     calibrate, stage = [c for c in calls if "training/pretrain.py" in c]
     assert (flag(calibrate, "--max_steps"), flag(calibrate, "--log_every")) == ("60", "10")
     fit = call_of(calls, "training.recipes.fit_steps")
-    assert fit[2].endswith("calibrate/train_vit_t16_metaworld/log.jsonl") and 0 < int(flag(fit, "--seconds")) <= 355
+    assert fit[2].endswith("calibrate/train_vit_t16_metaworld/log.jsonl") and 0 < int(flag(fit, "--seconds")) <= 340
     assert (flag(stage, "--max_steps"), flag(stage, "--warmup_steps")) == ("123", "12")  # what fit_steps printed
-    assert (tmp_path / "work" / "stage" / "robot_data").resolve() == (tmp_path / "work" / "calibrate" / "robot_data")
+    for run in ("calibrate", "stage"):  # one rendering, kept for a repeated call
+        assert (tmp_path / "work" / run / "robot_data").resolve() == tmp_path / "work" / "robot_data"

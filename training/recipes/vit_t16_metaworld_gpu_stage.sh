@@ -23,12 +23,14 @@ export PYTHON="$PY" DEVICE=${DEVICE:-cuda} MEASURE=0 BATCH=${BATCH:-64} LR=${LR:
 export TRAIN_FLAGS=${TRAIN_FLAGS:-"--min_crop_scale 0.2 --num_workers $(($(nproc) - 1))"}
 NVIDIA_EGL=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json  # the machine has no Mesa to fall back on
 if [ -f "$NVIDIA_EGL" ]; then export __EGL_VENDOR_LIBRARY_FILENAMES=${__EGL_VENDOR_LIBRARY_FILENAMES:-$NVIDIA_EGL}; fi
-mkdir -p "$WORK/stage" "$OUT"
+# The video is rendered once into WORK/robot_data and kept (a repeated call skips it); each run starts afresh.
+rm -rf "$WORK/calibrate" "$WORK/stage"
+mkdir -p "$WORK/robot_data" "$WORK/calibrate" "$WORK/stage" "$OUT"
+for RUN in calibrate stage; do ln -s "$WORK/robot_data" "$WORK/$RUN/robot_data"; done
 if [ -z "${STEPS:-}" ]; then
   STEPS=60 WARMUP=0 TRAIN_FLAGS="$TRAIN_FLAGS --log_every 10 --vis_every 0" \
     bash "$HERE/vit_t16_metaworld_stage.sh" "$WORK/calibrate"
-  ln -sfn "$WORK/calibrate/robot_data" "$WORK/stage/robot_data"  # rendered once; the stage's renderer keeps it
-  LEFT=$((BUDGET - (SECONDS - START) - 45))                         # the second start-up, the exports, the copy
+  LEFT=$((BUDGET - (SECONDS - START) - 60))  # the second start-up and data check, the exports, the copy
   STEPS=$("$PY" -m training.recipes.fit_steps "$WORK/calibrate/train_vit_t16_metaworld/log.jsonl" --seconds "$LEFT")
 fi
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 || true)
