@@ -16,7 +16,7 @@ ASSET = ROOT / "training" / "assets" / "vit_t16_metaworld.rsp.safetensors"
 # What the recipes read from the environment (their headers list them).
 RECIPE_VARIABLES = set(
     "STEPS EPISODES VIEWS APPEARANCE TRAIN_FLAGS CAMERAS PROBE_FLAGS STATE_CAMERAS REPORT_FLAGS RENDER_SIZE "
-    "INPUT_SIZE LR INIT_FROM STATE_ASSET STAGE_NOTE DEVICE BATCH WARMUP MEASURE BUDGET WORK".split()
+    "INPUT_SIZE LR INIT_FROM STATE_ASSET STAGE_NOTE DEVICE BATCH WARMUP MEASURE BUDGET WORK RESERVE".split()
 )
 # A fake Python that records its arguments and leaves what the GPU stage copies: the trainer's log, the exports.
 FAKE_PYTHON = """#!/bin/sh

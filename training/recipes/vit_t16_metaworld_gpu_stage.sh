@@ -8,7 +8,8 @@
 # Needs scripts/device_bundle.py's parts check, render1 and render2 installed there (it names a missing one).
 # Variables: BUDGET seconds for the whole command (420), BATCH videos per step (64), LR (1.4e-3: stage 1's 5e-4
 # at 8 videos, scaled by the square root of the batch ratio), STEPS (measured when unset), WARMUP (a tenth of
-# STEPS), WORK where the data and checkpoints stay on the machine (/tmp/rsp-gpu-stage), and the stage recipe's.
+# STEPS), RESERVE seconds kept for what follows the calibration besides the steps (60), WORK where the data and
+# checkpoints stay on the machine (/tmp/rsp-gpu-stage), and the stage recipe's.
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 cd "$HERE/../.."
@@ -30,7 +31,7 @@ for RUN in calibrate stage; do ln -s "$WORK/robot_data" "$WORK/$RUN/robot_data";
 if [ -z "${STEPS:-}" ]; then
   STEPS=60 WARMUP=0 TRAIN_FLAGS="$TRAIN_FLAGS --log_every 10 --vis_every 0" \
     bash "$HERE/vit_t16_metaworld_stage.sh" "$WORK/calibrate"
-  LEFT=$((BUDGET - (SECONDS - START) - 60))  # the second start-up and data check, the exports, the copy
+  LEFT=$((BUDGET - (SECONDS - START) - ${RESERVE:-60}))  # the second start-up and data check, the exports
   STEPS=$("$PY" -m training.recipes.fit_steps "$WORK/calibrate/train_vit_t16_metaworld/log.jsonl" --seconds "$LEFT")
 fi
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 || true)
