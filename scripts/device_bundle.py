@@ -111,8 +111,9 @@ def fetch(dest: Path) -> None:
     for part, modules in PARTS.items():
         final = dest / part
         if final.is_dir():
-            print(f"{final}: kept ({folder_bytes(final) / 2**20:.1f} MiB); remove it to fetch again")
-            check_fits(part, folder_bytes(final), tree)
+            size = folder_bytes(final)
+            print(f"{final}: kept ({size / 2**20:.1f} MiB); remove it to fetch again")
+            check_fits(part, size, tree)
             continue
         work = Path(tempfile.mkdtemp(prefix=f".{part}-", dir=dest))
         try:
