@@ -19,10 +19,13 @@ import torch
 from rsp_zoo.data._features import extract_features
 from rsp_zoo.runtime._engine import Engine
 
+EAGER_AGAIN = "eager fp32, again"
 Path_ = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 # name -> (backend, precision, Engine keywords) of the paths rsp_zoo.runtime._engine runs; the others are built here.
 ENGINE_PATHS: dict[str, tuple[str, str, dict]] = {
     "eager fp32": ("torch", "fp32", {}),
+    # The same path built again: its ratio to the first shows the timing noise of the run (an A/A row).
+    EAGER_AGAIN: ("torch", "fp32", {}),
     "bf16 weights": ("torch", "bf16", {}),
     "onnxruntime fp32": ("onnxruntime", "fp32", {}),  # the engine's settings: all rewrites, no spinning
     "onnxruntime fp32, basic rewrites": ("onnxruntime", "fp32", {"ort_settings": {"level": "basic"}}),
@@ -40,6 +43,7 @@ CHANNELS_LAST = "eager fp32 channels-last"
 EXPLICIT_ATTENTION = "eager fp32 explicit attention"
 PATH_NAMES = (
     "eager fp32",
+    EAGER_AGAIN,
     CHANNELS_LAST,
     EXPLICIT_ATTENTION,
     COMPILED_FP32,
