@@ -40,6 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "benchmarks")]
 
 from rsp_zoo.data import atomic_write, check_new_output, sample_clips  # noqa: E402
+from rsp_zoo.runtime._precision import cpu_model  # noqa: E402
 from training.data import FramePairDataset, build_index  # noqa: E402
 from training.preresize import preresize  # noqa: E402
 
@@ -168,16 +169,9 @@ def flops_per_pair(model: str, input_size: int, batch: int) -> float:
     return counter.total / batch
 
 
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").is_file() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
-
-
 def results_file(title: str, columns: list[list[str]], rows: list[dict], args, **extra) -> dict[str, Any]:
     """A table in results/README.md's format."""
-    cpu = args.cpu or f"{cpu_name()}, {os.cpu_count()} cores"
+    cpu = args.cpu or f"{cpu_model()}, {os.cpu_count()} cores"
     command = "python benchmarks/loader.py" + (f" --workers {' '.join(map(str, args.workers))}")
     return {"benchmark": "loader", "title": title, "date": datetime.date.today().isoformat(), "cpu": cpu,
             "command": command, "conditions": args.conditions, "columns": columns, "rows": rows, **extra}  # fmt: skip

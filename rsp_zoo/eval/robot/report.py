@@ -31,6 +31,7 @@ from rsp_zoo.eval.robot.protocol import (
     Protocol,
     train_steps,
 )
+from rsp_zoo.runtime._precision import cpu_model
 
 HEADLINE = ("pretrained", "random-init")
 # (a, b): "a - b" is reported when both ran. The A/A pairs measure the noise; the last flags tasks without vision.
@@ -50,15 +51,7 @@ ESTIMATOR = (
 
 def cpu_name() -> str:
     """The CPU model as /proc/cpuinfo names it, with the core count."""
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name} ({os.cpu_count()} cores)"
+    return f"{cpu_model()} ({os.cpu_count()} cores)"
 
 
 def pair_name(a: str, b: str) -> str:
