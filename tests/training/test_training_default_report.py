@@ -44,6 +44,8 @@ def test_held_out_cameras_are_measured_at_each_short_side(tmp_path, checkpoint):
     assert sorted(report["label_propagation"]) == ["metaworld_davis_random@48px", "metaworld_davis_random@64px"]
     for result in report["label_propagation"].values():
         assert 0 <= result["trained"]["J&F-Mean"] <= 1 and len(result["random_init_runs"]) == 1
+        paired = result["trained - best random init"]
+        assert paired["sequences"] == 2 and paired["ci95"][0] <= paired["mean"] <= paired["ci95"][1]
     listed = (out / "metaworld_davis_random" / "ImageSets" / "2017" / "val.txt").read_text().split()
     assert listed == ["mw-reach-s5-random", "mw-reach-s6-random"]  # one pose per seed
 
@@ -95,3 +97,19 @@ def test_a_training_state_asset_is_measured_as_its_checkpoint_would_be():
     assert release_state_dict(model).keys() == tensors.keys()
     assert all(v.dtype.is_floating_point and v.dtype != tensors[k].dtype for k, v in release_state_dict(model).items())
     assert all((v == tensors[k].float()).all() for k, v in release_state_dict(model).items())
+
+
+def test_the_paired_difference_is_to_the_best_random_init_sequence_by_sequence():
+    def summary(scores):  # a DAVIS summary: global J&F (here the sequences' mean) and per sequence
+        per_sequence = {f"seq{i}": {"J&F-Mean": v} for i, v in enumerate(scores)}
+        return {"global": {"J&F-Mean": sum(scores) / len(scores)}, "per_sequence": per_sequence}
+
+    trained = summary([0.5, 0.6, 0.7, 0.8])
+    weaker, best = summary([0.1, 0.1, 0.1, 0.1]), summary([0.4, 0.6, 0.8, 0.6])
+    paired = default_model_report.paired_to_best_random_init(trained, [weaker, best], [3, 7])
+    assert paired["random_init_seed"] == 7 and paired["sequences"] == 4
+    assert paired["mean"] == pytest.approx(0.05)  # (0.1 + 0 - 0.1 + 0.2) / 4, not the weaker init's 0.55
+    lo, hi = paired["ci95"]
+    assert -0.1 <= lo < 0.05 < hi <= 0.2  # the per-sequence differences bound the resampled means
+    same = default_model_report.paired_to_best_random_init(best, [best], [0])
+    assert same["mean"] == 0 and same["ci95"] == [0, 0]

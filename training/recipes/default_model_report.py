@@ -18,7 +18,8 @@ third, is ``rsp-zoo eval metaworld``):
    (``random``: the evaluation's random poses, one per task and ``--davis_seeds`` seed, a stream the
    training views never draw from), and on generated DAVIS-layout sequences over the real clips; at
    each of ``--short_sides`` (480: the protocol's default; 192: near the model's natural size); the
-   trained encoder versus the same architecture at random initialisation (several seeds).
+   trained encoder versus the same architecture at random initialisation (several seeds), with the
+   paired difference to the best of them (per sequence, bootstrap 95% interval).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import json
 import statistics
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from rsp_zoo.envs.metaworld import CAMERA, TASKS
@@ -36,6 +38,7 @@ from rsp_zoo.eval import synthetic
 from rsp_zoo.eval.datasets import load_davis
 from rsp_zoo.eval.pipeline import FrameSize, ModelFeatures
 from rsp_zoo.eval.robot.davis_export import DEFAULT_FRAMES, export_metaworld_davis
+from rsp_zoo.eval.robot.stats import paired_difference
 from rsp_zoo.eval.run import SUMMARY_FILE, evaluate
 from rsp_zoo.hub import create_encoder
 from training.checkpoint import load_checkpoint
@@ -118,6 +121,10 @@ def label_propagation(
     seed and the frames, so its results folder is named by all three and a rerun into the same ``out``
     keeps its finished videos, or its scores once every sequence is scored: the random inits can be
     measured while the model trains (``--baseline_only`` on an early checkpoint).
+
+    With the trained encoder, ``trained - best random init`` is the mean per-sequence J&F difference to
+    the random init of the highest J&F (the bar the default model has to clear), with the bootstrap
+    95% interval over sequences: both encoders read the same sequences, so the difference is paired.
     """
     entry = {**cfg.encoder_entry(), "license": "MIT"}
     videos = sorted(load_davis(data_root), key=lambda v: v.name)
@@ -134,7 +141,7 @@ def label_propagation(
         if state is None and done.is_file():  # a finished random init of these sequences: not even rescored
             summary = json.loads(done.read_text())
             if set(summary["per_sequence"]) == sequences:
-                return summary["global"]
+                return summary
         torch.manual_seed(seed)
         model = create_encoder(entry)
         if state is not None:
@@ -150,16 +157,31 @@ def label_propagation(
             progress=False,
             model_name=name,
         )
-        return summary["global"]
+        return summary
 
-    if encoder_state is not None:
-        results["trained"] = score("trained", encoder_state, 0)
+    trained = score("trained", encoder_state, 0) if encoder_state is not None else None
     random_runs = [score(f"random_init_seed{s}-{fingerprint}", None, s) for s in seeds]
+    if trained is not None:
+        results["trained"] = trained["global"]
     results["random_init"] = {
-        key: statistics.fmean(r[key] for r in random_runs) for key in ("J&F-Mean", "J-Mean", "F-Mean")
+        key: statistics.fmean(r["global"][key] for r in random_runs) for key in ("J&F-Mean", "J-Mean", "F-Mean")
     }
-    results["random_init_runs"] = random_runs
+    results["random_init_runs"] = [r["global"] for r in random_runs]
+    if trained is not None:
+        results["trained - best random init"] = paired_to_best_random_init(trained, random_runs, seeds)
     return results
+
+
+def paired_to_best_random_init(trained: dict, random_runs: list[dict], seeds: list[int]) -> dict:
+    """J&F of the trained encoder minus that of the best random init, per sequence, with its 95% interval.
+
+    ``trained`` and each of ``random_runs`` are DAVIS summaries (``global`` and ``per_sequence``) of
+    the same sequences; the sequences are resampled (one bootstrap stage: a sequence is one unit).
+    """
+    best = max(range(len(random_runs)), key=lambda i: random_runs[i]["global"]["J&F-Mean"])
+    names = sorted(trained["per_sequence"])
+    a, b = ([[run["per_sequence"][v]["J&F-Mean"] for v in names]] for run in (trained, random_runs[best]))
+    return {"random_init_seed": seeds[best], "sequences": len(names), **paired_difference(np.array(a), np.array(b))}
 
 
 def main(argv: list[str] | None = None) -> dict:
